@@ -1,0 +1,84 @@
+"""`tsdit-sumo`: every subcommand. Bad input: one line on stderr, exit 2. SUMO died: exit 3."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from bridge.errors import InputError, SimulationError
+
+log = logging.getLogger("tsdit-sumo")
+
+
+def _add_run(sub) -> None:
+    p = sub.add_parser("run", help="run a SUMO scenario with learned agents")
+    p.add_argument("scenario", help="the .sumocfg to run")
+    p.add_argument("--config", help="run.yaml whose keys mirror these flags (flags win)")
+    p.add_argument("--policy", choices=("sumo", "cv", "tsdit"), help="who drives the learned vehicles")
+    p.add_argument("--checkpoint", help="model checkpoint (default: the bundled one)")
+    p.add_argument("--learned", help="all | none | type:<vType> | class:<vClass> | ratio:<0..1> | ids:<regex>")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--steps", type=int, help="model steps (0.1 s) to run from the scenario's begin")
+    g.add_argument("--end", type=float, help="end time (s)")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--replan-every", type=int, dest="replan_every", help="run the model every K steps")
+    p.add_argument("--gui", action="store_true", default=None, help="run sumo-gui over TraCI")
+    p.add_argument("--port", type=int, help="use TraCI on this port instead of libsumo")
+    p.add_argument("--out", help="output folder (default runs/latest)")
+    p.add_argument("--no-fcd", dest="fcd", action="store_false", default=None, help="skip fcd.xml")
+    p.add_argument("--no-safety", dest="safety", action="store_false", default=None,
+                   help="write the model's plan unguarded")  # fmt: skip
+    p.add_argument("--threads", type=int, help="torch threads")
+    p.add_argument("--device", help="torch device (cpu, cuda)")
+
+
+def _cmd_run(args) -> int:
+    from bridge.config import run_config
+    from bridge.loop import Loop
+
+    names = ("scenario", "policy", "checkpoint", "learned", "steps", "end", "seed", "replan_every",
+             "gui", "port", "out", "fcd", "safety", "threads", "device")  # fmt: skip
+    cfg = run_config(args.config, {n: getattr(args, n) for n in names})
+    loop = Loop(cfg)
+    summary = loop.run()
+    ev = summary["events"]
+    log.info(
+        "%s: %d steps, %d vehicles (%d learned), %d collisions, %d teleports, hand-backs %s -> %s",
+        summary["policy"], summary["steps"], summary["vehicles"]["seen"], summary["vehicles"]["learned"],
+        ev["collisions"], ev["teleports"], ev["handbacks"] or "none", cfg.out,
+    )  # fmt: skip
+    return loop.exit_code
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="tsdit-sumo", description=__doc__)
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_run(sub)
+    return parser
+
+
+COMMANDS = {"run": _cmd_run}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s"
+    )
+    try:
+        return COMMANDS[args.command](args)
+    except InputError as e:
+        print(f"tsdit-sumo: error: {e}", file=sys.stderr)
+        return 2
+    except SimulationError as e:
+        print(f"tsdit-sumo: error: {e}", file=sys.stderr)
+        return 3
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,118 @@
+"""Run configuration: one frozen dataclass, loaded from YAML whose keys mirror the CLI flags."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from bridge.errors import InputError
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    """Everything `tsdit-sumo run` needs.
+
+    Attributes:
+        scenario: path of the .sumocfg.
+        policy: who drives the learned vehicles: sumo | cv | tsdit.
+        checkpoint: model checkpoint (tsdit); None: the bundled one.
+        learned: which vehicles the policy drives (see bridge/select.py).
+        steps: model steps to run from the scenario's begin time; None: until `end` or the scenario ends.
+        end: end time (s); None: the scenario's own end.
+        seed: seed of SUMO, of the learned-vehicle choice and of the model's sampling.
+        replan_every: run the model every K steps and follow the plan in between.
+        gui: run sumo-gui over TraCI.
+        port: connect to SUMO over TraCI on this port instead of libsumo.
+        out: output folder.
+        fcd: write SUMO's FCD output (fcd.xml).
+        threads: torch threads (None: torch's default).
+        device: torch device of the model.
+        safety: guard each planned step before it is written (off: the model's raw behaviour).
+        snap_tolerance_m: a move that SUMO placed farther than this from its target is a hand-back.
+        progress: show a progress bar (None: only on a terminal).
+    """
+
+    scenario: str = ""
+    policy: str = "tsdit"
+    checkpoint: str | None = None
+    learned: str = "all"
+    steps: int | None = None
+    end: float | None = None
+    seed: int = 0
+    replan_every: int = 1
+    gui: bool = False
+    port: int | None = None
+    out: str = "runs/latest"
+    fcd: bool = True
+    threads: int | None = None
+    device: str = "cpu"
+    safety: bool = True
+    snap_tolerance_m: float = 3.0
+    progress: bool | None = None
+
+    def validate(self, source: str = "run config") -> RunConfig:
+        if not self.scenario:
+            raise InputError(source, "no scenario given")
+        if self.policy not in ("sumo", "cv", "tsdit"):
+            raise InputError(source, f"policy '{self.policy}' is not one of sumo, cv, tsdit")
+        if self.steps is not None and self.steps < 1:
+            raise InputError(source, f"steps must be at least 1, got {self.steps}")
+        if self.replan_every < 1:
+            raise InputError(source, f"replan_every must be at least 1, got {self.replan_every}")
+        if self.threads is not None and self.threads < 1:
+            raise InputError(source, f"threads must be at least 1, got {self.threads}")
+        if self.snap_tolerance_m <= 0:
+            raise InputError(source, f"snap_tolerance_m must be positive, got {self.snap_tolerance_m}")
+        return self
+
+
+def _coerce(source: str, name: str, value: Any, default: Any) -> Any:
+    """Check a YAML value against the field's default type (None-able fields accept null)."""
+    types = {bool: (bool,), int: (int,), float: (int, float), str: (str,)}
+    if value is None:
+        return None
+    want = type(default) if default is not None else None
+    field_type = {f.name: f.type for f in dataclasses.fields(RunConfig)}[name]
+    if want is None:  # None default: infer from the annotation text
+        want = int if "int" in field_type else float if "float" in field_type else str if "str" in field_type else bool
+    if want is not bool and isinstance(value, bool):
+        raise InputError(source, f"'{name}' must be {want.__name__}, got {value!r}")
+    if not isinstance(value, types[want]):
+        raise InputError(source, f"'{name}' must be {want.__name__}, got {type(value).__name__} {value!r}")
+    return float(value) if want is float else value
+
+
+def load_yaml(path: str | Path) -> dict[str, Any]:
+    """Read a YAML mapping; raise InputError naming the file on anything else."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(str(p), "no such file")
+    try:
+        data = yaml.safe_load(p.read_text())
+    except yaml.YAMLError as e:
+        first = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise InputError(str(p), f"malformed YAML ({first})") from None
+    if data is None:
+        raise InputError(str(p), "the file is empty")
+    if not isinstance(data, dict):
+        raise InputError(str(p), f"expected a mapping of options, got {type(data).__name__}")
+    return data
+
+
+def run_config(yaml_path: str | None, overrides: dict[str, Any]) -> RunConfig:
+    """RunConfig from defaults, then the YAML file, then explicit overrides (flags given on the CLI)."""
+    defaults = RunConfig()
+    values: dict[str, Any] = {}
+    names = {f.name for f in dataclasses.fields(RunConfig)}
+    if yaml_path:
+        data = load_yaml(yaml_path)
+        for key, value in data.items():
+            name = str(key).replace("-", "_")
+            if name not in names:
+                raise InputError(str(yaml_path), f"unknown key '{key}' (known: {', '.join(sorted(names))})")
+            values[name] = _coerce(str(yaml_path), name, value, getattr(defaults, name))
+    values.update({k: v for k, v in overrides.items() if v is not None})
+    return dataclasses.replace(defaults, **values).validate(str(yaml_path) if yaml_path else "command line")

@@ -1,0 +1,356 @@
+"""The co-simulation loop: observe -> plan -> write back -> step, and the run's summary.
+
+One step of `run`:
+  read     every vehicle's pose and speed, the signal states            (bridge/observe.py)
+  plan     every `replan_every` steps: SceneTensors -> policy.plan()     (bridge/policies.py)
+  write    the next pose of each learned vehicle from its plan          (bridge/actuate.py)
+  sumo     simulationStep(); collisions, teleports, arrivals are collected
+Every vehicle the policy cannot serve at a step is handed back to SUMO for that step, and each
+hand-back is counted by cause in `summary.json`.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import json
+import logging
+import math
+import os
+import signal
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bridge.actuate import Actuator
+from bridge.config import RunConfig
+from bridge.convert import centre_to_front, to_net
+from bridge.errors import InputError
+from bridge.network import load_map
+from bridge.observe import Observer
+from bridge.policies import Plan, make_policy
+from bridge.scenario import load_scenario
+from bridge.select import LearnedSelector
+from bridge.session import SessionOptions, SumoSession
+from model.scene import STEP_S, T_HISTORY
+
+log = logging.getLogger(__name__)
+
+PHASES = ("read", "tensorize", "infer", "write", "sumo")
+
+
+def write_json_atomic(path: Path, data: dict) -> None:
+    """Write JSON to a temporary file in the same folder, then rename: readers never see half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=2, sort_keys=False)
+            f.write("\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+@dataclasses.dataclass
+class RunStats:
+    """Counters gathered over a run (mutable on purpose: the loop's one accumulator)."""
+
+    steps: int = 0
+    seen: set = dataclasses.field(default_factory=set)
+    learned: set = dataclasses.field(default_factory=set)
+    arrived: int = 0
+    released_at_route_end: int = 0
+    learned_vehicle_steps: int = 0
+    collisions: int = 0
+    teleports: int = 0
+    emergency_brakes: int = 0
+    handbacks: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+    interventions: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+    speed_sum: float = 0.0
+    vehicle_steps: int = 0
+    vehicle_m: float = 0.0
+    depart: dict = dataclasses.field(default_factory=dict)
+    travel_times: list = dataclasses.field(default_factory=list)
+    phase_s: dict = dataclasses.field(default_factory=lambda: dict.fromkeys(PHASES, 0.0))
+    replans: int = 0
+
+
+class _Stop:
+    """Set by SIGTERM: the loop finishes the step, writes everything and exits 143."""
+
+    def __init__(self):
+        self.signum: int | None = None
+
+    def __call__(self, signum, _frame):
+        self.signum = signum
+
+
+def _step_count(cfg: RunConfig, begin: float, end_cfg: float | None, dt: float) -> int | None:
+    if cfg.steps is not None:
+        return cfg.steps
+    end = cfg.end if cfg.end is not None else end_cfg
+    return None if end is None else max(0, int(round((end - begin) / dt)))
+
+
+class Loop:
+    """One run of one scenario with one policy. `run()` returns the summary dict."""
+
+    def __init__(self, cfg: RunConfig):
+        self.cfg = cfg
+        self.scenario = load_scenario(cfg.scenario)
+        self.policy = make_policy(cfg.policy, cfg.checkpoint, cfg.device, cfg.threads)
+        self.selector = LearnedSelector.parse(cfg.learned if self.policy.drives else "none", cfg.seed)
+        self.dt = float(getattr(self.policy, "step_s", STEP_S))
+        if abs(self.dt - STEP_S) > 1e-9:
+            raise InputError(
+                str(self.policy.checkpoint), f"model step {self.dt:g} s is not the bridge's {STEP_S:g} s"
+            )
+        if abs(self.scenario.step_length_s - self.dt) > 1e-9:
+            log.warning(
+                "%s steps at %g s; running it (and any native baseline) at the model's %g s step",
+                self.scenario.config.name, self.scenario.step_length_s, self.dt,
+            )  # fmt: skip
+        self.map = load_map(self.scenario.net_file)
+        self.out = Path(cfg.out)
+        self.stats = RunStats()
+        self.interrupted = False
+        self.exit_code = 0
+
+    # ---- the run -----------------------------------------------------------------------------
+    def run(self) -> dict:
+        cfg = self.cfg
+        self.out.mkdir(parents=True, exist_ok=True)
+        n_steps = _step_count(cfg, self.scenario.begin_s, self.scenario.end_s, self.dt)
+        opts = SessionOptions(
+            config=self.scenario.config, step_length_s=self.dt, seed=cfg.seed,
+            end_s=None if n_steps is None else self.scenario.begin_s + (n_steps + 1) * self.dt,
+            out_dir=self.out, fcd=cfg.fcd, gui=cfg.gui, port=cfg.port,
+        )  # fmt: skip
+        stop = _Stop()
+        old_term = signal.signal(signal.SIGTERM, stop)
+        t0 = time.perf_counter()
+        try:
+            with SumoSession(opts) as sim:
+                self._drive(sim, n_steps, stop)
+        except KeyboardInterrupt:
+            self.interrupted, self.exit_code = True, 130
+        finally:
+            signal.signal(signal.SIGTERM, old_term)
+            wall = time.perf_counter() - t0
+            summary = self.summary(wall)
+            write_json_atomic(self.out / "summary.json", summary)
+        return summary
+
+    def _drive(self, sim: SumoSession, n_steps: int | None, stop: _Stop) -> None:
+        from tqdm import tqdm
+
+        api, st, cfg = sim.api, self.stats, self.cfg
+        obs = Observer(api, self.map, T_HISTORY, self.dt)
+        act = Actuator(api)
+        self._sim_start = sim.time
+        chosen: dict[str, bool] = {}
+        taken: set[str] = set()  # under our control right now
+        finished: set[str] = set()  # released at their route's end: SUMO's for good
+        plan: Plan | None = None
+        plan_of: dict[str, int] = {}  # vehicle id -> row in `plan`
+        plan_step = 0
+        last_target: dict[str, np.ndarray] = {}  # vehicle id -> box centre it was moved to (net)
+        prev_speed: dict[str, float] = {}
+        show = sys.stderr.isatty() if cfg.progress is None else cfg.progress
+        bar = tqdm(total=n_steps, disable=not show, unit="step", desc=self.scenario.config.stem)
+        k = 0
+        while n_steps is None or k < n_steps:
+            if n_steps is None and api.simulation.getMinExpectedNumber() <= 0:
+                break
+            t_read = time.perf_counter()
+            frame = obs.read()
+            ids = frame.ids
+            current = set(ids)
+            for vid in [v for v in taken if v not in current]:
+                taken.discard(vid)
+                act.forget(vid)
+            for vid in [v for v in chosen if v not in current]:
+                chosen.pop(vid)
+                finished.discard(vid)
+                last_target.pop(vid, None)
+                prev_speed.pop(vid, None)
+            table = obs.table
+            for vid, s in zip(ids, frame.slot):
+                if vid not in chosen:
+                    chosen[vid] = self.selector.chooses(vid, table.vtype[s], table.vclass[s])
+                    st.seen.add(vid)
+            # moves SUMO placed far from their target (silent snapping) are hand-backs
+            if last_target:
+                idx = {vid: i for i, vid in enumerate(ids)}
+                moved = [v for v in last_target if v in idx]
+                if moved:
+                    rows = np.fromiter((idx[v] for v in moved), np.int64, len(moved))
+                    err = np.linalg.norm(frame.xy[rows] - np.stack([last_target[v] for v in moved]), axis=1)
+                    for v in np.asarray(moved)[err > cfg.snap_tolerance_m]:
+                        st.handbacks["snapped"] += 1
+                        self._hand_back(act, taken, str(v))
+            # emergency braking: deceleration at or beyond the vehicle type's emergency limit
+            speeds = frame.speed
+            prev = np.fromiter((prev_speed.get(v, math.nan) for v in ids), np.float64, len(ids))
+            decel = (prev - speeds) / self.dt
+            lim = table.emergency_decel[frame.slot]
+            st.emergency_brakes += int(np.sum(np.nan_to_num(decel, nan=0.0) >= lim - 1e-6))
+            prev_speed = dict(zip(ids, speeds.tolist()))
+            st.speed_sum += float(speeds.sum())
+            st.vehicle_steps += len(ids)
+            st.vehicle_m += float(speeds.sum()) * self.dt
+            now = time.perf_counter()
+            st.phase_s["read"] += now - t_read
+
+            # ---- plan ----
+            learned_now = np.fromiter(
+                (chosen[v] and v not in finished for v in ids), dtype=bool, count=len(ids)
+            )
+            if self.policy.drives and k % cfg.replan_every == 0 and learned_now.any():
+                t = time.perf_counter()
+                scene = obs.scene(frame, learned_now)
+                t2 = time.perf_counter()
+                plan = self.policy.plan(scene, seed=cfg.seed * 1_000_003 + k)
+                t3 = time.perf_counter()
+                st.phase_s["tensorize"] += t2 - t
+                st.phase_s["infer"] += t3 - t2
+                st.replans += 1
+                plan_of = {ids[r]: i for i, r in enumerate(plan.rows)}
+                plan_step = k
+                origin = self.map.origin
+
+            # ---- write back ----
+            t_write = time.perf_counter()
+            last_target = {}
+            if plan is not None and plan_of:
+                age = k - plan_step
+                horizon = plan.xy.shape[1]
+                for i, vid in enumerate(ids):
+                    if not learned_now[i]:
+                        continue
+                    row = plan_of.get(vid)
+                    if row is None:
+                        continue  # appeared after the last replan: SUMO drives it until the next one
+                    if age >= horizon or not plan.valid[row, age]:
+                        st.handbacks["plan_exhausted" if age >= horizon else "non_finite"] += 1
+                        self._hand_back(act, taken, vid)
+                        continue
+                    edge, lane, pos, ri = act.where(vid) if vid in taken else self._take(act, taken, vid)
+                    if lane < 0 and not edge.startswith(":"):
+                        st.handbacks["no_lane"] += 1
+                        self._hand_back(act, taken, vid)
+                        continue
+                    if act.near_route_end(vid, edge, lane, pos, ri, speeds[i]):
+                        act.release(vid)
+                        taken.discard(vid)
+                        finished.add(vid)
+                        st.released_at_route_end += 1
+                        continue
+                    target = to_net(plan.xy[row, age], origin)  # [2] box centre, net coordinates
+                    yaw_now = frame.yaw[i]
+                    d = target - frame.xy[i]
+                    lateral = -math.sin(yaw_now) * d[0] + math.cos(yaw_now) * d[1]
+                    hint_edge, hint_lane = act.lane_hint(vid, edge, lane, pos, ri, lateral, speeds[i])
+                    front = centre_to_front(target[None], plan.yaw[row, age : age + 1], table.length[frame.slot[i : i + 1]])[0]
+                    try:
+                        act.move(vid, hint_edge, hint_lane, front, plan.speed[row, age])
+                    except api.TraCIException:
+                        st.handbacks["move_failed"] += 1
+                        self._hand_back(act, taken, vid)
+                        continue
+                    last_target[vid] = target
+                    st.learned.add(vid)
+                    st.learned_vehicle_steps += 1
+            t_step = time.perf_counter()
+            st.phase_s["write"] += t_step - t_write
+
+            # ---- SUMO step and events ----
+            sim.step()
+            st.phase_s["sumo"] += time.perf_counter() - t_step
+            for vid in api.simulation.getDepartedIDList():
+                st.depart[vid] = api.simulation.getTime() - self.dt
+            for vid in api.simulation.getArrivedIDList():
+                st.arrived += 1
+                if vid in st.depart:
+                    st.travel_times.append(api.simulation.getTime() - st.depart.pop(vid))
+            st.teleports += int(api.simulation.getStartingTeleportNumber())
+            pairs = {(c.collider, c.victim) for c in api.simulation.getCollisions()}
+            st.collisions += len(pairs - getattr(self, "_active_collisions", set()))
+            self._active_collisions = pairs
+            k += 1
+            st.steps = k
+            bar.update(1)
+            if stop.signum is not None:
+                self.interrupted, self.exit_code = True, 128 + stop.signum
+                break
+        bar.close()
+        self._sim_end = sim.time
+
+    def _take(self, act: Actuator, taken: set, vid: str):
+        act.take(vid)
+        taken.add(vid)
+        return act.where(vid)
+
+    def _hand_back(self, act: Actuator, taken: set, vid: str) -> None:
+        if vid in taken:
+            taken.discard(vid)
+            try:
+                act.release(vid)
+            except self._traci_errors():
+                pass  # the vehicle has just left: nothing to hand back
+
+    @staticmethod
+    def _traci_errors():
+        import libsumo
+        import traci
+
+        return (libsumo.TraCIException, traci.TraCIException)
+
+    # ---- the summary -------------------------------------------------------------------------
+    def summary(self, wall_s: float) -> dict:
+        st = self.stats
+        steps = max(st.steps, 1)
+        sim_time = st.steps * self.dt
+        tt = st.travel_times
+        return {
+            "scenario": str(self.scenario.config),
+            "policy": self.policy.name,
+            "checkpoint": self.policy.checkpoint,
+            "learned": self.selector.kind + (f":{self.selector.value}" if self.selector.value else ""),
+            "seed": self.cfg.seed,
+            "step_length_s": self.dt,
+            "scenario_step_length_s": self.scenario.step_length_s,
+            "replan_every": self.cfg.replan_every,
+            "steps": st.steps,
+            "sim_time_s": round(sim_time, 6),
+            "wall_s": round(wall_s, 3),
+            "interrupted": self.interrupted,
+            "vehicles": {
+                "seen": len(st.seen),
+                "learned": len(st.learned),
+                "arrived": st.arrived,
+                "released_at_route_end": st.released_at_route_end,
+            },
+            "learned_vehicle_steps": st.learned_vehicle_steps,
+            "vehicle_km": round(st.vehicle_m / 1000.0, 6),
+            "events": {
+                "collisions": st.collisions,
+                "teleports": st.teleports,
+                "emergency_brakes": st.emergency_brakes,
+                "handbacks": dict(sorted(st.handbacks.items())),
+                "interventions": dict(sorted(st.interventions.items())),
+            },
+            "traffic": {
+                "mean_speed_mps": round(st.speed_sum / st.vehicle_steps, 6) if st.vehicle_steps else None,
+                "mean_travel_time_s": round(float(np.mean(tt)), 6) if tt else None,
+                "throughput_veh_per_h": round(st.arrived / (sim_time / 3600.0), 6) if sim_time else None,
+            },
+            "timing_ms_per_step": {p: round(1000.0 * st.phase_s[p] / steps, 4) for p in PHASES},
+        }

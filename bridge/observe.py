@@ -1,0 +1,258 @@
+"""Per-step reading of SUMO into numpy, the history ring buffer, and SceneTensors construction.
+
+Reading uses libsumo getters (DESIGN.md section 8: a few microseconds per vehicle, faster than
+subscriptions under libsumo). Static properties (size, class, type limits) are read once, when a
+vehicle is first seen. Tensorize is one vectorised pass: no Python loop over vehicles.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+
+from bridge.convert import (
+    front_to_centre,
+    signal_chars_to_state,
+    sumo_angle_to_yaw,
+    to_scene,
+    vclass_to_agent_type,
+)
+from bridge.network import MapTensors
+from model.scene import SceneTensors
+
+
+@dataclasses.dataclass(frozen=True)
+class Frame:
+    """Every vehicle in the simulation at one step (network coordinates, model conventions).
+
+    Attributes:
+        time_s: simulation time (s).
+        ids: [A] vehicle ids, SUMO's order.
+        slot: [A] i64, each vehicle's row in the History.
+        xy: [A, 2] f64, m, box centre, network coordinates.
+        yaw: [A] f64, rad, counter-clockwise from +x.
+        speed: [A] f64, m/s.
+        signal_state: [S] i64, SignalState of each controlled link.
+    """
+
+    time_s: float
+    ids: tuple[str, ...]
+    slot: np.ndarray
+    xy: np.ndarray
+    yaw: np.ndarray
+    speed: np.ndarray
+    signal_state: np.ndarray
+
+    @property
+    def num_vehicles(self) -> int:
+        return len(self.ids)
+
+
+@dataclasses.dataclass(frozen=True)
+class SignalLayout:
+    """Where the signal-controlled links are (read once after SUMO starts).
+
+    Attributes:
+        tls_ids: traffic light ids, in the order their state strings are concatenated.
+        char_index: [S] i64, index of each link's character in the concatenated state string.
+        stop_xy: [S, 2] f64, stop line centre (end of the incoming lane), network coordinates.
+        stop_dir: [S, 2] f64, unit driving direction at the stop line.
+        stop_width: [S] f64, width of the incoming lane (m).
+        in_lane: [S] incoming lane id of each link.
+    """
+
+    tls_ids: tuple[str, ...]
+    char_index: np.ndarray
+    stop_xy: np.ndarray
+    stop_dir: np.ndarray
+    stop_width: np.ndarray
+    in_lane: tuple[str, ...]
+
+    @property
+    def num_signals(self) -> int:
+        return len(self.char_index)
+
+    @staticmethod
+    def read(api, map_: MapTensors) -> SignalLayout:
+        lane_index = {lid: i for i, lid in enumerate(map_.lane_ids)}
+        tls_ids, char_index, xy, direction, width, in_lanes = [], [], [], [], [], []
+        offset = 0
+        for tls in api.trafficlight.getIDList():
+            links = api.trafficlight.getControlledLinks(tls)
+            n = len(api.trafficlight.getRedYellowGreenState(tls))
+            seen = set()
+            for k, group in enumerate(links):
+                for in_lane, out_lane, _via in group:
+                    if (in_lane, out_lane) in seen or in_lane not in lane_index:
+                        continue
+                    seen.add((in_lane, out_lane))
+                    shape = map_.lane_shapes[lane_index[in_lane]]
+                    d = shape[-1] - shape[-2]
+                    char_index.append(offset + k)
+                    xy.append(shape[-1])
+                    direction.append(d / max(float(np.linalg.norm(d)), 1e-9))
+                    width.append(float(map_.lane_width[lane_index[in_lane]]))
+                    in_lanes.append(in_lane)
+            tls_ids.append(tls)
+            offset += n
+        return SignalLayout(
+            tls_ids=tuple(tls_ids),
+            char_index=np.asarray(char_index, dtype=np.int64),
+            stop_xy=np.asarray(xy, dtype=np.float64).reshape(-1, 2),
+            stop_dir=np.asarray(direction, dtype=np.float64).reshape(-1, 2),
+            stop_width=np.asarray(width, dtype=np.float64),
+            in_lane=tuple(in_lanes),
+        )
+
+    def state(self, api) -> np.ndarray:
+        """Current SignalState [S] of every link: one getter per traffic light, one lookup."""
+        if not self.tls_ids:
+            return np.zeros(0, dtype=np.int64)
+        chars = "".join(api.trafficlight.getRedYellowGreenState(t) for t in self.tls_ids)
+        return signal_chars_to_state(chars)[self.char_index]
+
+
+class VehicleTable:
+    """Per-vehicle rows: static properties and the history ring buffer, reused as vehicles come and go.
+
+    Attributes (rows are slots; C is the capacity, grown by doubling):
+        length, width: [C] f64, m.   agent_type: [C] i64.   vclass, vtype: [C] object (str).
+        max_speed, accel, decel, emergency_decel, min_gap: [C] f64, the vehicle type's limits.
+        hist: [C, T_h, 4] f32, (x, y, yaw, speed), scene frame, ring over the time axis.
+        hist_valid: [C, T_h] bool.
+    """
+
+    def __init__(self, t_history: int, origin: np.ndarray, capacity: int = 256):
+        self.t_history = t_history
+        self.origin = origin
+        self.slot_of: dict[str, int] = {}
+        self._free: list[int] = []
+        self.head = -1  # ring column of the current step
+        self._alloc(capacity)
+
+    def _alloc(self, capacity: int) -> None:
+        def grow(a: np.ndarray | None, shape, dtype, fill):
+            new = np.full(shape, fill, dtype=dtype)
+            if a is not None:
+                new[: len(a)] = a
+            return new
+
+        old = getattr(self, "length", None)
+        n_old = 0 if old is None else len(old)
+        get = lambda name: getattr(self, name, None)  # noqa: E731
+        c, t = capacity, self.t_history
+        self.length = grow(get("length"), c, np.float64, 0.0)
+        self.width = grow(get("width"), c, np.float64, 0.0)
+        self.agent_type = grow(get("agent_type"), c, np.int64, 0)
+        self.vclass = grow(get("vclass"), c, object, "")
+        self.vtype = grow(get("vtype"), c, object, "")
+        for name in ("max_speed", "accel", "decel", "emergency_decel", "min_gap"):
+            setattr(self, name, grow(get(name), c, np.float64, 0.0))
+        self.hist = grow(get("hist"), (c, t, 4), np.float32, 0.0)
+        self.hist_valid = grow(get("hist_valid"), (c, t), bool, False)
+        self._free.extend(range(capacity - 1, n_old - 1, -1))
+
+    @property
+    def capacity(self) -> int:
+        return len(self.length)
+
+    def admit(self, api, vid: str) -> int:
+        """Give a newly seen vehicle a slot and read its static properties (once)."""
+        if not self._free:
+            self._alloc(2 * self.capacity)
+        s = self._free.pop()
+        v = api.vehicle
+        self.slot_of[vid] = s
+        self.length[s] = v.getLength(vid)
+        self.width[s] = v.getWidth(vid)
+        self.vclass[s] = v.getVehicleClass(vid)
+        self.vtype[s] = v.getTypeID(vid)
+        self.agent_type[s] = vclass_to_agent_type(self.vclass[s])
+        self.max_speed[s] = v.getMaxSpeed(vid)
+        self.accel[s] = v.getAccel(vid)
+        self.decel[s] = v.getDecel(vid)
+        self.emergency_decel[s] = v.getEmergencyDecel(vid)
+        self.min_gap[s] = v.getMinGap(vid)
+        self.hist_valid[s] = False
+        return s
+
+    def release(self, vid: str) -> None:
+        s = self.slot_of.pop(vid)
+        self.hist_valid[s] = False
+        self._free.append(s)
+
+    def push(self, slot: np.ndarray, xy: np.ndarray, yaw: np.ndarray, speed: np.ndarray) -> None:
+        """Write the current step for the vehicles in `slot` [A]; everyone else is missing at this step."""
+        self.head = (self.head + 1) % self.t_history
+        self.hist_valid[:, self.head] = False
+        self.hist[slot, self.head, :2] = to_scene(xy, self.origin)
+        self.hist[slot, self.head, 2] = yaw
+        self.hist[slot, self.head, 3] = speed
+        self.hist_valid[slot, self.head] = True
+
+    def history(self, slot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Chronological history of `slot` [A]: state [A, T_h, 4] f32 and valid [A, T_h] (last = now)."""
+        cols = (self.head + 1 + np.arange(self.t_history)) % self.t_history  # [T_h] oldest first
+        return self.hist[slot[:, None], cols[None, :]], self.hist_valid[slot[:, None], cols[None, :]]
+
+
+class Observer:
+    """Reads one Frame per step and keeps the vehicle table and signal history current."""
+
+    def __init__(self, api, map_: MapTensors, t_history: int, dt: float):
+        self.api = api
+        self.map = map_
+        self.dt = dt
+        self.table = VehicleTable(t_history, map_.origin)
+        self.signals = SignalLayout.read(api, map_)
+        self.signal_hist = np.zeros((self.signals.num_signals, t_history), dtype=np.int64)  # [S, T_h]
+        self._map_torch = {
+            "lane_xy": torch.from_numpy(np.ascontiguousarray(map_.lane_xy)),
+            "lane_valid": torch.from_numpy(np.ascontiguousarray(map_.lane_valid)),
+            "lane_attr": torch.from_numpy(np.ascontiguousarray(map_.lane_attr)),
+            "signal_xy": torch.from_numpy(to_scene(self.signals.stop_xy, map_.origin)),
+            "signal_valid": torch.ones(self.signals.num_signals, dtype=torch.bool),
+            "origin": torch.from_numpy(map_.origin.astype(np.float64)),
+        }
+
+    def read(self) -> Frame:
+        """All vehicles' pose and speed, and the signal states, at the current simulation time."""
+        api, table = self.api, self.table
+        v = api.vehicle
+        ids = tuple(v.getIDList())
+        known = table.slot_of
+        current = set(ids)
+        for gone in [k for k in known if k not in current]:
+            table.release(gone)
+        slot = np.fromiter(
+            (known[i] if i in known else table.admit(api, i) for i in ids), dtype=np.int64, count=len(ids)
+        )
+        front = np.array([v.getPosition(i) for i in ids], dtype=np.float64).reshape(-1, 2)  # [A, 2]
+        angle = np.fromiter((v.getAngle(i) for i in ids), dtype=np.float64, count=len(ids))  # [A] deg
+        speed = np.fromiter((v.getSpeed(i) for i in ids), dtype=np.float64, count=len(ids))  # [A]
+        yaw = sumo_angle_to_yaw(angle)
+        xy = front_to_centre(front, yaw, table.length[slot])
+        table.push(slot, xy, yaw, speed)
+        state = self.signals.state(api)
+        self.signal_hist = np.roll(self.signal_hist, -1, axis=1)
+        if len(state):
+            self.signal_hist[:, -1] = state
+        return Frame(api.simulation.getTime(), ids, slot, xy, yaw, speed, state)
+
+    def scene(self, frame: Frame, predicted: np.ndarray) -> SceneTensors:
+        """SceneTensors for every vehicle of `frame`; `predicted` [A] bool marks the learned ones."""
+        state, valid = self.table.history(frame.slot)  # [A, T_h, 4], [A, T_h]
+        t = self.table
+        size = np.stack([t.length[frame.slot], t.width[frame.slot]], axis=-1).astype(np.float32)
+        return SceneTensors(
+            agent_state=torch.from_numpy(state),
+            agent_valid=torch.from_numpy(valid),
+            agent_size=torch.from_numpy(size),
+            agent_type=torch.from_numpy(t.agent_type[frame.slot]),
+            predicted=torch.from_numpy(np.asarray(predicted, dtype=bool)),
+            signal_state=torch.from_numpy(self.signal_hist.copy()),
+            dt=float(self.dt),
+            **self._map_torch,
+        )

@@ -1,0 +1,135 @@
+"""Who drives the learned vehicles: one interface, three documented policies.
+
+- `sumo`: no control. The native run, the baseline every comparison needs.
+- `cv`: constant velocity along the current heading, the standard sim-agent baseline
+  (Montali et al., WOSAC 2023). It does not brake for anything: what it hits is counted.
+- `tsdit`: the model. The bridge calls `model.generate(scene)` and nothing else.
+
+A policy maps the scene to a `Plan` for the predicted agents; the loop follows a plan for
+`replan_every` steps before asking again.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bridge.errors import InputError
+from model.scene import SceneTensors
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """Planned future of the predicted agents, scene frame.
+
+    Attributes:
+        rows: [A_p] i64, index of each planned agent in the scene's agent axis.
+        xy: [A_p, T, 2] f64, box centre (m), steps 1..T after now.
+        yaw: [A_p, T] f64, rad.
+        speed: [A_p, T] f64, m/s.
+        valid: [A_p, T] bool, finite and usable.
+    """
+
+    rows: np.ndarray
+    xy: np.ndarray
+    yaw: np.ndarray
+    speed: np.ndarray
+    valid: np.ndarray
+
+
+class Policy:
+    """Base class: `plan(scene)` for the agents marked `predicted`."""
+
+    name = "base"
+    drives = True  # False: the policy never moves a vehicle (the native run)
+    checkpoint: str | None = None
+
+    def plan(self, scene: SceneTensors, seed: int) -> Plan:
+        raise NotImplementedError
+
+
+class SumoPolicy(Policy):
+    """SUMO's own drivers for everyone: no vehicle is moved by the bridge."""
+
+    name = "sumo"
+    drives = False
+
+    def plan(self, scene: SceneTensors, seed: int) -> Plan:
+        empty = np.zeros((0, 1))
+        return Plan(np.zeros(0, np.int64), np.zeros((0, 1, 2)), empty, empty, empty.astype(bool))
+
+
+class ConstantVelocityPolicy(Policy):
+    """Keep the current speed along the current heading for `horizon` steps."""
+
+    name = "cv"
+
+    def __init__(self, horizon: int = 80):
+        self.horizon = horizon
+
+    def plan(self, scene: SceneTensors, seed: int) -> Plan:
+        rows = torch.nonzero(scene.predicted).flatten().numpy()  # [A_p]
+        now = scene.agent_state[rows, -1].double().numpy()  # [A_p, 4]
+        k = np.arange(1, self.horizon + 1, dtype=np.float64) * scene.dt  # [T] s
+        heading = np.stack([np.cos(now[:, 2]), np.sin(now[:, 2])], -1)  # [A_p, 2]
+        xy = now[:, None, :2] + (now[:, 3, None] * k[None, :])[..., None] * heading[:, None, :]  # [A_p, T, 2]
+        yaw = np.repeat(now[:, 2:3], self.horizon, axis=1)
+        speed = np.repeat(now[:, 3:4], self.horizon, axis=1)
+        return Plan(rows, xy, yaw, speed, np.isfinite(xy).all(-1))
+
+
+class TSDiTPolicy(Policy):
+    """The learned model: one `generate` call for every predicted agent of the scene."""
+
+    name = "tsdit"
+
+    def __init__(self, checkpoint: Path, device: str = "cpu", threads: int | None = None):
+        from model.checkpoint import CheckpointError, load_checkpoint
+
+        if threads:
+            torch.set_num_threads(threads)
+        try:
+            self.model, self.extra = load_checkpoint(checkpoint, map_location=device)
+        except CheckpointError as e:
+            raise InputError(str(checkpoint), str(e).split(": ", 1)[-1]) from None
+        self.model.eval()
+        self.checkpoint = str(checkpoint)
+        self.step_s = float(self.model.config.dt)
+
+    def plan(self, scene: SceneTensors, seed: int) -> Plan:
+        rows = torch.nonzero(scene.predicted).flatten()
+        gen = torch.Generator().manual_seed(seed)
+        traj = self.model.generate(scene, num_samples=1, generator=gen)
+        xy = traj.xy[0, rows].double().numpy()  # [A_p, T_f, 2]
+        return Plan(
+            rows.numpy(),
+            xy,
+            traj.yaw[0, rows].double().numpy(),
+            traj.speed[0, rows].double().numpy(),
+            traj.valid[0, rows].numpy() & np.isfinite(xy).all(-1),
+        )
+
+
+def default_checkpoint() -> Path:
+    """The checkpoint shipped with the package."""
+    return Path(__file__).resolve().parent / "checkpoints" / "tsdit-s.pt"
+
+
+def make_policy(name: str, checkpoint: str | None, device: str = "cpu", threads: int | None = None) -> Policy:
+    if name == "sumo":
+        return SumoPolicy()
+    if name == "cv":
+        return ConstantVelocityPolicy()
+    if name == "tsdit":
+        path = Path(checkpoint) if checkpoint else default_checkpoint()
+        if not path.is_file():
+            where = "--checkpoint" if checkpoint else "the bundled checkpoint"
+            raise InputError(str(path), f"no checkpoint available ({where} does not exist)")
+        return TSDiTPolicy(path, device=device, threads=threads)
+    raise InputError("--policy", f"unknown policy '{name}' (choose sumo, cv or tsdit)")
