@@ -33,6 +33,8 @@ class RunConfig:
         safety: guard each planned step before it is written (off: the model's raw behaviour).
         snap_tolerance_m: a move that SUMO placed farther than this from its target is a hand-back.
         progress: show a progress bar (None: only on a terminal).
+        monitor: run the project's own closed-loop checks (box collisions, off-road, red lights)
+            and write monitor.json and features.npz.
     """
 
     scenario: str = ""
@@ -52,6 +54,7 @@ class RunConfig:
     safety: bool = True
     snap_tolerance_m: float = 3.0
     progress: bool | None = None
+    monitor: bool = True
 
     def validate(self, source: str = "run config") -> RunConfig:
         if not self.scenario:

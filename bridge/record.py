@@ -1,0 +1,373 @@
+"""`tsdit-sumo record`: run scenarios with SUMO's own drivers and write training windows as shards.
+
+Every scenario variant (scenario x seed x car-following model x demand scale) runs natively (no
+control) at the model's 0.1 s step through libsumo, one after another in this process. Every
+`every` steps a window is cut: all vehicles present at that step, their history (T_h steps
+including now, from the Observer's ring buffer) and their future (the next T_f steps). The future
+needs look-ahead, so the recorder keeps the last T_f + 1 frames of every vehicle and emits window
+`t` once step `t + T_f` has been read.
+
+A window's agents are every vehicle present at its step; `predicted` marks those with at least one
+future step (everyone is context). Each variant's windows go to shards of at most
+`windows_per_shard` windows (each shard carries the whole network's map, so memory stays bounded on
+networks with thousands of vehicles), and one `manifest.json` describes the folder. The same
+arguments give byte-identical shards.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import logging
+import math
+import shlex
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bridge.convert import to_scene
+from bridge.errors import InputError
+from bridge.network import load_map
+from bridge.observe import Observer
+from bridge.scenario import load_scenario
+from bridge.session import SessionOptions, SumoSession
+from model.data.shards import read_manifest, write_manifest, write_shard
+from model.scene import STEP_S, T_FUTURE, T_HISTORY
+
+log = logging.getLogger(__name__)
+
+CAR_FOLLOWING = ("Krauss", "IDM", "EIDM", "KraussPS", "KraussOrig1", "SmartSK", "Wiedemann", "W99", "ACC",
+                 "CACC", "Daniel1", "PWagner2009", "BKerner")  # fmt: skip
+LICENCE = "generated with SUMO (EPL-2.0) from the project's own networks; EPL-2.0"
+
+
+@dataclasses.dataclass(frozen=True)
+class RecordOptions:
+    """What `record` runs and writes.
+
+    Attributes:
+        scenarios: the .sumocfg files.
+        out: the shard folder (created; its manifest is rewritten).
+        seeds: SUMO seeds; each also spreads the drivers' speed factor (`--default.speeddev`).
+        car_following: SUMO car-following models (`--default.carfollowmodel`, applies to every vType
+            that names none).
+        demand_scale: demand factors (`--scale`).
+        steps: steps (0.1 s) to run each variant from the scenario's begin; None: to the config's end.
+        every: steps between windows (10 = 1 s).
+        windows_per_shard: at most this many windows per shard file.
+        speeddev: base speed deviation; seed s uses speeddev * (1 + 0.5 * (s % 3 - 1)).
+        progress: show a progress bar (None: when stderr is a terminal).
+        command: the command line, stored in the manifest.
+    """
+
+    scenarios: tuple[Path, ...]
+    out: Path
+    seeds: tuple[int, ...] = (0,)
+    car_following: tuple[str, ...] = ("Krauss",)
+    demand_scale: tuple[float, ...] = (1.0,)
+    steps: int | None = None
+    every: int = 10
+    windows_per_shard: int = 100
+    speeddev: float = 0.1
+    progress: bool | None = None
+    command: str = ""
+
+
+@dataclasses.dataclass(frozen=True)
+class Variant:
+    """One SUMO run of the recording."""
+
+    scenario: Path
+    seed: int
+    car_following: str
+    demand_scale: float
+
+    @property
+    def tag(self) -> str:
+        return f"{self.scenario.stem}-s{self.seed}-{self.car_following}-x{self.demand_scale:g}"
+
+
+@dataclasses.dataclass
+class _Stats:
+    """Running sums of the feature statistics (mutable: the recorder's one accumulator)."""
+
+    n_speed: int = 0
+    s_speed: float = 0.0
+    ss_speed: float = 0.0
+    n_disp: int = 0
+    s_disp: float = 0.0
+    ss_disp: float = 0.0
+
+    def add(self, speed: np.ndarray, disp: np.ndarray) -> None:
+        self.n_speed += speed.size
+        self.s_speed += float(speed.sum())
+        self.ss_speed += float(np.square(speed).sum())
+        self.n_disp += disp.size
+        self.s_disp += float(disp.sum())
+        self.ss_disp += float(np.square(disp).sum())
+
+    @staticmethod
+    def _ms(n: int, s: float, ss: float) -> tuple[float, float]:
+        if n == 0:
+            return 0.0, 0.0
+        mean = s / n
+        return mean, math.sqrt(max(ss / n - mean * mean, 0.0))
+
+    def summary(self) -> dict:
+        ms, ss = self._ms(self.n_speed, self.s_speed, self.ss_speed)
+        md, sd = self._ms(self.n_disp, self.s_disp, self.ss_disp)
+        return {"speed_mps": {"mean": ms, "std": ss, "count": self.n_speed},
+                "step_displacement_m": {"mean": md, "std": sd, "count": self.n_disp}}  # fmt: skip
+
+
+@dataclasses.dataclass
+class _Window:
+    """A window waiting for its future: the history snapshot taken at its step."""
+
+    step: int
+    uid: np.ndarray  # [A] i64, recorder-wide vehicle ids (sorted)
+    state: np.ndarray  # [A, T_h, 4] f32
+    valid: np.ndarray  # [A, T_h] bool
+    size: np.ndarray  # [A, 2] f32
+    agent_type: np.ndarray  # [A] i64
+    signal_state: np.ndarray  # [S, T_h] i64
+
+
+class _Frames:
+    """The last `capacity` frames: per frame the sorted vehicle uids and their (x, y, yaw, speed)."""
+
+    def __init__(self, capacity: int):
+        self.buf: collections.deque = collections.deque(maxlen=capacity)
+
+    def push(self, step: int, uid: np.ndarray, state: np.ndarray) -> None:
+        order = np.argsort(uid, kind="stable")
+        self.buf.append((step, uid[order], state[order]))
+
+    def future(self, uid: np.ndarray, t_future: int) -> tuple[np.ndarray, np.ndarray]:
+        """State [A, T_f, 4] and valid [A, T_f] of `uid` in the last `t_future` frames (oldest first)."""
+        frames = list(self.buf)[-t_future:]
+        a = len(uid)
+        state = np.zeros((a, t_future, 4), np.float32)
+        valid = np.zeros((a, t_future), bool)
+        for j, (_step, f_uid, f_state) in enumerate(frames):
+            if len(f_uid) == 0 or a == 0:
+                continue
+            pos = np.clip(np.searchsorted(f_uid, uid), 0, len(f_uid) - 1)  # [A]
+            hit = f_uid[pos] == uid  # [A]
+            state[hit, j] = f_state[pos[hit]]
+            valid[hit, j] = True
+        return state, valid
+
+
+def _pad(arrays: list[np.ndarray], a_max: int) -> np.ndarray:
+    out = np.zeros((len(arrays), a_max, *arrays[0].shape[1:]), dtype=arrays[0].dtype)
+    for i, x in enumerate(arrays):
+        out[i, : len(x)] = x
+    return out
+
+
+class Recorder:
+    """Records every variant of `opts` into `opts.out`; `run()` returns the manifest dict."""
+
+    def __init__(self, opts: RecordOptions):
+        self.opts = opts
+        if not opts.scenarios:
+            raise InputError("record", "no scenario given")
+        if opts.every < 1:
+            raise InputError("--every", f"{opts.every}: expected >= 1")
+        if opts.steps is not None and opts.steps < 1:
+            raise InputError("--steps", f"{opts.steps}: expected >= 1")
+        if opts.windows_per_shard < 1:
+            raise InputError("--windows-per-shard", f"{opts.windows_per_shard}: expected >= 1")
+        known = {m.lower(): m for m in CAR_FOLLOWING}
+        for cf in opts.car_following:
+            if cf.lower() not in known:
+                raise InputError("--car-following", f"unknown model '{cf}'; known: {', '.join(CAR_FOLLOWING)}")
+        for s in opts.demand_scale:
+            if not (s > 0 and math.isfinite(s)):
+                raise InputError("--demand-scale", f"{s}: expected a positive number")
+        self.cf = tuple(known[c.lower()] for c in opts.car_following)
+        self.scenarios = [load_scenario(p) for p in opts.scenarios]
+        self.variants = [Variant(sc.config, seed, cf, scale) for sc in self.scenarios for seed in opts.seeds
+                         for cf in self.cf for scale in opts.demand_scale]  # fmt: skip
+        tags = [v.tag for v in self.variants]
+        if len(set(tags)) != len(tags):
+            raise InputError("record", "two scenarios share a file name; their shards would collide")
+
+    def _steps(self, sc) -> int:
+        if self.opts.steps is not None:
+            return self.opts.steps
+        if sc.end_s is None:
+            raise InputError(str(sc.config), "sets no end time; pass --steps")
+        return max(0, int(round((sc.end_s - sc.begin_s) / STEP_S)))
+
+    def run(self) -> dict:
+        from tqdm import tqdm
+
+        opts = self.opts
+        out = Path(opts.out)
+        out.mkdir(parents=True, exist_ok=True)
+        total = sum(self._steps(sc) for sc in self.scenarios) * len(opts.seeds) * len(self.cf) * len(opts.demand_scale)
+        show = sys.stderr.isatty() if opts.progress is None else opts.progress
+        stats = _Stats()
+        entries: list[dict] = []
+        counts = {"windows": 0, "agent_windows": 0, "predicted": 0, "vehicle_steps": 0, "variants": 0}
+        t0 = time.perf_counter()
+        by_config = {sc.config: sc for sc in self.scenarios}
+        with tqdm(total=total, disable=not show, unit="step", desc="record") as bar:
+            for v in self.variants:
+                entries += self._record(v, by_config[v.scenario], out, stats, counts, bar)
+                counts["variants"] += 1
+        wall = time.perf_counter() - t0
+        manifest = {
+            "source": [str(sc.config) for sc in self.scenarios],
+            "licence": LICENCE,
+            "seeds": list(opts.seeds),
+            "car_following": list(self.cf),
+            "demand_scale": list(opts.demand_scale),
+            "steps": opts.steps,
+            "every": opts.every,
+            "dt": STEP_S,
+            "t_history": T_HISTORY,
+            "t_future": T_FUTURE,
+            "speeddev": opts.speeddev,
+            "shards": entries,
+            "counts": counts,
+            "stats": stats.summary(),
+            "command": opts.command,
+        }
+        write_manifest(out, manifest)
+        log.info("recorded %d windows (%d agent-windows, %d predicted) from %d variants into %d shards in "
+                 "%.1f s (%.1f windows/s) -> %s", counts["windows"], counts["agent_windows"], counts["predicted"],
+                 counts["variants"], len(entries), wall, counts["windows"] / max(wall, 1e-9), out)  # fmt: skip
+        return read_manifest(out)
+
+    def _record(self, v: Variant, sc, out: Path, stats: _Stats, counts: dict, bar) -> list[dict]:
+        opts = self.opts
+        map_ = load_map(sc.net_file)
+        n_steps = self._steps(sc)
+        dev = opts.speeddev * (1.0 + 0.5 * (v.seed % 3 - 1))
+        extra = ("--default.carfollowmodel", v.car_following, "--scale", f"{v.demand_scale:g}",
+                 "--default.speeddev", f"{dev:g}", "--no-warnings", "true")  # fmt: skip
+        sopts = SessionOptions(config=sc.config, step_length_s=STEP_S, seed=v.seed,
+                               end_s=sc.begin_s + (n_steps + 1) * STEP_S, out_dir=None, fcd=False,
+                               extra_args=extra)  # fmt: skip
+        frames = _Frames(T_FUTURE)
+        pending: collections.deque[_Window] = collections.deque()
+        done: list[dict] = []
+        entries: list[dict] = []
+        uid_of: dict[str, int] = {}
+
+        part = 0
+        signal_xy = None
+
+        def flush() -> None:
+            nonlocal part, done
+            if not done:
+                return
+            a_max = max(1, max(len(w["uid"]) for w in done))
+            arrays = {
+                "origin": map_.origin.astype(np.float64), "lane_xy": map_.lane_xy, "lane_valid": map_.lane_valid,
+                "lane_attr": map_.lane_attr, "signal_xy": signal_xy,
+                "signal_valid": np.ones(len(signal_xy), bool),
+                "num_agents": np.array([len(w["uid"]) for w in done], np.int64),
+            }  # fmt: skip
+            for key in ("agent_state", "agent_valid", "agent_size", "agent_type", "predicted", "future_state",
+                        "future_valid"):  # fmt: skip
+                arrays[key] = _pad([w[key] for w in done], a_max)
+            arrays["signal_state"] = np.stack([w["signal_state"] for w in done])
+            path = out / f"{v.tag}-{part:03d}.npz"
+            entry = write_shard(path, STEP_S, **arrays)
+            entry.update({"scenario": str(sc.config), "seed": v.seed, "car_following": v.car_following,
+                          "demand_scale": v.demand_scale, "network": sc.net_file.name,
+                          "steps": [done[0]["step"], done[-1]["step"]]})  # fmt: skip
+            entries.append(entry)
+            part += 1
+            done = []
+
+        with SumoSession(sopts) as sim:
+            obs = Observer(sim.api, map_, T_HISTORY, STEP_S)
+            signal_xy = to_scene(obs.signals.stop_xy, map_.origin).astype(np.float32).reshape(-1, 2)
+            for k in range(n_steps):
+                frame = obs.read()
+                for vid in frame.ids:
+                    if vid not in uid_of:
+                        uid_of[vid] = len(uid_of)
+                uid = np.fromiter((uid_of[i] for i in frame.ids), np.int64, count=frame.num_vehicles)  # [A]
+                head = obs.table.head
+                state_now = obs.table.hist[frame.slot, head]  # [A, 4] scene frame
+                frames.push(k, uid, state_now.copy())
+                # statistics: speed of every vehicle-step, displacement where the previous step exists
+                prev_valid = obs.table.hist_valid[frame.slot, (head - 1) % T_HISTORY]  # [A]
+                prev_xy = obs.table.hist[frame.slot, (head - 1) % T_HISTORY, :2]  # [A, 2]
+                disp = np.linalg.norm(state_now[:, :2] - prev_xy, axis=-1)[prev_valid]
+                stats.add(frame.speed, disp)
+                counts["vehicle_steps"] += frame.num_vehicles
+                if k % opts.every == 0 and frame.num_vehicles:
+                    hist, hval = obs.table.history(frame.slot)  # [A, T_h, 4], [A, T_h]
+                    t = obs.table
+                    order = np.argsort(uid, kind="stable")
+                    s = frame.slot[order]
+                    pending.append(_Window(
+                        step=k, uid=uid[order], state=hist[order], valid=hval[order],
+                        size=np.stack([t.length[s], t.width[s]], -1).astype(np.float32),
+                        agent_type=t.agent_type[s].copy(), signal_state=obs.signal_hist.copy(),
+                    ))  # fmt: skip
+                while pending and k - pending[0].step >= T_FUTURE:
+                    w = pending.popleft()
+                    fut, fval = frames.future(w.uid, T_FUTURE)
+                    pred = fval.any(-1) & w.valid[:, -1]
+                    if not pred.any():
+                        continue
+                    done.append({"step": w.step, "uid": w.uid, "agent_state": w.state, "agent_valid": w.valid,
+                                 "agent_size": w.size, "agent_type": w.agent_type, "predicted": pred,
+                                 "future_state": fut, "future_valid": fval, "signal_state": w.signal_state})  # fmt: skip
+                    counts["windows"] += 1
+                    counts["agent_windows"] += len(w.uid)
+                    counts["predicted"] += int(pred.sum())
+                    if len(done) >= opts.windows_per_shard:
+                        flush()
+                sim.step()
+                bar.update(1)
+
+        flush()
+        log.debug("%s: %d shards", v.tag, len(entries))
+        return entries
+
+
+def record(opts: RecordOptions) -> dict:
+    """Record every variant of `opts`; returns the manifest."""
+    return Recorder(opts).run()
+
+
+# ---- command line ------------------------------------------------------------------------------
+def register(subparsers) -> None:
+    """Add the `record` subcommand to an argparse subparsers object."""
+    p = subparsers.add_parser("record", help="record training windows from SUMO's own drivers")
+    p.add_argument("scenarios", nargs="+", help="the .sumocfg files to record")
+    p.add_argument("--out", required=True, help="shard folder to write")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0], help="SUMO seeds (default 0)")
+    p.add_argument("--car-following", nargs="+", default=["Krauss"], dest="car_following",
+                   help="car-following models, e.g. Krauss IDM EIDM (default Krauss)")  # fmt: skip
+    p.add_argument("--demand-scale", type=float, nargs="+", default=[1.0], dest="demand_scale",
+                   help="demand factors for SUMO's --scale (default 1.0)")  # fmt: skip
+    p.add_argument("--steps", type=int, help="steps (0.1 s) per variant (default: to the config's end)")
+    p.add_argument("--every", type=int, default=10, help="steps between windows (default 10 = 1 s)")
+    p.add_argument("--windows-per-shard", type=int, default=100, dest="windows_per_shard",
+                   help="at most this many windows per shard file (default 100)")  # fmt: skip
+    p.add_argument("--speeddev", type=float, default=0.1, help="base speed deviation of the drivers (default 0.1)")
+    p.add_argument("--no-progress", dest="progress", action="store_false", default=None, help="no progress bar")
+    p.set_defaults(func=_cmd_record)
+
+
+def _cmd_record(args) -> int:
+    opts = RecordOptions(
+        scenarios=tuple(Path(s) for s in args.scenarios), out=Path(args.out), seeds=tuple(args.seeds),
+        car_following=tuple(args.car_following), demand_scale=tuple(args.demand_scale), steps=args.steps,
+        every=args.every, windows_per_shard=args.windows_per_shard, speeddev=args.speeddev,
+        progress=args.progress, command=shlex.join(["tsdit-sumo", *sys.argv[1:]]),
+    )  # fmt: skip
+    record(opts)
+    return 0

@@ -1,0 +1,99 @@
+import json
+import subprocess
+import xml.etree.ElementTree as ET
+
+import pytest
+
+from bridge.config import RunConfig
+from bridge.loop import Loop
+from bridge.select import LearnedSelector
+from bridge.session import sumo_binary, sumo_environment
+
+
+def _run(cfg_path, out, **kw) -> dict:
+    cfg = RunConfig(scenario=str(cfg_path), out=str(out), progress=False, **kw).validate()
+    return Loop(cfg).run()
+
+
+def _tripinfos(path):
+    root = ET.parse(path).getroot()
+    return sorted(
+        (t.get("id"), t.get("depart"), t.get("arrival"), t.get("duration"), t.get("routeLength"))
+        for t in root.iter("tripinfo")
+    )
+
+
+def test_sumo_policy_reproduces_plain_sumo_tripinfo(grid_cfg, tmp_path):
+    steps = 3000
+    summary = _run(grid_cfg, tmp_path / "bridge", policy="sumo", steps=steps, seed=7)
+    assert summary["vehicles"]["learned"] == 0 and summary["learned_vehicle_steps"] == 0
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    end = f"{(steps + 1) * 0.1:g}"
+    subprocess.run(
+        [str(sumo_binary()), "-c", str(grid_cfg), "--step-length", "0.1", "--seed", "7", "--end", end,
+         "--collision.action", "warn", "--collision.check-junctions", "true",
+         "--tripinfo-output", str(plain / "tripinfo.xml"), "--no-step-log", "true"],
+        check=True, env={**__import__("os").environ, **sumo_environment()}, capture_output=True,
+    )  # fmt: skip
+    ours, theirs = _tripinfos(tmp_path / "bridge" / "tripinfo.xml"), _tripinfos(plain / "tripinfo.xml")
+    assert len(ours) > 50
+    assert ours == theirs
+
+
+def test_vehicles_entering_and_leaving_mid_run_are_handled(grid_cfg, tmp_path):
+    s = _run(grid_cfg, tmp_path, policy="cv", steps=600, seed=0)
+    assert s["steps"] == 600
+    assert s["vehicles"]["seen"] > 20  # vehicles kept departing during the run
+    assert s["vehicles"]["arrived"] + s["vehicles"]["released_at_route_end"] > 5  # and leaving
+    assert s["learned_vehicle_steps"] > 1000
+    for name in ("summary.json", "fcd.xml", "tripinfo.xml", "collisions.xml"):
+        assert (tmp_path / name).is_file()
+    ET.parse(tmp_path / "fcd.xml")
+    ET.parse(tmp_path / "collisions.xml")
+    assert json.loads((tmp_path / "summary.json").read_text())["policy"] == "cv"
+
+
+def test_cv_collisions_are_detected_not_teleported(grid_cfg, tmp_path):
+    """Constant velocity drives through leaders: SUMO must report those collisions (action warn)."""
+    s = _run(grid_cfg, tmp_path, policy="cv", steps=1500, seed=0)
+    root = ET.parse(tmp_path / "collisions.xml").getroot()
+    assert s["events"]["collisions"] > 0
+    assert len(list(root.iter("collision"))) >= s["events"]["collisions"]
+    assert s["events"]["teleports"] == 0
+
+
+def test_ratio_selection_is_deterministic_and_seeded():
+    ids = [f"veh{i}" for i in range(2000)]
+    a = [LearnedSelector.parse("ratio:0.3", seed=1).chooses(v, "car", "passenger") for v in ids]
+    b = [LearnedSelector.parse("ratio:0.3", seed=1).chooses(v, "car", "passenger") for v in reversed(ids)]
+    c = [LearnedSelector.parse("ratio:0.3", seed=2).chooses(v, "car", "passenger") for v in ids]
+    assert a == b[::-1]
+    assert a != c
+    assert 0.25 < sum(a) / len(a) < 0.35
+
+
+def test_selectors_pick_by_type_class_and_id():
+    assert LearnedSelector.parse("type:truck").chooses("x", "truck", "truck")
+    assert not LearnedSelector.parse("type:truck").chooses("x", "car", "passenger")
+    assert LearnedSelector.parse("class:passenger").chooses("x", "car", "passenger")
+    assert LearnedSelector.parse("ids:grid_1.*").chooses("grid_12", "car", "passenger")
+    assert not LearnedSelector.parse("ids:grid_1.*").chooses("grid_2", "car", "passenger")
+    assert not LearnedSelector.parse("none").chooses("x", "car", "passenger")
+
+
+def test_learned_subset_leaves_the_rest_to_sumo(grid_cfg, tmp_path):
+    s = _run(grid_cfg, tmp_path, policy="cv", steps=600, learned="type:truck")
+    assert 0 < s["vehicles"]["learned"] < s["vehicles"]["seen"]
+
+
+@pytest.mark.parametrize("seed", [3])
+def test_same_seed_gives_identical_outputs(grid_cfg, tmp_path, seed):
+    a = _run(grid_cfg, tmp_path / "a", policy="cv", steps=400, seed=seed)
+    b = _run(grid_cfg, tmp_path / "b", policy="cv", steps=400, seed=seed)
+    for s in (a, b):
+        s.pop("wall_s"), s.pop("timing_ms_per_step")
+    assert a == b
+    # SUMO's header comment holds the wall-clock time and the output paths; everything after it must match
+    body = lambda run: (tmp_path / run / "fcd.xml").read_bytes().split(b"-->", 1)[1]  # noqa: E731
+    assert body("a") == body("b") and len(body("a")) > 10_000
