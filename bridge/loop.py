@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bridge import safety
 from bridge.actuate import Actuator
 from bridge.config import RunConfig
 from bridge.convert import centre_to_front, to_net
@@ -153,6 +154,8 @@ class Loop:
 
         api, st, cfg = sim.api, self.stats, self.cfg
         obs = Observer(api, self.map, T_HISTORY, self.dt)
+        self.table = obs.table
+        self.intervened: set[str] = set()
         act = Actuator(api)
         self._sim_start = sim.time
         chosen: dict[str, bool] = {}
@@ -224,50 +227,12 @@ class Loop:
                 st.replans += 1
                 plan_of = {ids[r]: i for i, r in enumerate(plan.rows)}
                 plan_step = k
-                origin = self.map.origin
 
             # ---- write back ----
             t_write = time.perf_counter()
             last_target = {}
             if plan is not None and plan_of:
-                age = k - plan_step
-                horizon = plan.xy.shape[1]
-                for i, vid in enumerate(ids):
-                    if not learned_now[i]:
-                        continue
-                    row = plan_of.get(vid)
-                    if row is None:
-                        continue  # appeared after the last replan: SUMO drives it until the next one
-                    if age >= horizon or not plan.valid[row, age]:
-                        st.handbacks["plan_exhausted" if age >= horizon else "non_finite"] += 1
-                        self._hand_back(act, taken, vid)
-                        continue
-                    edge, lane, pos, ri = act.where(vid) if vid in taken else self._take(act, taken, vid)
-                    if lane < 0 and not edge.startswith(":"):
-                        st.handbacks["no_lane"] += 1
-                        self._hand_back(act, taken, vid)
-                        continue
-                    if act.near_route_end(vid, edge, lane, pos, ri, speeds[i]):
-                        act.release(vid)
-                        taken.discard(vid)
-                        finished.add(vid)
-                        st.released_at_route_end += 1
-                        continue
-                    target = to_net(plan.xy[row, age], origin)  # [2] box centre, net coordinates
-                    yaw_now = frame.yaw[i]
-                    d = target - frame.xy[i]
-                    lateral = -math.sin(yaw_now) * d[0] + math.cos(yaw_now) * d[1]
-                    hint_edge, hint_lane = act.lane_hint(vid, edge, lane, pos, ri, lateral, speeds[i])
-                    front = centre_to_front(target[None], plan.yaw[row, age : age + 1], table.length[frame.slot[i : i + 1]])[0]
-                    try:
-                        act.move(vid, hint_edge, hint_lane, front, plan.speed[row, age])
-                    except api.TraCIException:
-                        st.handbacks["move_failed"] += 1
-                        self._hand_back(act, taken, vid)
-                        continue
-                    last_target[vid] = target
-                    st.learned.add(vid)
-                    st.learned_vehicle_steps += 1
+                self._write(act, api, frame, plan, plan_of, k - plan_step, learned_now, taken, finished, last_target)
             t_step = time.perf_counter()
             st.phase_s["write"] += t_step - t_write
 
@@ -292,6 +257,77 @@ class Loop:
                 break
         bar.close()
         self._sim_end = sim.time
+
+    def _write(self, act, api, frame, plan, plan_of, age, learned_now, taken, finished, last_target) -> None:
+        """Move every learned vehicle to the next pose of its plan (guarded unless --no-safety)."""
+        st, table, origin = self.stats, self.table, self.map.origin
+        horizon = plan.xy.shape[1]
+        moves = []  # (frame row, vid, hint edge, hint lane, target centre [2] net)
+        for i, vid in enumerate(frame.ids):
+            if not learned_now[i]:
+                continue
+            row = plan_of.get(vid)
+            if row is None:
+                continue  # appeared after the last replan: SUMO drives it until the next one
+            if age >= horizon or not plan.valid[row, age]:
+                st.handbacks["plan_exhausted" if age >= horizon else "non_finite"] += 1
+                self._hand_back(act, taken, vid)
+                continue
+            edge, lane, pos, ri = act.where(vid) if vid in taken else self._take(act, taken, vid)
+            if lane < 0 and not edge.startswith(":"):
+                st.handbacks["no_lane"] += 1
+                self._hand_back(act, taken, vid)
+                continue
+            if act.near_route_end(vid, edge, lane, pos, ri, frame.speed[i]):
+                act.release(vid)
+                taken.discard(vid)
+                finished.add(vid)
+                st.released_at_route_end += 1
+                continue
+            target = to_net(plan.xy[row, age], origin)  # [2] box centre, net coordinates
+            yaw_now = frame.yaw[i]
+            d = target - frame.xy[i]
+            lateral = -math.sin(yaw_now) * d[0] + math.cos(yaw_now) * d[1]
+            hint_edge, hint_lane = act.lane_hint(vid, edge, lane, pos, ri, lateral, frame.speed[i])
+            moves.append((i, vid, hint_edge, hint_lane, target, plan.speed[row, age], plan.yaw[row, age]))
+        if not moves:
+            return
+        rows = np.array([m[0] for m in moves], dtype=np.int64)
+        ids = [m[1] for m in moves]
+        target = np.stack([m[4] for m in moves])  # [n, 2]
+        speed = np.array([m[5] for m in moves], dtype=np.float64)  # [n]
+        yaw = np.array([m[6] for m in moves], dtype=np.float64)  # [n]
+        slot = frame.slot[rows]
+        skip = np.zeros(len(moves), dtype=bool)
+        if self.cfg.safety:
+            speed_of = dict(zip(frame.ids, frame.speed.tolist()))
+            env = safety.read_surroundings(api, ids, speed_of, frame.speed[rows], table.decel[slot])
+            speed, cause = safety.guard_speed(
+                frame.speed[rows], speed, env, self.dt, accel=table.accel[slot], decel=table.decel[slot],
+                emergency_decel=table.emergency_decel[slot], max_speed=table.max_speed[slot], tau=table.tau[slot],
+            )  # fmt: skip
+            target = safety.clamp_advance(frame.xy[rows], target, speed, self.dt)
+            for code in np.unique(cause[cause != safety.OK]):
+                st.interventions[safety.CAUSES[int(code)]] += int(np.sum(cause == code))
+            others = np.setdiff1d(np.arange(frame.num_vehicles), rows)
+            size = np.stack([table.length, table.width], axis=-1)
+            skip = safety.overlapping(target, yaw, size[slot], frame.xy[others], frame.yaw[others], size[frame.slot[others]])
+            st.interventions["box_overlap"] += int(skip.sum())
+            self.intervened.update(np.asarray(ids)[cause != safety.OK].tolist())
+        front = centre_to_front(target, yaw, table.length[slot])  # [n, 2]
+        for j, (_i, vid, hint_edge, hint_lane, *_rest) in enumerate(moves):
+            if skip[j]:
+                self._hand_back(act, taken, vid)
+                continue
+            try:
+                act.move(vid, hint_edge, hint_lane, front[j], speed[j])
+            except self._traci_errors():
+                st.handbacks["move_failed"] += 1
+                self._hand_back(act, taken, vid)
+                continue
+            last_target[vid] = target[j]
+            st.learned.add(vid)
+            st.learned_vehicle_steps += 1
 
     def _take(self, act: Actuator, taken: set, vid: str):
         act.take(vid)

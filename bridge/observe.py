@@ -119,7 +119,7 @@ class VehicleTable:
 
     Attributes (rows are slots; C is the capacity, grown by doubling):
         length, width: [C] f64, m.   agent_type: [C] i64.   vclass, vtype: [C] object (str).
-        max_speed, accel, decel, emergency_decel, min_gap: [C] f64, the vehicle type's limits.
+        max_speed, accel, decel, emergency_decel, min_gap, tau: [C] f64, the vehicle type's limits.
         hist: [C, T_h, 4] f32, (x, y, yaw, speed), scene frame, ring over the time axis.
         hist_valid: [C, T_h] bool.
     """
@@ -148,7 +148,7 @@ class VehicleTable:
         self.agent_type = grow(get("agent_type"), c, np.int64, 0)
         self.vclass = grow(get("vclass"), c, object, "")
         self.vtype = grow(get("vtype"), c, object, "")
-        for name in ("max_speed", "accel", "decel", "emergency_decel", "min_gap"):
+        for name in ("max_speed", "accel", "decel", "emergency_decel", "min_gap", "tau"):
             setattr(self, name, grow(get(name), c, np.float64, 0.0))
         self.hist = grow(get("hist"), (c, t, 4), np.float32, 0.0)
         self.hist_valid = grow(get("hist_valid"), (c, t), bool, False)
@@ -175,6 +175,7 @@ class VehicleTable:
         self.decel[s] = v.getDecel(vid)
         self.emergency_decel[s] = v.getEmergencyDecel(vid)
         self.min_gap[s] = v.getMinGap(vid)
+        self.tau[s] = v.getTau(vid)
         self.hist_valid[s] = False
         return s
 

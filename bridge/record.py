@@ -184,7 +184,9 @@ class Recorder:
         known = {m.lower(): m for m in CAR_FOLLOWING}
         for cf in opts.car_following:
             if cf.lower() not in known:
-                raise InputError("--car-following", f"unknown model '{cf}'; known: {', '.join(CAR_FOLLOWING)}")
+                raise InputError(
+                    "--car-following", f"unknown model '{cf}'; known: {', '.join(CAR_FOLLOWING)}"
+                )
         for s in opts.demand_scale:
             if not (s > 0 and math.isfinite(s)):
                 raise InputError("--demand-scale", f"{s}: expected a positive number")
@@ -209,7 +211,12 @@ class Recorder:
         opts = self.opts
         out = Path(opts.out)
         out.mkdir(parents=True, exist_ok=True)
-        total = sum(self._steps(sc) for sc in self.scenarios) * len(opts.seeds) * len(self.cf) * len(opts.demand_scale)
+        total = (
+            sum(self._steps(sc) for sc in self.scenarios)
+            * len(opts.seeds)
+            * len(self.cf)
+            * len(opts.demand_scale)
+        )
         show = sys.stderr.isatty() if opts.progress is None else opts.progress
         stats = _Stats()
         entries: list[dict] = []
@@ -357,8 +364,12 @@ def register(subparsers) -> None:
     p.add_argument("--every", type=int, default=10, help="steps between windows (default 10 = 1 s)")
     p.add_argument("--windows-per-shard", type=int, default=100, dest="windows_per_shard",
                    help="at most this many windows per shard file (default 100)")  # fmt: skip
-    p.add_argument("--speeddev", type=float, default=0.1, help="base speed deviation of the drivers (default 0.1)")
-    p.add_argument("--no-progress", dest="progress", action="store_false", default=None, help="no progress bar")
+    p.add_argument(
+        "--speeddev", type=float, default=0.1, help="base speed deviation of the drivers (default 0.1)"
+    )
+    p.add_argument(
+        "--no-progress", dest="progress", action="store_false", default=None, help="no progress bar"
+    )
     p.set_defaults(func=_cmd_record)
 
 

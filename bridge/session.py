@@ -75,6 +75,7 @@ def sumo_command(opts: SessionOptions) -> list[str]:
         # collisions involving moved vehicles are only detected with action warn (DESIGN.md section 8)
         "--collision.action", "warn",
         "--collision.check-junctions", "true",
+        "--collision.mingap-factor", "0",  # a collision is physical contact, not a gap below minGap
         "--no-step-log", "true",
         "--duration-log.disable", "true",
     ]  # fmt: skip

@@ -32,7 +32,7 @@ def test_sumo_policy_reproduces_plain_sumo_tripinfo(grid_cfg, tmp_path):
     end = f"{(steps + 1) * 0.1:g}"
     subprocess.run(
         [str(sumo_binary()), "-c", str(grid_cfg), "--step-length", "0.1", "--seed", "7", "--end", end,
-         "--collision.action", "warn", "--collision.check-junctions", "true",
+         "--collision.action", "warn", "--collision.check-junctions", "true", "--collision.mingap-factor", "0",
          "--tripinfo-output", str(plain / "tripinfo.xml"), "--no-step-log", "true"],
         check=True, env={**__import__("os").environ, **sumo_environment()}, capture_output=True,
     )  # fmt: skip
@@ -42,7 +42,7 @@ def test_sumo_policy_reproduces_plain_sumo_tripinfo(grid_cfg, tmp_path):
 
 
 def test_vehicles_entering_and_leaving_mid_run_are_handled(grid_cfg, tmp_path):
-    s = _run(grid_cfg, tmp_path, policy="cv", steps=600, seed=0)
+    s = _run(grid_cfg, tmp_path, policy="cv", steps=600, seed=0, safety=False)
     assert s["steps"] == 600
     assert s["vehicles"]["seen"] > 20  # vehicles kept departing during the run
     assert s["vehicles"]["arrived"] + s["vehicles"]["released_at_route_end"] > 5  # and leaving
@@ -56,11 +56,19 @@ def test_vehicles_entering_and_leaving_mid_run_are_handled(grid_cfg, tmp_path):
 
 def test_cv_collisions_are_detected_not_teleported(grid_cfg, tmp_path):
     """Constant velocity drives through leaders: SUMO must report those collisions (action warn)."""
-    s = _run(grid_cfg, tmp_path, policy="cv", steps=1500, seed=0)
+    s = _run(grid_cfg, tmp_path, policy="cv", steps=1500, seed=0, safety=False)
     root = ET.parse(tmp_path / "collisions.xml").getroot()
     assert s["events"]["collisions"] > 0
     assert len(list(root.iter("collision"))) >= s["events"]["collisions"]
     assert s["events"]["teleports"] == 0
+    assert s["events"]["interventions"] == {}
+
+
+def test_safety_layer_prevents_the_collisions_of_constant_velocity(grid_cfg, tmp_path):
+    s = _run(grid_cfg, tmp_path, policy="cv", steps=1500, seed=0, safety=True)
+    assert s["events"]["collisions"] == 0
+    assert s["events"]["interventions"]["leader_gap"] > 0
+    assert s["events"]["interventions"]["red_light"] > 0
 
 
 def test_ratio_selection_is_deterministic_and_seeded():

@@ -1,0 +1,127 @@
+"""The safety layer between a plan and its write-back (on by default; `--no-safety` turns it off).
+
+Each learned vehicle's planned step is checked, vectorised over vehicles:
+- leader: the planned speed must not exceed the Krauss safe speed for the gap SUMO reports to the
+  leader (`getLeader`: front bumper + minGap to the leader's back), so the gap never falls below
+  the vehicle type's `minGap`;
+- signals: a red stop line ahead (`getNextTLS`) is a standing obstacle; a yellow one too when the
+  vehicle can still stop comfortably;
+- right of way: where SUMO says the vehicle must yield to a foe approaching the same junction
+  (`getJunctionFoes`) and the foe reaches the conflict point within a few seconds, the conflict
+  point is a standing obstacle (moved vehicles ignore junction priority otherwise);
+- physical limits: speed within [0, the type's maxSpeed], acceleration within the type's `accel`,
+  braking within its `emergencyDecel`;
+- boxes: a step whose box would overlap another vehicle's box is not written; the vehicle is handed
+  to SUMO for that step.
+A violating step is corrected by clamping the longitudinal advance (or handing the vehicle to SUMO
+for the step), and every correction is counted by cause.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from model.metrics import box_overlaps
+
+# cause codes of a guarded step
+OK, LEADER, SIGNAL, ACCEL, DECEL, SPEED = 0, 1, 2, 3, 4, 5
+CAUSES = {LEADER: "leader_gap", SIGNAL: "red_light", ACCEL: "accel_limit", DECEL: "decel_limit",
+          SPEED: "speed_limit"}  # fmt: skip
+STOP_MARGIN_M = 0.5  # stop this far before a red stop line
+JUNCTION_LOOKAHEAD_M = 60.0  # look for junction foes this far ahead
+YIELD_HORIZON_S = 4.0  # yield to a foe with right of way that reaches the conflict point within this
+LOOKAHEAD_S = 6.0  # leader search distance: this many seconds at the current speed (at least 30 m)
+
+
+@dataclasses.dataclass(frozen=True)
+class Surroundings:
+    """What the guard needs to know ahead of each vehicle (arrays [n]).
+
+    Attributes:
+        leader_gap: m, gap beyond minGap to the leader's back (inf: no leader in range).
+        leader_speed: m/s (0 where there is no leader).
+        stop_dist: m, distance to the next stop line that must be respected (inf: none).
+    """
+
+    leader_gap: np.ndarray
+    leader_speed: np.ndarray
+    stop_dist: np.ndarray
+
+
+def read_surroundings(api, ids: list[str], speed_of: dict[str, float], speed: np.ndarray,
+                      decel: np.ndarray) -> Surroundings:  # fmt: skip
+    """One getLeader, getJunctionFoes and getNextTLS per vehicle."""
+    v = api.vehicle
+    n = len(ids)
+    gap = np.full(n, np.inf)
+    lspeed = np.zeros(n)
+    stop = np.full(n, np.inf)
+    for i, vid in enumerate(ids):
+        leader = v.getLeader(vid, max(30.0, LOOKAHEAD_S * float(speed[i])))
+        if leader and leader[0]:
+            gap[i] = leader[1]
+            lspeed[i] = speed_of.get(leader[0], 0.0)
+        for foe in v.getJunctionFoes(vid, JUNCTION_LOOKAHEAD_M):
+            foe_id, ego_dist, foe_dist, _ego_exit, _foe_exit, _el, _fl, ego_yields, _foe_yields = foe
+            foe_speed = speed_of.get(foe_id, 0.0)
+            if ego_yields and ego_dist > 0.0 and foe_dist / max(foe_speed, 0.5) < YIELD_HORIZON_S:
+                stop[i] = min(stop[i], ego_dist - STOP_MARGIN_M)
+        tls = v.getNextTLS(vid)
+        if tls:
+            _tls, _link, dist, state = tls[0]
+            if state in "rRu" or (state in "yY" and speed[i] ** 2 / (2.0 * decel[i]) < dist - STOP_MARGIN_M):
+                stop[i] = min(stop[i], dist - STOP_MARGIN_M)
+    return Surroundings(gap, lspeed, stop)
+
+
+def safe_speed(gap: np.ndarray, leader_speed: np.ndarray, decel: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    """Krauss safe speed [n] (m/s) for a gap [n] (m) to a leader driving at leader_speed [n] (m/s)."""
+    bt = decel * tau
+    g = np.maximum(gap, 0.0)
+    return -bt + np.sqrt(bt * bt + leader_speed * leader_speed + 2.0 * decel * g)
+
+
+def guard_speed(
+    speed_now: np.ndarray, speed_plan: np.ndarray, env: Surroundings, dt: float, *, accel: np.ndarray,
+    decel: np.ndarray, emergency_decel: np.ndarray, max_speed: np.ndarray, tau: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """The speed [n] each vehicle may drive this step, and the cause code [n] of any correction."""
+    v = np.asarray(speed_plan, dtype=np.float64).copy()
+    cause = np.zeros(len(v), dtype=np.int64)
+
+    def clamp(limit: np.ndarray, code: int, below: bool = True) -> None:
+        hit = (v > limit + 1e-3) if below else (v < limit - 1e-3)
+        v[hit] = limit[hit]
+        cause[hit & (cause == OK)] = code
+
+    clamp(max_speed, SPEED)
+    clamp(speed_now + accel * dt, ACCEL)
+    # the leader and the stop line: both may only slow the vehicle
+    clamp(safe_speed(env.leader_gap, env.leader_speed, decel, tau), LEADER)
+    clamp(safe_speed(env.stop_dist, np.zeros_like(v), decel, tau), SIGNAL)
+    # the physical floor: never brake harder than the type's emergency deceleration
+    clamp(np.maximum(speed_now - emergency_decel * dt, 0.0), DECEL, below=False)
+    return np.maximum(v, 0.0), cause
+
+
+def clamp_advance(xy_now: np.ndarray, xy_plan: np.ndarray, speed: np.ndarray, dt: float) -> np.ndarray:
+    """Shorten each planned displacement [n, 2] to at most speed * dt, keeping its direction."""
+    d = xy_plan - xy_now  # [n, 2]
+    dist = np.linalg.norm(d, axis=1)  # [n]
+    scale = np.where(dist > speed * dt, speed * dt / np.maximum(dist, 1e-9), 1.0)
+    return xy_now + d * scale[:, None]
+
+
+def overlapping(xy_move: np.ndarray, yaw_move: np.ndarray, size_move: np.ndarray, xy_rest: np.ndarray,
+                yaw_rest: np.ndarray, size_rest: np.ndarray) -> np.ndarray:  # fmt: skip
+    """bool [n]: the moved box [n] at its target overlaps another box (moved, or the rest [m] where they are)."""
+    n = len(xy_move)
+    xy = np.concatenate([xy_move, xy_rest])
+    pairs = box_overlaps(xy, np.concatenate([yaw_move, yaw_rest]), np.concatenate([size_move, size_rest]))
+    hit = np.zeros(n, dtype=bool)
+    if len(pairs):
+        hit[pairs[pairs[:, 0] < n, 0]] = True
+        hit[pairs[pairs[:, 1] < n, 1]] = True
+    return hit

@@ -1,0 +1,108 @@
+"""`tsdit-sumo record` on the bundled grid: shards, manifest, determinism, look-ahead futures."""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bridge.errors import InputError
+from bridge.record import RecordOptions, record, register
+from model.data.dataset import WindowDataset, collate_windows, list_shards
+from model.data.shards import read_manifest, read_shard
+from model.scene import T_FUTURE, T_HISTORY
+
+GRID = Path(__file__).resolve().parents[2] / "networks" / "grid" / "grid.sumocfg"
+STEPS = 150
+
+
+def _cli(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("rec") / "a"
+    assert _cli(["record", str(GRID), "--out", str(out), "--steps", str(STEPS), "--every", "10",
+                 "--seeds", "0", "--car-following", "Krauss", "IDM", "--no-progress"]) == 0  # fmt: skip
+    return out
+
+
+def test_record_writes_shards_whose_counts_match_the_manifest(recorded):
+    m = read_manifest(recorded)
+    assert m["car_following"] == ["Krauss", "IDM"] and m["seeds"] == [0]
+    assert "EPL-2.0" in m["licence"] and m["source"] == [str(GRID.resolve())]
+    windows = agents = predicted = 0
+    for entry in m["shards"]:
+        shard = read_shard(recorded / entry["file"], entry)
+        a = shard.arrays
+        assert a["agent_state"].shape[2] == T_HISTORY and a["future_state"].shape[2] == T_FUTURE
+        windows += shard.num_windows
+        agents += int(a["num_agents"].sum())
+        predicted += int(a["predicted"].sum())
+    assert windows == m["counts"]["windows"] > 0
+    assert agents == m["counts"]["agent_windows"] and predicted == m["counts"]["predicted"] > 0
+    # windows every 10 steps whose future fits in the run: steps 0, 10, ... <= STEPS - 1 - T_FUTURE
+    assert windows <= 2 * ((STEPS - 1 - T_FUTURE) // 10 + 1)
+    st = m["stats"]["speed_mps"]
+    assert st["count"] == m["counts"]["vehicle_steps"] and 0 < st["mean"] < 20
+    assert 0 < m["stats"]["step_displacement_m"]["mean"] < 2.0
+
+
+def test_recording_twice_gives_identical_shard_bytes(recorded, tmp_path):
+    out = tmp_path / "b"
+    record(RecordOptions(scenarios=(GRID,), out=out, steps=STEPS, every=10, seeds=(0,),
+                         car_following=("Krauss", "IDM"), progress=False))  # fmt: skip
+    files = sorted(p.name for p in recorded.glob("*.npz"))
+    assert files == sorted(p.name for p in out.glob("*.npz")) and files
+    for name in files:
+        assert (
+            hashlib.sha256((recorded / name).read_bytes()).digest()
+            == hashlib.sha256((out / name).read_bytes()).digest()
+        ), name
+
+
+def test_a_windows_future_agrees_with_the_history_recorded_later(recorded):
+    entry = read_manifest(recorded)["shards"][0]
+    a = read_shard(recorded / entry["file"], entry).arrays
+    assert a["agent_state"].shape[0] >= 2
+    checked = 0
+    for w in range(a["agent_state"].shape[0] - 1):  # window w at step t, window w+1 at step t + 10
+        n0, n1 = a["num_agents"][w], a["num_agents"][w + 1]
+        fut, fval = a["future_state"][w, :n0], a["future_valid"][w, :n0]  # [A0, T_f, 4]
+        hist, hval = a["agent_state"][w + 1, :n1], a["agent_valid"][w + 1, :n1]  # [A1, T_h, 4]
+        for i in np.flatnonzero(fval[:, 9]):  # valid 10 steps later: present in the next window
+            d = np.abs(hist[:, -1] - fut[i, 9]).max(-1)  # [A1]
+            j = int(np.argmin(d))
+            assert d[j] == 0.0, f"window {w} agent {i}: future at t+10 not in the next window"
+            # steps t+1 .. t+10 of the future equal the next window's history (last 10 steps)
+            both = fval[i, :10] & hval[j, 1:]
+            np.testing.assert_array_equal(fut[i, :10][both], hist[j, 1:][both])
+            checked += 1
+    assert checked > 0
+
+
+def test_dataset_returns_valid_scenes_and_crops_big_windows(recorded):
+    shards, summaries = list_shards([recorded])
+    assert summaries[0]["counts"]["windows"] == len(WindowDataset(shards))
+    ds = WindowDataset(shards, max_agents=3, t_future=20)
+    for i in range(len(ds)):
+        scene, future = ds[i]
+        scene.validate()
+        assert scene.num_agents <= 3 and future.state.shape == (scene.num_agents, 20, 4)
+    scene, future = collate_windows([ds[0], ds[len(ds) - 1]])
+    scene.validate()
+    assert future.state.shape[:2] == scene.agent_state.shape[:2]
+
+
+def test_record_rejects_bad_input(tmp_path):
+    with pytest.raises(InputError, match="car-following"):
+        record(RecordOptions(scenarios=(GRID,), out=tmp_path, car_following=("NoSuchModel",)))
+    with pytest.raises(InputError, match="no such file"):
+        record(RecordOptions(scenarios=(tmp_path / "missing.sumocfg",), out=tmp_path))

@@ -1,0 +1,45 @@
+import numpy as np
+
+from bridge import safety
+
+
+def _limits(n):
+    return dict(accel=np.full(n, 2.6), decel=np.full(n, 4.5), emergency_decel=np.full(n, 9.0),
+                max_speed=np.full(n, 30.0), tau=np.full(n, 1.0))  # fmt: skip
+
+
+def test_free_road_plan_passes_unchanged():
+    env = safety.Surroundings(np.array([np.inf]), np.array([0.0]), np.array([np.inf]))
+    v, cause = safety.guard_speed(np.array([10.0]), np.array([10.2]), env, 0.1, **_limits(1))
+    assert v.tolist() == [10.2] and cause.tolist() == [safety.OK]
+
+
+def test_close_leader_and_red_light_clamp_the_speed():
+    env = safety.Surroundings(np.array([1.0, np.inf]), np.array([0.0, 0.0]), np.array([np.inf, 0.5]))
+    v, cause = safety.guard_speed(np.array([3.0, 3.0]), np.array([3.0, 3.0]), env, 0.1, **_limits(2))
+    assert (v < 3.0).all()
+    assert cause.tolist() == [safety.LEADER, safety.SIGNAL]
+
+
+def test_braking_never_exceeds_the_emergency_deceleration():
+    env = safety.Surroundings(np.array([0.0]), np.array([0.0]), np.array([np.inf]))
+    v, cause = safety.guard_speed(np.array([20.0]), np.array([20.0]), env, 0.1, **_limits(1))
+    assert v[0] == 20.0 - 9.0 * 0.1 and cause[0] == safety.LEADER
+
+
+def test_acceleration_and_speed_limits_apply():
+    env = safety.Surroundings(np.full(2, np.inf), np.zeros(2), np.full(2, np.inf))
+    v, cause = safety.guard_speed(np.array([10.0, 29.9]), np.array([15.0, 40.0]), env, 0.1, **_limits(2))
+    np.testing.assert_allclose(v, [10.26, 30.0])
+    assert cause.tolist() == [safety.ACCEL, safety.SPEED]
+
+
+def test_advance_is_shortened_along_its_direction():
+    out = safety.clamp_advance(np.array([[0.0, 0.0]]), np.array([[3.0, 4.0]]), np.array([10.0]), 0.1)
+    np.testing.assert_allclose(out, [[0.6, 0.8]])
+
+
+def test_overlap_detects_a_move_into_another_box():
+    hit = safety.overlapping(np.array([[0.0, 0.0], [50.0, 0.0]]), np.zeros(2), np.array([[5.0, 2.0]] * 2),
+                             np.array([[3.0, 0.5]]), np.array([0.3]), np.array([[5.0, 2.0]]))  # fmt: skip
+    assert hit.tolist() == [True, False]
