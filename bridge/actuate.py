@@ -16,14 +16,13 @@ from __future__ import annotations
 
 import logging
 
-import numpy as np
-
 log = logging.getLogger(__name__)
 
 SPEED_MODE_DEFAULT = 31  # SUMO's default speed mode (all checks on)
 LANE_CHANGE_MODE_DEFAULT = 1621  # SUMO's default lane change mode
 DECISION_TIME_S = 3.0  # within this many seconds of an edge's end, the lane must continue the route
 DECISION_MIN_M = 25.0
+LANE_WIDTH_M = 3.2  # lateral offset per lane when turning the model's lateral target into a lane index
 
 
 class Actuator:
@@ -34,7 +33,7 @@ class Actuator:
         self.invalid_angle = float(api.constants.INVALID_DOUBLE_VALUE)
         self._routes: dict[str, tuple[str, ...]] = {}
         self._lane_len: dict[str, float] = {}
-        self._lanes_to: dict[tuple[str, str], np.ndarray] = {}
+        self._lanes_to: dict[tuple[str, str], tuple[int, ...]] = {}
         self._lane_count: dict[str, int] = {}
 
     # ---- ownership ---------------------------------------------------------------------------
@@ -69,7 +68,7 @@ class Actuator:
             n = self._lane_count[edge] = int(self.api.edge.getLaneNumber(edge))
         return n
 
-    def lanes_to(self, edge: str, next_edge: str) -> np.ndarray:
+    def lanes_to(self, edge: str, next_edge: str) -> tuple[int, ...]:
         """Indices of `edge`'s lanes with a connection to `next_edge` (sorted)."""
         key = (edge, next_edge)
         idx = self._lanes_to.get(key)
@@ -79,7 +78,7 @@ class Actuator:
                 links = self.api.lane.getLinks(f"{edge}_{i}")
                 if any(str(link[0]).rsplit("_", 1)[0] == next_edge for link in links):
                     ok.append(i)
-            idx = self._lanes_to[key] = np.asarray(ok, dtype=np.int64)
+            idx = self._lanes_to[key] = tuple(ok)
         return idx
 
     # ---- per step ----------------------------------------------------------------------------
@@ -104,18 +103,18 @@ class Actuator:
         if edge.startswith(":") or lane_index < 0:
             return "", -1  # on a junction: the route decides the next lane
         n = self.lane_count(edge)
-        want = int(np.clip(lane_index + np.round(lateral_m / 3.2), 0, n - 1))
+        want = min(max(lane_index + round(lateral_m / LANE_WIDTH_M), 0), n - 1)
         route = self._routes.get(vid, ())
         if route_index + 1 < len(route):
             remaining = self.lane_length(f"{edge}_{lane_index}") - pos
             if remaining < DECISION_MIN_M + DECISION_TIME_S * speed:
                 ok = self.lanes_to(edge, route[route_index + 1])
-                if len(ok) and want not in ok:
-                    want = int(ok[np.argmin(np.abs(ok - want))])
+                if ok and want not in ok:
+                    want = min(ok, key=lambda i: abs(i - want))
         return edge, want
 
-    def move(self, vid: str, edge: str, lane: int, front_xy: np.ndarray, speed: float) -> None:
+    def move(self, vid: str, edge: str, lane: int, front_xy: list[float], speed: float) -> None:
         """Place the vehicle's front bumper at `front_xy` (network coordinates) in the next step."""
         v = self.api.vehicle
-        v.setSpeed(vid, max(float(speed), 0.0))
-        v.moveToXY(vid, edge, lane, float(front_xy[0]), float(front_xy[1]), self.invalid_angle, 1)
+        v.setSpeed(vid, speed if speed > 0.0 else 0.0)
+        v.moveToXY(vid, edge, lane, front_xy[0], front_xy[1], self.invalid_angle, 1)

@@ -11,7 +11,7 @@ from bridge.errors import InputError, SimulationError
 log = logging.getLogger("tsdit-sumo")
 
 
-def _add_run(sub) -> None:
+def _add_run(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="run a SUMO scenario with learned agents")
     p.add_argument("scenario", help="the .sumocfg to run")
     p.add_argument("--config", help="run.yaml whose keys mirror these flags (flags win)")
@@ -31,6 +31,7 @@ def _add_run(sub) -> None:
                    help="write the model's plan unguarded")  # fmt: skip
     p.add_argument("--threads", type=int, help="torch threads")
     p.add_argument("--device", help="torch device (cpu, cuda)")
+    return p
 
 
 def _cmd_run(args) -> int:
@@ -55,11 +56,30 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tsdit-sumo", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True)
-    _add_run(sub)
+    _add_run(sub).set_defaults(func=_cmd_run)
+    for register in _registrars():
+        register(sub)
     return parser
 
 
-COMMANDS = {"run": _cmd_run}
+def _registrars():
+    """Subcommands that live beside the code they run (each adds its parser and sets `func`)."""
+    from bridge import bench, evaluate, record, regress
+    from model import train
+    from model.data import importers
+
+    return [record.register, train.register, importers.register, evaluate.register, regress.register,
+            bench.register]  # fmt: skip
+
+
+def _user_errors() -> tuple[type[Exception], ...]:
+    """Errors that mean bad input (exit 2, one line); anything else is a bug and keeps its traceback."""
+    from model.checkpoint import CheckpointError
+    from model.data.lanes import DataImportError
+    from model.data.shards import ShardError
+    from model.train import TrainConfigError
+
+    return (InputError, CheckpointError, ShardError, DataImportError, TrainConfigError)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -69,8 +89,8 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s"
     )
     try:
-        return COMMANDS[args.command](args)
-    except InputError as e:
+        return args.func(args)
+    except _user_errors() as e:
         print(f"tsdit-sumo: error: {e}", file=sys.stderr)
         return 2
     except SimulationError as e:

@@ -256,17 +256,16 @@ def evaluate_open_loop(
         if model is not None:
             gen = torch.Generator().manual_seed(seed * 1_000_003 + n_win)
             traj = model.generate(scene, num_samples=k, generator=gen)
-            tt = traj.xy.shape[2]
-            if tt < t_f:
-                raise InputError(str(data), f"model predicts {tt} steps, the shards have {t_f}")
+            tt = min(traj.xy.shape[2], t_f)  # a shorter model horizon: longer ones are null
             preds["model"] = {
-                "xy": traj.xy[:, :, :t_f].double().numpy(),
-                "yaw": traj.yaw[:, :, :t_f].double().numpy(),
-                "speed": traj.speed[:, :, :t_f].double().numpy(),
+                "xy": traj.xy[:, :, :tt].double().numpy(),
+                "yaw": traj.yaw[:, :, :tt].double().numpy(),
+                "speed": traj.speed[:, :, :tt].double().numpy(),
             }
         for n in names:
             p = preds[n]
-            acc[n].add(p["xy"], p["yaw"], p["speed"], gt, gv, mask, dt, rng)
+            tn = p["xy"].shape[2]
+            acc[n].add(p["xy"], p["yaw"], p["speed"], gt[:, :tn], gv[:, :tn], mask, dt, rng)
         v = gv & mask[:, None]
         for store, values in ((gt_speed, gt[..., 3][v]), (gt_yaw, gt[..., 2][v])):
             if len(values) > MAX_PER_WINDOW:
@@ -350,7 +349,13 @@ def _plot_open_loop(out: Path, curves, dt, examples, gt_speed, acc) -> list[str]
         for i in agents:
             hv = scene.agent_valid[i].numpy()
             ax.plot(hist[i, hv, 0], hist[i, hv, 1], color="0.3", lw=1.5)
-            ax.plot(gt[i, gv[i], 0], gt[i, gv[i], 1], color="k", lw=2, label="ground truth" if i == agents[0] else None)
+            ax.plot(
+                gt[i, gv[i], 0],
+                gt[i, gv[i], 1],
+                color="k",
+                lw=2,
+                label="ground truth" if i == agents[0] else None,
+            )
             if "model" in preds:
                 for s in range(preds["model"]["xy"].shape[0]):
                     ax.plot(*preds["model"]["xy"][s, i].T, color="tab:blue", lw=0.8, alpha=0.6,
@@ -565,7 +570,9 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 def handler(args) -> int:
     if args.data:
-        m = evaluate_open_loop(args.data, args.out, args.checkpoint, args.k, args.max_windows, args.seed, args.plots)
+        m = evaluate_open_loop(
+            args.data, args.out, args.checkpoint, args.k, args.max_windows, args.seed, args.plots
+        )
         for n, row in m["metrics"]["open_loop"].items():
             if row is None:
                 log.info("%s: none (%s)", n, m["note"])

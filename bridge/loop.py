@@ -30,9 +30,10 @@ from bridge.actuate import Actuator
 from bridge.config import RunConfig
 from bridge.convert import centre_to_front, to_net
 from bridge.errors import InputError
+from bridge.monitor import ClosedLoopMonitor
 from bridge.network import load_map
 from bridge.observe import Observer
-from bridge.policies import Plan, make_policy
+from bridge.policies import Plan, Policy, make_policy
 from bridge.scenario import load_scenario
 from bridge.select import LearnedSelector
 from bridge.session import SessionOptions, SumoSession
@@ -41,6 +42,7 @@ from model.scene import STEP_S, T_HISTORY
 log = logging.getLogger(__name__)
 
 PHASES = ("read", "tensorize", "infer", "write", "sumo")
+RING_STEPS = 4096
 
 
 def write_json_atomic(path: Path, data: dict) -> None:
@@ -80,7 +82,10 @@ class RunStats:
     depart: dict = dataclasses.field(default_factory=dict)
     travel_times: list = dataclasses.field(default_factory=list)
     phase_s: dict = dataclasses.field(default_factory=lambda: dict.fromkeys(PHASES, 0.0))
+    # the last RING_STEPS steps' phase times (s), columns PHASES + total: bounded memory for any run length
+    ring: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((RING_STEPS, len(PHASES) + 1)))
     replans: int = 0
+    monitor_s: float = 0.0
 
 
 class _Stop:
@@ -103,10 +108,10 @@ def _step_count(cfg: RunConfig, begin: float, end_cfg: float | None, dt: float) 
 class Loop:
     """One run of one scenario with one policy. `run()` returns the summary dict."""
 
-    def __init__(self, cfg: RunConfig):
+    def __init__(self, cfg: RunConfig, policy: Policy | None = None):
         self.cfg = cfg
         self.scenario = load_scenario(cfg.scenario)
-        self.policy = make_policy(cfg.policy, cfg.checkpoint, cfg.device, cfg.threads)
+        self.policy = policy or make_policy(cfg.policy, cfg.checkpoint, cfg.device, cfg.threads)
         self.selector = LearnedSelector.parse(cfg.learned if self.policy.drives else "none", cfg.seed)
         self.dt = float(getattr(self.policy, "step_s", STEP_S))
         if abs(self.dt - STEP_S) > 1e-9:
@@ -147,6 +152,8 @@ class Loop:
             wall = time.perf_counter() - t0
             summary = self.summary(wall)
             write_json_atomic(self.out / "summary.json", summary)
+            if getattr(self, "monitor", None) is not None:
+                self.monitor.save(self.out)
         return summary
 
     def _drive(self, sim: SumoSession, n_steps: int | None, stop: _Stop) -> None:
@@ -155,6 +162,7 @@ class Loop:
         api, st, cfg = sim.api, self.stats, self.cfg
         obs = Observer(api, self.map, T_HISTORY, self.dt)
         self.table = obs.table
+        self.monitor = ClosedLoopMonitor(self.map, obs.signals, dt=self.dt) if cfg.monitor else None
         self.intervened: set[str] = set()
         act = Actuator(api)
         self._sim_start = sim.time
@@ -173,6 +181,7 @@ class Loop:
             if n_steps is None and api.simulation.getMinExpectedNumber() <= 0:
                 break
             t_read = time.perf_counter()
+            before = dict(st.phase_s)
             frame = obs.read()
             ids = frame.ids
             current = set(ids)
@@ -216,6 +225,10 @@ class Loop:
             learned_now = np.fromiter(
                 (chosen[v] and v not in finished for v in ids), dtype=bool, count=len(ids)
             )
+            if self.monitor is not None:
+                t_mon = time.perf_counter()
+                self.monitor.update(frame, table.length[frame.slot], table.width[frame.slot], learned_now)
+                st.monitor_s += time.perf_counter() - t_mon
             if self.policy.drives and k % cfg.replan_every == 0 and learned_now.any():
                 t = time.perf_counter()
                 scene = obs.scene(frame, learned_now)
@@ -249,6 +262,9 @@ class Loop:
             pairs = {(c.collider, c.victim) for c in api.simulation.getCollisions()}
             st.collisions += len(pairs - getattr(self, "_active_collisions", set()))
             self._active_collisions = pairs
+            row = st.ring[k % RING_STEPS]
+            row[: len(PHASES)] = [st.phase_s[p] - before[p] for p in PHASES]
+            row[-1] = row[: len(PHASES)].sum()
             k += 1
             st.steps = k
             bar.update(1)
@@ -260,48 +276,61 @@ class Loop:
 
     def _write(self, act, api, frame, plan, plan_of, age, learned_now, taken, finished, last_target) -> None:
         """Move every learned vehicle to the next pose of its plan (guarded unless --no-safety)."""
-        st, table, origin = self.stats, self.table, self.map.origin
+        st, table = self.stats, self.table
         horizon = plan.xy.shape[1]
-        moves = []  # (frame row, vid, hint edge, hint lane, target centre [2] net)
-        for i, vid in enumerate(frame.ids):
-            if not learned_now[i]:
-                continue
-            row = plan_of.get(vid)
-            if row is None:
-                continue  # appeared after the last replan: SUMO drives it until the next one
-            if age >= horizon or not plan.valid[row, age]:
-                st.handbacks["plan_exhausted" if age >= horizon else "non_finite"] += 1
-                self._hand_back(act, taken, vid)
-                continue
+        if age >= horizon:
+            for i in np.flatnonzero(learned_now):
+                if frame.ids[i] in plan_of:
+                    st.handbacks["plan_exhausted"] += 1
+                    self._hand_back(act, taken, frame.ids[i])
+            return
+        # frame rows and plan rows of the learned vehicles that have a plan
+        pairs = [(i, plan_of[v]) for i, v in enumerate(frame.ids) if learned_now[i] and v in plan_of]
+        if not pairs:
+            return
+        fr = np.array([p[0] for p in pairs], dtype=np.int64)  # [n] frame rows
+        pr = np.array([p[1] for p in pairs], dtype=np.int64)  # [n] plan rows
+        ok = plan.valid[pr, age]
+        for i in fr[~ok]:
+            st.handbacks["non_finite"] += 1
+            self._hand_back(act, taken, frame.ids[i])
+        fr, pr = fr[ok], pr[ok]
+        target_all = to_net(plan.xy[pr, age], self.map.origin)  # [n, 2] box centre, net coordinates
+        d = target_all - frame.xy[fr]  # [n, 2]
+        yaw_now = frame.yaw[fr]
+        lateral_all = (-np.sin(yaw_now) * d[:, 0] + np.cos(yaw_now) * d[:, 1]).tolist()  # [n] m, left positive
+        speeds = frame.speed[fr].tolist()
+        moves = []  # (frame row, vid, hint edge, hint lane, target, speed, yaw)
+        for j, i in enumerate(fr.tolist()):
+            vid = frame.ids[i]
             edge, lane, pos, ri = act.where(vid) if vid in taken else self._take(act, taken, vid)
             if lane < 0 and not edge.startswith(":"):
                 st.handbacks["no_lane"] += 1
                 self._hand_back(act, taken, vid)
                 continue
-            if act.near_route_end(vid, edge, lane, pos, ri, frame.speed[i]):
+            if act.near_route_end(vid, edge, lane, pos, ri, speeds[j]):
                 act.release(vid)
                 taken.discard(vid)
                 finished.add(vid)
                 st.released_at_route_end += 1
                 continue
-            target = to_net(plan.xy[row, age], origin)  # [2] box centre, net coordinates
-            yaw_now = frame.yaw[i]
-            d = target - frame.xy[i]
-            lateral = -math.sin(yaw_now) * d[0] + math.cos(yaw_now) * d[1]
-            hint_edge, hint_lane = act.lane_hint(vid, edge, lane, pos, ri, lateral, frame.speed[i])
-            moves.append((i, vid, hint_edge, hint_lane, target, plan.speed[row, age], plan.yaw[row, age]))
+            hint_edge, hint_lane = act.lane_hint(vid, edge, lane, pos, ri, lateral_all[j], speeds[j])
+            to_end = act.lane_length(f"{edge}_{lane}") - pos if lane >= 0 and not edge.startswith(":") else 0.0
+            moves.append((i, vid, hint_edge, hint_lane, j, to_end))
         if not moves:
             return
+        sel = np.array([m[4] for m in moves], dtype=np.int64)
+        target = target_all[sel]  # [n, 2]
+        speed = plan.speed[pr[sel], age].astype(np.float64)  # [n]
+        yaw = plan.yaw[pr[sel], age].astype(np.float64)  # [n]
         rows = np.array([m[0] for m in moves], dtype=np.int64)
         ids = [m[1] for m in moves]
-        target = np.stack([m[4] for m in moves])  # [n, 2]
-        speed = np.array([m[5] for m in moves], dtype=np.float64)  # [n]
-        yaw = np.array([m[6] for m in moves], dtype=np.float64)  # [n]
         slot = frame.slot[rows]
         skip = np.zeros(len(moves), dtype=bool)
         if self.cfg.safety:
             speed_of = dict(zip(frame.ids, frame.speed.tolist()))
-            env = safety.read_surroundings(api, ids, speed_of, frame.speed[rows], table.decel[slot])
+            to_end = np.array([m[5] for m in moves])
+            env = safety.read_surroundings(api, ids, speed_of, frame.speed[rows], table.decel[slot], to_end)
             speed, cause = safety.guard_speed(
                 frame.speed[rows], speed, env, self.dt, accel=table.accel[slot], decel=table.decel[slot],
                 emergency_decel=table.emergency_decel[slot], max_speed=table.max_speed[slot], tau=table.tau[slot],
@@ -315,12 +344,13 @@ class Loop:
             st.interventions["box_overlap"] += int(skip.sum())
             self.intervened.update(np.asarray(ids)[cause != safety.OK].tolist())
         front = centre_to_front(target, yaw, table.length[slot])  # [n, 2]
+        front_l, speed_l = front.tolist(), speed.tolist()
         for j, (_i, vid, hint_edge, hint_lane, *_rest) in enumerate(moves):
             if skip[j]:
                 self._hand_back(act, taken, vid)
                 continue
             try:
-                act.move(vid, hint_edge, hint_lane, front[j], speed[j])
+                act.move(vid, hint_edge, hint_lane, front_l[j], speed_l[j])
             except self._traci_errors():
                 st.handbacks["move_failed"] += 1
                 self._hand_back(act, taken, vid)
@@ -388,5 +418,8 @@ class Loop:
                 "mean_travel_time_s": round(float(np.mean(tt)), 6) if tt else None,
                 "throughput_veh_per_h": round(st.arrived / (sim_time / 3600.0), 6) if sim_time else None,
             },
-            "timing_ms_per_step": {p: round(1000.0 * st.phase_s[p] / steps, 4) for p in PHASES},
+            "timing_ms_per_step": {
+                **{p: round(1000.0 * st.phase_s[p] / steps, 4) for p in PHASES},
+                "monitor": round(1000.0 * st.monitor_s / steps, 4),
+            },
         }

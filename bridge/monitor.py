@@ -177,7 +177,9 @@ class ClosedLoopMonitor:
         # per vehicle (row = first-seen order)
         self._row: dict[str, int] = {}
         self._ids: list[str] = []
-        self._ever = {k: np.zeros(256, bool) for k in ("learned", "collided", "offroad", "offroad_l", "coll_l")}
+        self._ever = {
+            k: np.zeros(256, bool) for k in ("learned", "collided", "offroad", "offroad_l", "coll_l")
+        }
         # previous step
         self._prev_row: dict[str, int] = {}  # id -> index in the previous frame
         self._prev_front = np.zeros((0, 2))
@@ -187,7 +189,9 @@ class ClosedLoopMonitor:
         self._active: set[tuple[str, str]] = set()
         self._last_off: dict[str, bool] = {}  # id -> off-road at its last check
         # feature samples: lists of per-step arrays
-        self._samples: dict[str, list[np.ndarray]] = {k: [] for k in (*FEATURES, "step", "time", "vehicle", "learned")}
+        self._samples: dict[str, list[np.ndarray]] = {
+            k: [] for k in (*FEATURES, "step", "time", "vehicle", "learned")
+        }
         self._n_samples = 0
         self.truncated = False
 
@@ -210,7 +214,9 @@ class ClosedLoopMonitor:
         """[S] SignalState -> [S_l] bool, every link of the line is red."""
         if len(self.lines) == 0:
             return np.zeros(0, bool)
-        not_red = np.bincount(self.line_of_link, weights=(np.asarray(state) != RED), minlength=len(self.lines))
+        not_red = np.bincount(
+            self.line_of_link, weights=(np.asarray(state) != RED), minlength=len(self.lines)
+        )
         return not_red == 0
 
     def update(self, frame: Frame, length: np.ndarray, width: np.ndarray, learned: np.ndarray) -> None:
@@ -303,7 +309,9 @@ class ClosedLoopMonitor:
 
         if self._n_samples + a > self.max_samples:
             if not self.truncated:
-                log.warning("feature samples capped at %d rows; later steps are not sampled", self.max_samples)
+                log.warning(
+                    "feature samples capped at %d rows; later steps are not sampled", self.max_samples
+                )
             self.truncated = True
             return
         has = prev_idx >= 0
@@ -391,7 +399,10 @@ class ClosedLoopMonitor:
             }
             for name in ("collisions", "offroad_events", "red_light_violations"):
                 r = rate_per_1000_vkm(getattr(c, name), vkm)
-                block["per_1000_vkm"][name] = {"value": round(r.value, 9) if r.valid else None, "valid": r.valid}
+                block["per_1000_vkm"][name] = {
+                    "value": round(r.value, 9) if r.valid else None,
+                    "valid": r.valid,
+                }
             out[g] = block
         out["features"] = {
             "file": "features.npz",
@@ -441,45 +452,7 @@ def load_features(path: str | Path) -> dict[str, np.ndarray]:
 
 
 def run_with_monitor(cfg) -> dict:
-    """Run `Loop(cfg)` with the monitor on; `monitor.json` and `features.npz` land in `cfg.out`.
+    """Run `Loop(cfg)` with the monitor on; `monitor.json` and `features.npz` land in `cfg.out`."""
+    from bridge.loop import Loop
 
-    When bridge/loop.py uses the monitor itself (it imports `ClosedLoopMonitor`) this is
-    `Loop(replace(cfg, monitor=True)).run()`. Until then the monitor is attached here by wrapping
-    the loop's Observer (learned = the selector's choice when the policy drives; vehicles released
-    at their route's end still count as learned). Returns the summary dict.
-    """
-    from bridge import loop as loop_mod
-
-    has_field = "monitor" in {f.name for f in dataclasses.fields(cfg)}
-    if getattr(loop_mod, "ClosedLoopMonitor", None) is not None:
-        return loop_mod.Loop(dataclasses.replace(cfg, monitor=True) if has_field else cfg).run()
-
-    lp = loop_mod.Loop(cfg)
-    base = loop_mod.Observer
-    held: dict[str, ClosedLoopMonitor] = {}
-    drives = bool(lp.policy.drives)
-
-    class _MonitoredObserver(base):  # type: ignore[misc, valid-type]
-        def __init__(self, api, map_, t_history, dt):
-            super().__init__(api, map_, t_history, dt)
-            held["m"] = ClosedLoopMonitor(map_, self.signals, dt=dt)
-            self._chosen: dict[str, bool] = {}
-
-        def read(self):
-            frame = super().read()
-            t, ch = self.table, self._chosen
-            for vid, s in zip(frame.ids, frame.slot):
-                if vid not in ch:
-                    ch[vid] = drives and lp.selector.chooses(vid, t.vtype[s], t.vclass[s])
-            learned = np.fromiter((ch[v] for v in frame.ids), bool, len(frame.ids))
-            held["m"].update(frame, t.length[frame.slot], t.width[frame.slot], learned)
-            return frame
-
-    loop_mod.Observer = _MonitoredObserver
-    try:
-        summary = lp.run()
-    finally:
-        loop_mod.Observer = base
-    if "m" in held:
-        held["m"].save(lp.out)
-    return summary
+    return Loop(dataclasses.replace(cfg, monitor=True)).run()

@@ -100,7 +100,7 @@ class TSDiTPolicy(Policy):
             raise InputError(str(checkpoint), str(e).split(": ", 1)[-1]) from None
         self.model.eval()
         self.checkpoint = str(checkpoint)
-        self.step_s = float(self.model.config.dt)
+        self.step_s = float(self.model.cfg.dt)
 
     def plan(self, scene: SceneTensors, seed: int) -> Plan:
         rows = torch.nonzero(scene.predicted).flatten()

@@ -382,3 +382,25 @@ def _cmd_record(args) -> int:
     )  # fmt: skip
     record(opts)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m bridge.record SCENARIO... --out DIR ...` (the same as `tsdit-sumo record`)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m bridge.record")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True)
+    register(sub)
+    args = parser.parse_args(["record", *(sys.argv[1:] if argv is None else argv)])
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(levelname)s %(name)s: %(message)s")  # fmt: skip
+    try:
+        return args.func(args)
+    except InputError as e:
+        log.error("%s", e)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

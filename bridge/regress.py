@@ -101,7 +101,11 @@ class Suite:
 
 def _int_list(src: str, key: str, value) -> list[int]:
     value = [value] if isinstance(value, int) and not isinstance(value, bool) else value
-    if not isinstance(value, list) or not value or not all(isinstance(v, int) and not isinstance(v, bool) for v in value):
+    if (
+        not isinstance(value, list)
+        or not value
+        or not all(isinstance(v, int) and not isinstance(v, bool) for v in value)
+    ):
         raise InputError(src, f"'{key}' must be an integer or a non-empty list of integers")
     return value
 
@@ -241,7 +245,11 @@ def _run_local(cases, out: Path, jobs: int, fn: Callable) -> dict[str, dict]:
             try:
                 results[c.name] = pool.submit(_guarded, fn, c, str(out / c.name)).result()
             except cf.process.BrokenProcessPool:
-                results[c.name] = {"ok": False, "error": "the worker process died (no result)", "wall_s": None}
+                results[c.name] = {
+                    "ok": False,
+                    "error": "the worker process died (no result)",
+                    "wall_s": None,
+                }
     return results
 
 
@@ -320,8 +328,11 @@ def make_baseline(suite: Suite, results: dict[str, dict]) -> dict:
     return {
         "format": BASELINE_FORMAT,
         "suite": suite.name,
-        "cases": {c.name: {m: lookup(results[c.name], m) for m in suite.metrics}
-                  for c in suite.cases if results[c.name]["ok"]},  # fmt: skip
+        "cases": {
+            c.name: {m: lookup(results[c.name], m) for m in suite.metrics}
+            for c in suite.cases
+            if results[c.name]["ok"]
+        },  # fmt: skip
     }
 
 
@@ -350,7 +361,9 @@ def plot_report(path: Path, suite: Suite, report: dict) -> None:
 
     names = list(report["cases"])
     mets = list(suite.metrics)
-    fig, axes = plt.subplots(len(mets), 1, figsize=(max(6, 0.6 * len(names) + 2), 2.4 * len(mets)), squeeze=False)
+    fig, axes = plt.subplots(
+        len(mets), 1, figsize=(max(6, 0.6 * len(names) + 2), 2.4 * len(mets)), squeeze=False
+    )
     x = np.arange(len(names))
     for ax, m in zip(axes[:, 0], mets):
         vals = [report["cases"][n]["metrics"][m] for n in names]
@@ -418,9 +431,12 @@ def regress(
         "regressions": cmp["regressions"],
         "tolerances": {m: dataclasses.asdict(t) for m, t in suite.metrics.items()},
         "cases": cmp["cases"],
-        "timing": {"wall_s": round(wall, 3),
-                   "cases_wall_s": {n: None if r.get("wall_s") is None else round(r["wall_s"], 3)
-                                    for n, r in results.items()}},  # fmt: skip
+        "timing": {
+            "wall_s": round(wall, 3),
+            "cases_wall_s": {
+                n: None if r.get("wall_s") is None else round(r["wall_s"], 3) for n, r in results.items()
+            },
+        },  # fmt: skip
     }
     write_json_atomic(out / "report.json", report)
     write_markdown(out / "report.md", suite, report)

@@ -51,18 +51,25 @@ class Surroundings:
 
 
 def read_surroundings(api, ids: list[str], speed_of: dict[str, float], speed: np.ndarray,
-                      decel: np.ndarray) -> Surroundings:  # fmt: skip
-    """One getLeader, getJunctionFoes and getNextTLS per vehicle."""
+                      decel: np.ndarray, to_lane_end: np.ndarray) -> Surroundings:  # fmt: skip
+    """One getLeader per vehicle; getJunctionFoes and getNextTLS for those near the end of their lane.
+
+    `to_lane_end` [n] (m) is the distance to the end of the current lane; a junction (its foes and
+    its signal) can only be reached within the look-ahead when that is short.
+    """
     v = api.vehicle
     n = len(ids)
     gap = np.full(n, np.inf)
     lspeed = np.zeros(n)
     stop = np.full(n, np.inf)
     for i, vid in enumerate(ids):
-        leader = v.getLeader(vid, max(30.0, LOOKAHEAD_S * float(speed[i])))
+        reach = max(30.0, LOOKAHEAD_S * float(speed[i]))
+        leader = v.getLeader(vid, reach)
         if leader and leader[0]:
             gap[i] = leader[1]
             lspeed[i] = speed_of.get(leader[0], 0.0)
+        if to_lane_end[i] > max(reach, JUNCTION_LOOKAHEAD_M):
+            continue
         for foe in v.getJunctionFoes(vid, JUNCTION_LOOKAHEAD_M):
             foe_id, ego_dist, foe_dist, _ego_exit, _foe_exit, _el, _fl, ego_yields, _foe_yields = foe
             foe_speed = speed_of.get(foe_id, 0.0)

@@ -87,6 +87,7 @@ def write_shard(path: str | Path, dt: float, **arrays: np.ndarray) -> dict:
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
     with os.fdopen(fd, "wb") as f:
         _savez_fixed(f, {"dt": np.float64(dt), **out})
+    os.chmod(tmp, 0o644)  # mkstemp creates 0600; shards are shared data
     os.replace(tmp, path)
     w, a = out["agent_state"].shape[:2]
     return {"file": path.name, "windows": int(w), "agents": int(a), "lanes": int(out["lane_xy"].shape[0]),
@@ -159,6 +160,7 @@ def write_manifest(folder: str | Path, manifest: dict) -> Path:
     with os.fdopen(fd, "w") as f:
         json.dump(manifest, f, indent=2, sort_keys=True)
         f.write("\n")
+    os.chmod(tmp, 0o644)
     path = folder / "manifest.json"
     os.replace(tmp, path)
     return path

@@ -1,0 +1,249 @@
+"""`tsdit-sumo bench` / `tools/bench.py`: what each phase of the loop costs, against native SUMO.
+
+Scenarios are built with SUMO's own tools (netgenerate, randomTrips.py), seeded, and cached:
+a signalised grid with about 100, 500 and 2,000 vehicles inserted at once at random positions, so
+the count holds steady while the bench measures. For each case the bench runs the native SUMO
+step alone, then the learned loop (read, tensorize, infer, write, sumo) and reports medians and
+spreads in milliseconds per step. The JSON keys are stable from commit to commit:
+
+{"machine", "torch_threads", "model": {...}, "cases": [{"vehicles", "lanes", "replan_every",
+ "native_ms", "learned_ms": {"read", "tensorize", "infer", "write", "sumo", "total"},
+ "spread_ms": {...}, "realtime_factor", "rss_mb", ...}], "generate": [{"agents", "sampling_steps",
+ "ms"}], "world_vs_agent_centric": {"agents", "world_ms", "agent_ms", "speedup"}}
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bridge.network import default_cache_dir
+from bridge.session import SessionOptions, SumoSession, sumo_environment, sumo_home
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchCase:
+    """One benchmark scenario.
+
+    Attributes:
+        vehicles: vehicles inserted at t=0 (held at once during the measured steps).
+        grid: junctions per side of the signalised grid.
+        replan_every: model call every K steps.
+    """
+
+    vehicles: int
+    grid: int = 10
+    replan_every: int = 1
+
+
+def _run(cmd: list[str], cwd: Path) -> None:
+    subprocess.run(cmd, cwd=cwd, check=True, capture_output=True, env={**os.environ, **sumo_environment()})
+
+
+def build_scenario(case: BenchCase, cache: Path | None = None, seed: int = 1) -> Path:
+    """A grid of `case.grid`^2 junctions (200 m blocks, 2 lanes, signals) with `case.vehicles` at t=0."""
+    root = (cache or default_cache_dir()) / "bench" / f"grid{case.grid}-v{case.vehicles}-s{seed}"
+    cfg = root / "bench.sumocfg"
+    if cfg.is_file():
+        return cfg
+    root.mkdir(parents=True, exist_ok=True)
+    bin_ = sumo_home() / "bin"
+    _run([str(bin_ / "netgenerate"), "--grid", "--grid.number", str(case.grid), "--grid.length", "200",
+          "--default.lanenumber", "2", "--tls.guess", "true", "--no-turnarounds", "true",
+          "--seed", str(seed), "-o", "bench.net.xml", "--no-warnings", "true"], root)  # fmt: skip
+    _run([sys.executable, str(sumo_home() / "tools" / "randomTrips.py"), "-n", "bench.net.xml",
+          "-o", "bench.trips.xml", "-r", "bench.rou.xml", "--seed", str(seed), "-b", "0", "-e", "1",
+          "-p", f"{1.0 / case.vehicles:.8f}", "--min-distance", "1500", "--validate",
+          "--trip-attributes", 'departPos="random" departLane="random" departSpeed="0"'], root)  # fmt: skip
+    cfg.write_text(
+        "<configuration>\n  <input><net-file value=\"bench.net.xml\"/><route-files value=\"bench.rou.xml\"/></input>\n"
+        "  <time><begin value=\"0\"/><step-length value=\"0.1\"/></time>\n</configuration>\n"
+    )
+    return cfg
+
+
+def _rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def native_ms(cfg: Path, warmup: int, steps: int) -> tuple[float, float, int, int]:
+    """Median and spread (IQR) of SUMO's own step (ms), mean vehicles, and lanes, with no bridge."""
+    with SumoSession(SessionOptions(config=cfg, out_dir=None)) as sim:
+        for _ in range(warmup):
+            sim.step()
+        times, counts = [], []
+        for _ in range(steps):
+            t = time.perf_counter()
+            sim.step()
+            times.append(time.perf_counter() - t)
+            counts.append(sim.api.vehicle.getIDCount())
+        lanes = sim.api.lane.getIDCount()
+    q = np.percentile(np.asarray(times) * 1e3, [25, 50, 75])
+    return float(q[1]), float(q[2] - q[0]), int(np.mean(counts)), int(lanes)
+
+
+def learned_ms(cfg: Path, policy, replan_every: int, warmup: int, steps: int, seed: int = 0) -> dict:
+    """Per-phase medians (ms per step) of the learned loop, measured after `warmup` steps."""
+    from bridge.config import RunConfig
+    from bridge.loop import PHASES, Loop
+
+    run_cfg = RunConfig(scenario=str(cfg), policy=policy.name, learned="all", steps=warmup + steps,
+                        replan_every=replan_every, out=str(cfg.parent / "out"), fcd=False, progress=False,
+                        seed=seed, monitor=False)  # fmt: skip
+    loop = Loop(run_cfg, policy=policy)
+    loop.run()
+    ring = loop.stats.ring[warmup : warmup + steps] * 1e3  # [steps, phases + 1]
+    med = np.median(ring, axis=0)
+    iqr = np.percentile(ring, 75, axis=0) - np.percentile(ring, 25, axis=0)
+    names = (*PHASES, "total")
+    return {"median": dict(zip(names, np.round(med, 3).tolist())), "iqr": dict(zip(names, np.round(iqr, 3).tolist())),
+            "learned_vehicle_steps": loop.stats.learned_vehicle_steps}  # fmt: skip
+
+
+def _model_and_policy(checkpoint: str | None):
+    from bridge.policies import TSDiTPolicy, default_checkpoint
+
+    path = Path(checkpoint) if checkpoint else default_checkpoint()
+    if path.is_file():
+        return TSDiTPolicy(path), str(path)
+    # No trained checkpoint: time a freshly initialised tsdit-s (speed does not depend on the weights).
+    from model.config import PRESETS
+    from model.tsdit import TSDiT
+
+    policy = TSDiTPolicy.__new__(TSDiTPolicy)
+    policy.model, policy.extra, policy.checkpoint = TSDiT(PRESETS["tsdit-s"]).eval(), {}, None
+    policy.step_s = float(policy.model.cfg.dt)
+    return policy, None
+
+
+def synthetic_scene(agents: int, lanes: int, seed: int = 0):
+    """A random scene of `agents` vehicles on `lanes` straight lane pieces (for generate timing)."""
+    from model.scene import LANE_ATTR_DIM, SceneTensors
+
+    g = np.random.default_rng(seed)
+    side = 40.0 * np.sqrt(max(agents, lanes) / 4.0)
+    xy = g.uniform(-side, side, (agents, 2))
+    yaw = g.uniform(-np.pi, np.pi, agents)
+    speed = g.uniform(0, 15, agents)
+    t = np.arange(-10, 1) * 0.1
+    hist_xy = xy[:, None] + (speed[:, None] * t)[..., None] * np.stack([np.cos(yaw), np.sin(yaw)], -1)[:, None]
+    state = np.concatenate([hist_xy, np.broadcast_to(yaw[:, None, None], (agents, 11, 1)),
+                            np.broadcast_to(speed[:, None, None], (agents, 11, 1))], -1)  # fmt: skip
+    start = g.uniform(-side, side, (lanes, 2))
+    ang = g.uniform(-np.pi, np.pi, lanes)
+    pts = start[:, None] + (np.arange(16) * 2.0)[None, :, None] * np.stack([np.cos(ang), np.sin(ang)], -1)[:, None]
+    attr = np.zeros((lanes, LANE_ATTR_DIM), np.float32)
+    attr[:, 0] = 1
+    return SceneTensors.from_numpy(
+        agent_state=state, agent_valid=np.ones((agents, 11), bool), agent_size=np.tile([4.5, 1.9], (agents, 1)),
+        agent_type=np.zeros(agents, np.int64), predicted=np.ones(agents, bool), lane_xy=pts,
+        lane_valid=np.ones((lanes, 16), bool), lane_attr=attr, signal_xy=np.zeros((0, 2)),
+        signal_state=np.zeros((0, 11), np.int64), signal_valid=np.zeros(0, bool), origin=np.zeros(2),
+    )  # fmt: skip
+
+
+def time_call(fn, repeats: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return float(np.median(times) * 1e3)
+
+
+def bench_generate(model, sizes: list[int], repeats: int) -> list[dict]:
+    out = []
+    for a in sizes:
+        scene = synthetic_scene(a, lanes=4 * a)
+        gen = torch.Generator().manual_seed(0)
+        ms = time_call(lambda s=scene, g=gen: model.generate(s, num_samples=1, generator=g), repeats)
+        out.append({"agents": a, "lanes": 4 * a, "sampling_steps": int(model.cfg.sampling_steps), "ms": round(ms, 3)})
+    return out
+
+
+def bench_world_vs_agent(model, agents: int, repeats: int) -> dict:
+    from model.agent_centric import agent_centric_generate
+
+    scene = synthetic_scene(agents, lanes=4 * agents)
+    world = time_call(lambda: model.generate(scene, num_samples=1, generator=torch.Generator().manual_seed(0)), repeats)
+    agent = time_call(lambda: agent_centric_generate(model, scene, generator=torch.Generator().manual_seed(0)), 1)
+    return {"agents": agents, "world_ms": round(world, 3), "agent_ms": round(agent, 3), "speedup": round(agent / world, 2)}
+
+
+def run_bench(quick: bool = False, checkpoint: str | None = None, threads: int | None = None,
+              cases: list[BenchCase] | None = None) -> dict:  # fmt: skip
+    if threads:
+        torch.set_num_threads(threads)
+    policy, ck = _model_and_policy(checkpoint)
+    model = policy.model
+    warmup, steps = (10, 20) if quick else (30, 100)
+    if cases is None:
+        sizes = (100, 500) if quick else (100, 500, 2000)
+        cases = [BenchCase(v) for v in sizes] + [BenchCase(500, replan_every=5)]
+        if not quick:
+            cases.append(BenchCase(500, grid=32))  # about 10x the lanes, same vehicles
+    result = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
+              "torch_threads": torch.get_num_threads(), "quick": quick,
+              "model": {"checkpoint": ck, "preset_params": model.num_parameters(),
+                        "sampling_steps": int(model.cfg.sampling_steps)},
+              "cases": []}  # fmt: skip
+    for case in cases:
+        cfg = build_scenario(case)
+        nat, nat_iqr, count, lanes = native_ms(cfg, warmup, steps)
+        lm = learned_ms(cfg, policy, case.replan_every, warmup, steps)
+        total = lm["median"]["total"]
+        result["cases"].append({
+            "vehicles": count, "inserted": case.vehicles, "grid": case.grid, "lanes": lanes,
+            "replan_every": case.replan_every, "native_ms": round(nat, 3), "native_iqr_ms": round(nat_iqr, 3),
+            "learned_ms": lm["median"], "spread_ms": lm["iqr"],
+            "bridge_overhead_ms": round(lm["median"]["read"] + lm["median"]["tensorize"] + lm["median"]["write"], 3),
+            "realtime_factor": round(100.0 / total, 3) if total else None, "rss_mb": round(_rss_mb(), 1),
+        })  # fmt: skip
+        log.info("case %s: %s", case, result["cases"][-1])
+    reps = 3 if quick else 7
+    result["generate"] = bench_generate(model, [100, 500] if quick else [100, 500, 2000], reps)
+    result["world_vs_agent_centric"] = bench_world_vs_agent(model, 50 if quick else 200, reps)
+    return result
+
+
+def register(sub) -> None:
+    p = sub.add_parser("bench", help="time every phase of the loop against native SUMO (JSON)")
+    p.add_argument("--quick", action="store_true", help="small cases, under a minute")
+    p.add_argument("--checkpoint", help="model checkpoint (default: the bundled one)")
+    p.add_argument("--threads", type=int, help="torch threads")
+    p.add_argument("--out", help="also write the JSON here")
+    p.set_defaults(func=_cmd)
+
+
+def _cmd(args) -> int:
+    result = run_bench(args.quick, args.checkpoint, args.threads)
+    text = json.dumps(result, indent=2)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(text + "\n")
+    sys.stdout.write(text + "\n")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="bench")
+    sub = parser.add_subparsers(dest="command")
+    register(sub)
+    args = parser.parse_args(["bench", *(argv if argv is not None else sys.argv[1:])])
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    return args.func(args)

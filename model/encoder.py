@@ -1,0 +1,347 @@
+"""Scene encoder: Embedding Block, Other Agent Former, HD Map Former (paper, "Approach").
+
+Every tensor here is batched (`B` leading) and already re-centred by `model.tsdit` (positions
+relative to a per-scene reference point, in float32). Absolute positions never enter a token: agent
+tokens see only pose features without position (cos/sin yaw, speed), size, type and motion history
+differences; lane tokens see points relative to their own centroid; signal tokens see their states.
+Where things are relative to each other enters through `layers.relative_features()` in every
+attention (see `Neighbours`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from torch import nn
+
+from model.config import ModelConfig
+from model.layers import (
+    MLP,
+    AttentionBlock,
+    gather_rows,
+    knn_indices,
+    relative_features,
+)
+from model.scene import LANE_ATTR_DIM, LANE_ATTR_SPEED, LANE_ATTR_WIDTH, NUM_AGENT_TYPES, NUM_SIGNAL_STATES
+
+HIST_FEATS = 7  # per history step: dx, dy, dyaw, dspeed, offset x, offset y (agent frame), valid
+
+
+@dataclasses.dataclass(frozen=True)
+class Neighbours:
+    """Who attends to whom, computed once per forward (geometry only, no parameters).
+
+    Attributes:
+        xy: [B, A, 2] f32, m, current position of each agent (re-centred scene frame).
+        yaw: [B, A] f32, rad, current yaw.
+        valid: [B, A] bool, agent valid at the current step.
+        predicted: [B, A] bool, agent valid and predicted.
+        agent_idx / agent_mask / agent_rel / agent_pred: [B, A, Ka] i64 / bool / [.., REL_DIM] f32 /
+            bool: the nearest agents (itself included), whether each is valid, their relative
+            geometry, whether each is predicted.
+        lane_idx / lane_mask / lane_rel: [B, A, Kl] nearest lane pieces by centroid (Kl may be 0).
+        signal_idx / signal_mask / signal_rel: [B, A, Ks] nearest signals (Ks may be 0).
+    """
+
+    xy: torch.Tensor  # [B, A, 2]
+    yaw: torch.Tensor  # [B, A]
+    valid: torch.Tensor  # [B, A]
+    predicted: torch.Tensor  # [B, A]
+    agent_idx: torch.Tensor  # [B, A, Ka]
+    agent_mask: torch.Tensor  # [B, A, Ka]
+    agent_rel: torch.Tensor  # [B, A, Ka, R]
+    agent_pred: torch.Tensor  # [B, A, Ka]
+    lane_idx: torch.Tensor  # [B, A, Kl]
+    lane_mask: torch.Tensor  # [B, A, Kl]
+    lane_rel: torch.Tensor  # [B, A, Kl, R]
+    signal_idx: torch.Tensor  # [B, A, Ks]
+    signal_mask: torch.Tensor  # [B, A, Ks]
+    signal_rel: torch.Tensor  # [B, A, Ks, R]
+
+
+def lane_geometry(lane_xy: torch.Tensor, lane_valid: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """Centroid [B, L, 2], unit direction first->last valid point [B, L, 2] (0 if degenerate) and
+    piece validity [B, L] of every lane piece (lane_xy [B, L, P, 2], lane_valid [B, L, P])."""
+    w = lane_valid.to(lane_xy.dtype)[..., None]  # [B, L, P, 1]
+    n = w.sum(2)  # [B, L, 1]
+    centroid = (lane_xy * w).sum(2) / n.clamp(min=1)  # [B, L, 2]
+    piece_valid = lane_valid.any(-1)  # [B, L]
+    p = lane_valid.shape[-1]
+    if p == 0:
+        return centroid, torch.zeros_like(centroid), piece_valid
+    first = lane_valid.int().argmax(-1)  # [B, L]
+    last = p - 1 - lane_valid.flip(-1).int().argmax(-1)  # [B, L]
+    start = torch.gather(lane_xy, 2, first[..., None, None].expand(*first.shape, 1, 2))[:, :, 0]  # [B, L, 2]
+    end = torch.gather(lane_xy, 2, last[..., None, None].expand(*last.shape, 1, 2))[:, :, 0]  # [B, L, 2]
+    d = end - start  # [B, L, 2]
+    norm = d.norm(dim=-1, keepdim=True)  # [B, L, 1]
+    direction = torch.where(norm > 1e-3, d / norm.clamp(min=1e-3), torch.zeros_like(d))  # [B, L, 2]
+    return centroid, direction, piece_valid
+
+
+def build_neighbours(
+    cfg: ModelConfig,
+    agent_state: torch.Tensor,  # [B, A, T, 4] re-centred
+    agent_valid: torch.Tensor,  # [B, A, T]
+    predicted: torch.Tensor,  # [B, A]
+    lane_centroid: torch.Tensor | None,  # [B, L, 2]
+    lane_dir: torch.Tensor | None,  # [B, L, 2]
+    lane_piece_valid: torch.Tensor | None,  # [B, L]
+    signal_xy: torch.Tensor | None,  # [B, S, 2]
+    signal_valid: torch.Tensor | None,  # [B, S]
+) -> Neighbours:
+    """Nearest agents, lanes and signals of every agent at the current step, with their geometry."""
+    xy = agent_state[:, :, -1, :2]  # [B, A, 2]
+    yaw = agent_state[:, :, -1, 2]  # [B, A]
+    valid = agent_valid[:, :, -1]  # [B, A]
+    pred = predicted & valid  # [B, A]
+    s = cfg.rel_scale_m
+    a_idx, a_mask = knn_indices(xy, valid, xy, valid, cfg.k_agents, cfg.knn_chunk)  # [B, A, Ka] x2
+    a_xy = gather_rows(xy, a_idx)  # [B, A, Ka, 2]
+    a_dir = gather_rows(torch.stack([torch.cos(yaw), torch.sin(yaw)], -1), a_idx)  # [B, A, Ka, 2]
+    a_rel = relative_features(xy, yaw, a_xy, a_dir, s)  # [B, A, Ka, R]
+    a_pred = gather_rows(pred, a_idx) & a_mask  # [B, A, Ka]
+
+    def empty() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        z = torch.zeros(*xy.shape[:2], 0, dtype=torch.long, device=xy.device)  # [B, A, 0]
+        return z, z.bool(), torch.zeros(*z.shape, a_rel.shape[-1], device=xy.device)
+
+    if lane_centroid is not None:
+        l_idx, l_mask = knn_indices(xy, valid, lane_centroid, lane_piece_valid, cfg.k_lanes, cfg.knn_chunk)
+        l_rel = relative_features(xy, yaw, gather_rows(lane_centroid, l_idx), gather_rows(lane_dir, l_idx), s)
+    else:
+        l_idx, l_mask, l_rel = empty()
+    if signal_xy is not None:
+        s_idx, s_mask = knn_indices(xy, valid, signal_xy, signal_valid, cfg.k_signals, cfg.knn_chunk)
+        s_rel = relative_features(xy, yaw, gather_rows(signal_xy, s_idx), None, s)  # [B, A, Ks, R]
+    else:
+        s_idx, s_mask, s_rel = empty()
+    return Neighbours(xy, yaw, valid, pred, a_idx, a_mask, a_rel, a_pred, l_idx, l_mask, l_rel,
+                      s_idx, s_mask, s_rel)  # fmt: skip
+
+
+def history_features(
+    agent_state: torch.Tensor,  # [B, A, T, 4]
+    agent_valid: torch.Tensor,  # [B, A, T]
+    delta_scale: float,
+    speed_scale: float,
+) -> torch.Tensor:
+    """Motion-history differences in each agent's current frame -> [B, A, T-1, HIST_FEATS], 0 where
+    a step pair is missing."""
+    cur = agent_state[:, :, -1]  # [B, A, 4]
+    c, s = torch.cos(cur[..., 2])[..., None], torch.sin(cur[..., 2])[..., None]  # [B, A, 1] x2
+    d = agent_state[:, :, 1:] - agent_state[:, :, :-1]  # [B, A, T-1, 4]
+    off = agent_state[:, :, 1:, :2] - cur[:, :, None, :2]  # [B, A, T-1, 2]
+    pair = (agent_valid[:, :, 1:] & agent_valid[:, :, :-1]).to(d.dtype)  # [B, A, T-1]
+    here = agent_valid[:, :, 1:].to(d.dtype)  # [B, A, T-1]
+    dx = (c * d[..., 0] + s * d[..., 1]) / delta_scale  # [B, A, T-1]
+    dy = (-s * d[..., 0] + c * d[..., 1]) / delta_scale  # [B, A, T-1]
+    dyaw = torch.atan2(torch.sin(d[..., 2]), torch.cos(d[..., 2]))  # [B, A, T-1] wrapped
+    dspeed = d[..., 3] / speed_scale * 10.0  # [B, A, T-1]
+    ox = (c * off[..., 0] + s * off[..., 1]) / (10 * delta_scale)  # [B, A, T-1]
+    oy = (-s * off[..., 0] + c * off[..., 1]) / (10 * delta_scale)  # [B, A, T-1]
+    f = torch.stack([dx * pair, dy * pair, dyaw * pair, dspeed * pair, ox * here, oy * here, pair], -1)
+    return f  # [B, A, T-1, HIST_FEATS]
+
+
+class EmbeddingBlock(nn.Module):
+    """Pose embedding + feature embedding -> concat -> LayerNorm -> ReLU, plus a GRU over history."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        d = cfg.d_model
+        self.enabled = cfg.use_embedding_block
+        n_pose, n_feat = 3, 2 + NUM_AGENT_TYPES
+        if self.enabled:
+            self.pose = MLP(n_pose, d, d // 2)
+            self.feat = MLP(n_feat, d, d - d // 2)
+            self.norm = nn.LayerNorm(d)
+            self.temporal = nn.GRU(HIST_FEATS, d, batch_first=True)
+            self.temporal_out = nn.Linear(d, d)
+        else:
+            self.linear = nn.Linear(n_pose + n_feat + HIST_FEATS * (cfg.t_history - 1), d)
+
+    def forward(
+        self,
+        agent_state: torch.Tensor,  # [B, A, T, 4]
+        agent_valid: torch.Tensor,  # [B, A, T]
+        agent_size: torch.Tensor,  # [B, A, 2]
+        agent_type: torch.Tensor,  # [B, A]
+        delta_scale: float,
+        speed_scale: float,
+    ) -> torch.Tensor:
+        b, a, t, _ = agent_state.shape
+        cur = agent_state[:, :, -1]  # [B, A, 4]
+        pose = torch.stack([torch.cos(cur[..., 2]), torch.sin(cur[..., 2]), cur[..., 3] / speed_scale], -1)
+        onehot = nn.functional.one_hot(agent_type.clamp(0, NUM_AGENT_TYPES - 1), NUM_AGENT_TYPES)  # [B, A, 5]
+        feat = torch.cat(
+            [agent_size / agent_size.new_tensor([5.0, 2.0]), onehot.to(pose.dtype)], -1
+        )  # [B, A, 7]
+        hist = history_features(agent_state, agent_valid, delta_scale, speed_scale)  # [B, A, T-1, F]
+        if not self.enabled:
+            return self.linear(
+                torch.cat([pose, feat, hist.reshape(b, a, (t - 1) * HIST_FEATS)], -1)
+            )  # [B, A, D]
+        x = torch.relu(self.norm(torch.cat([self.pose(pose), self.feat(feat)], -1)))  # [B, A, D]
+        if b * a == 0:
+            return x  # [B, 0, D]
+        _, h = self.temporal(hist.reshape(b * a, t - 1, HIST_FEATS))  # h: [1, B*A, D]
+        return x + self.temporal_out(h[0].view(b, a, x.shape[-1]))  # [B, A, D]
+
+
+class LaneEncoder(nn.Module):
+    """PointNet-style polyline encoder: points relative to the piece's centroid -> MLP -> masked max
+    over P, with the lane attributes -> one token per lane piece."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        dp = cfg.d_lane_point
+        self.point = MLP(3, dp, dp)
+        self.out = MLP(dp + LANE_ATTR_DIM, cfg.d_model, cfg.d_model)
+
+    def forward(
+        self,
+        lane_xy: torch.Tensor,  # [U, P, 2]
+        lane_valid: torch.Tensor,  # [U, P]
+        lane_attr: torch.Tensor,  # [U, LANE_ATTR_DIM]
+        centroid: torch.Tensor,  # [U, 2]
+    ) -> torch.Tensor:
+        rel = (lane_xy - centroid[:, None]) / 10.0  # [U, P, 2]
+        pts = torch.cat([rel, lane_valid[..., None].to(rel.dtype)], -1)  # [U, P, 3]
+        f = self.point(pts)  # [U, P, dp]
+        f = f.masked_fill(~lane_valid[..., None], torch.finfo(f.dtype).min).amax(1)  # [U, dp]
+        f = torch.where(lane_valid.any(-1, keepdim=True), f, torch.zeros_like(f))  # [U, dp]
+        scale = torch.ones(LANE_ATTR_DIM, dtype=lane_attr.dtype, device=lane_attr.device)  # [Dl]
+        scale[LANE_ATTR_SPEED], scale[LANE_ATTR_WIDTH] = 30.0, 4.0
+        return self.out(torch.cat([f, lane_attr / scale], -1))  # [U, D]
+
+
+class SignalEncoder(nn.Module):
+    """Signal token: one-hot state over the history -> MLP (position enters as relative geometry)."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.mlp = MLP(NUM_SIGNAL_STATES * cfg.t_history, cfg.d_model, cfg.d_model)
+
+    def forward(self, signal_state: torch.Tensor) -> torch.Tensor:  # [B, S, T] -> [B, S, D]
+        b, s, t = signal_state.shape
+        onehot = nn.functional.one_hot(signal_state.clamp(0, NUM_SIGNAL_STATES - 1), NUM_SIGNAL_STATES)
+        return self.mlp(onehot.float().reshape(b, s, t * NUM_SIGNAL_STATES))  # [B, S, D]
+
+
+class OtherAgentFormer(nn.Module):
+    """Self-attention over predicted neighbours, then cross-attention to the other (non-predicted)
+    neighbours, residual; both over each agent's k nearest agents."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.self_blocks = nn.ModuleList(
+            AttentionBlock(cfg.d_model, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.n_agent_layers)
+        )
+        self.cross_blocks = nn.ModuleList(
+            AttentionBlock(cfg.d_model, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.n_agent_layers)
+        )
+
+    def forward(self, x: torch.Tensor, nb: Neighbours) -> torch.Tensor:  # [B, A, D] -> [B, A, D]
+        m_pred = nb.agent_mask & nb.agent_pred  # [B, A, Ka]
+        m_other = nb.agent_mask & ~nb.agent_pred  # [B, A, Ka]
+        for sa, ca in zip(self.self_blocks, self.cross_blocks):
+            x = sa(x, x, nb.agent_idx, m_pred, nb.agent_rel)  # [B, A, D]
+            x = ca(x, x, nb.agent_idx, m_other, nb.agent_rel)  # [B, A, D]
+        return x
+
+
+class MapFormer(nn.Module):
+    """Agent self-attention, cross-attention to lane tokens and to signal tokens, output projection,
+    residual."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        d, h, r, n = cfg.d_model, cfg.heads, cfg.mlp_ratio, cfg.n_map_layers
+        self.lanes = LaneEncoder(cfg)
+        self.signals = SignalEncoder(cfg)
+        self.self_blocks = nn.ModuleList(AttentionBlock(d, h, r) for _ in range(n))
+        self.lane_blocks = nn.ModuleList(AttentionBlock(d, h, r) for _ in range(n))
+        self.signal_blocks = nn.ModuleList(AttentionBlock(d, h, r) for _ in range(n))
+        self.out_norm = nn.LayerNorm(d)
+        self.out = nn.Linear(d, d)
+
+    def lane_tokens(
+        self,
+        lane_xy: torch.Tensor,  # [B, L, P, 2]
+        lane_valid: torch.Tensor,  # [B, L, P]
+        lane_attr: torch.Tensor,  # [B, L, Dl]
+        centroid: torch.Tensor,  # [B, L, 2]
+        nb: Neighbours,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Encode only the lane pieces some agent attends to (their union) -> tokens [1, U, D] and
+        indices [B, A, Kl] into them (masked slots point at token 0)."""
+        b, lanes, p, _ = lane_xy.shape
+        d = self.out.in_features
+        flat = nb.lane_idx + torch.arange(b, device=lane_xy.device)[:, None, None] * lanes  # [B, A, Kl]
+        used = flat[nb.lane_mask]  # [M]
+        if used.numel() == 0:
+            return lane_xy.new_zeros(1, 1, d), torch.zeros_like(flat)
+        uniq, inv = torch.unique(used, return_inverse=True)  # [U], [M]
+        tok = self.lanes(
+            lane_xy.reshape(b * lanes, p, 2)[uniq],
+            lane_valid.reshape(b * lanes, p)[uniq],
+            lane_attr.reshape(b * lanes, lane_attr.shape[-1])[uniq],
+            centroid.reshape(b * lanes, 2)[uniq],
+        )  # [U, D]
+        where = torch.zeros_like(flat)  # [B, A, Kl]
+        where[nb.lane_mask] = inv
+        return tok[None], where  # [1, U, D], [B, A, Kl]
+
+    def forward(
+        self,
+        x: torch.Tensor,  # [B, A, D]
+        lane_tok: torch.Tensor,  # [1, U, D]
+        lane_where: torch.Tensor,  # [B, A, Kl] indices into lane_tok
+        signal_tok: torch.Tensor,  # [B, S, D]
+        nb: Neighbours,
+    ) -> torch.Tensor:
+        for sa, la, ga in zip(self.self_blocks, self.lane_blocks, self.signal_blocks):
+            x = sa(x, x, nb.agent_idx, nb.agent_mask, nb.agent_rel)  # [B, A, D]
+            x = la(x, lane_tok, lane_where, nb.lane_mask, nb.lane_rel)  # [B, A, D]
+            x = ga(x, signal_tok, nb.signal_idx, nb.signal_mask, nb.signal_rel)  # [B, A, D]
+        return x + self.out(self.out_norm(x))  # [B, A, D]
+
+
+class SceneEncoder(nn.Module):
+    """Embedding Block -> Other Agent Former -> HD Map Former -> LayerNorm: one feature per agent."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.embed = EmbeddingBlock(cfg)
+        self.agent_former = OtherAgentFormer(cfg) if cfg.use_other_agent_former else None
+        self.map_former = MapFormer(cfg) if cfg.use_map_former else None
+        self.norm = nn.LayerNorm(cfg.d_model)
+
+    def forward(
+        self,
+        agent_state: torch.Tensor,  # [B, A, T, 4] re-centred
+        agent_valid: torch.Tensor,  # [B, A, T]
+        agent_size: torch.Tensor,  # [B, A, 2]
+        agent_type: torch.Tensor,  # [B, A]
+        lane_xy: torch.Tensor,  # [B, L, P, 2] re-centred
+        lane_valid: torch.Tensor,  # [B, L, P]
+        lane_attr: torch.Tensor,  # [B, L, Dl]
+        lane_centroid: torch.Tensor | None,  # [B, L, 2]
+        signal_state: torch.Tensor,  # [B, S, T]
+        nb: Neighbours,
+        delta_scale: float,
+        speed_scale: float,
+    ) -> torch.Tensor:
+        x = self.embed(
+            agent_state, agent_valid, agent_size, agent_type, delta_scale, speed_scale
+        )  # [B, A, D]
+        if self.agent_former is not None:
+            x = self.agent_former(x, nb)  # [B, A, D]
+        if self.map_former is not None:
+            lane_tok, where = self.map_former.lane_tokens(lane_xy, lane_valid, lane_attr, lane_centroid, nb)
+            sig_tok = self.map_former.signals(signal_state)  # [B, S, D]
+            x = self.map_former(x, lane_tok, where, sig_tok, nb)  # [B, A, D]
+        return self.norm(x)  # [B, A, D]

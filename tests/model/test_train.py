@@ -1,0 +1,130 @@
+"""`tsdit-sumo train`: config checking, a short run, resume, and two-process DDP on gloo."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from model.checkpoint import load_checkpoint
+from model.train import TrainConfigError, load_train_config, parse_set, register
+
+ROOT = Path(__file__).resolve().parents[2]
+GRID = ROOT / "networks" / "grid" / "grid.sumocfg"
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory) -> Path:
+    pytest.importorskip("libsumo")
+    from bridge.record import RecordOptions, record
+
+    out = tmp_path_factory.mktemp("train-data") / "grid"
+    record(RecordOptions(scenarios=(GRID,), out=out, steps=150, every=10, seeds=(0,),
+                         car_following=("Krauss", "IDM"), progress=False))  # fmt: skip
+    return out
+
+
+def _config(tmp_path: Path, shard_dir: Path, **over) -> Path:
+    cfg = yaml.safe_load((ROOT / "configs" / "train-tiny.yaml").read_text())
+    cfg.update({"data": [str(shard_dir)], "val_shards": ["*-IDM-*"], "out": str(tmp_path / "run"), **over})
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+def _cli(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+def _metrics(run: Path) -> list[dict]:
+    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_training_writes_metrics_and_a_checkpoint_that_loads(shards, tmp_path):
+    cfg = _config(tmp_path, shards)
+    assert _cli(["train", str(cfg), "--no-progress"]) == 0
+    run = tmp_path / "run"
+    rows = _metrics(run)
+    train = [r for r in rows if r["kind"] == "train"]
+    val = [r for r in rows if r["kind"] == "val"]
+    assert [r["step"] for r in train] == [5, 10, 15, 20]
+    assert all(r["total"] == r["total"] for r in train) and "lr" in train[0]
+    assert val and val[-1]["step"] == 20 and val[-1]["min_ade_2s"] is not None
+    assert val[-1]["min_ade_2s"] <= val[-1]["ade_2s"] + 1e-6
+    for name in ("last.pt", "best.pt"):
+        model, extra = load_checkpoint(run / name)
+        assert model.cfg.t_future == 20 and extra["train_config"]["preset"] == "tsdit-tiny"
+        assert extra["manifest"][0]["counts"]["windows"] > 0 and "validation" in extra
+    _, extra = load_checkpoint(run / "last.pt")
+    assert extra["step"] == 20
+
+
+def test_resume_continues_from_the_saved_step(shards, tmp_path):
+    cfg = _config(tmp_path, shards, total_steps=10, eval_every=0)
+    assert _cli(["train", str(cfg), "--no-progress"]) == 0
+    assert _cli(["train", str(cfg), "--resume", "--set", "total_steps=20", "--no-progress"]) == 0
+    rows = _metrics(tmp_path / "run")
+    steps = [r["step"] for r in rows if r["kind"] == "train"]
+    assert steps == [5, 10, 15, 20]
+    _, extra = load_checkpoint(tmp_path / "run" / "last.pt")
+    assert extra["step"] == 20
+
+
+def test_resume_without_a_checkpoint_is_an_error(shards, tmp_path):
+    with pytest.raises(TrainConfigError, match="nothing to resume"):
+        _cli(["train", str(_config(tmp_path, shards)), "--resume", "--no-progress"])
+
+
+@pytest.mark.parametrize(
+    "edit, overrides, message",
+    [
+        ({"batch_sise": 2}, [], "unknown keys"),
+        ({"batch_size": "two"}, [], "'batch_size' expects an integer"),
+        ({}, ["lr=fast"], "'lr' expects a number"),
+        ({}, ["model.no_such_field=1"], "unknown ModelConfig keys"),
+        ({"data": ["/no/such/shards"]}, [], "has no manifest.json"),
+        ({"preset": "tsdit-xxl"}, [], "unknown preset"),
+    ],
+)
+def test_bad_train_config_raises_one_line_naming_the_file(shards, tmp_path, edit, overrides, message):
+    cfg = _config(tmp_path, shards, **edit)
+    with pytest.raises(TrainConfigError, match=message) as e:
+        load_train_config(cfg, parse_set(overrides))
+    assert "\n" not in str(e.value)
+    assert str(cfg) in str(e.value) or str(e.value).startswith("--set")
+
+
+def test_ddp_on_two_gloo_processes_ends_with_identical_weights(shards, tmp_path):
+    cfg = _config(tmp_path, shards, total_steps=6, log_every=3, eval_every=0, ckpt_every=0, num_workers=0)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--standalone",
+           "-m", "model.train", str(cfg), "--no-progress"]  # fmt: skip
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    end = [r for r in _metrics(tmp_path / "run") if r["kind"] == "end"][-1]
+    assert end["world_size"] == 2 and end["step"] == 6
+    assert len(end["param_hashes"]) == 2 and end["ranks_agree"]
+    model, extra = load_checkpoint(tmp_path / "run" / "last.pt")
+    assert extra["step"] == 6
+
+
+def test_windows_without_signals_get_one_masked_signal_and_train(make_scene, tiny_cfg):
+    from model.data.dataset import collate_windows, pad_empty_signals
+    from model.tsdit import TSDiT
+
+    items = [make_scene(num_agents=4, seed=s, num_signals=0) for s in range(2)]
+    assert items[0][0].num_signals == 0
+    padded = [(pad_empty_signals(s), f) for s, f in items]
+    assert padded[0][0].num_signals == 1 and not bool(padded[0][0].signal_valid.any())
+    scene, future = collate_windows(padded)
+    losses = TSDiT(tiny_cfg).loss(scene.validate(), future)
+    assert bool(losses["total"].isfinite())

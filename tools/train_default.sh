@@ -1,0 +1,62 @@
+#!/usr/bin/env bash
+# Reproduce the default checkpoint bridge/checkpoints/tsdit-s.pt from nothing:
+#   1. generate the eight training networks        (tools/make_networks.py --training, ~8 s)
+#   2. record them natively with SUMO's drivers     (2 seeds x Krauss/IDM/EIDM, 600 s each, a window
+#      every 2 s), two networks at a time, one shard folder per network
+#   3. record the four bundled networks (networks/*/*.sumocfg) as the held-out validation set
+#   4. train configs/train-default.yaml (tsdit-s), then copy best.pt to bridge/checkpoints/tsdit-s.pt
+#
+# Usage: tools/train_default.sh [WORK]        (WORK defaults to work/; everything is written under it)
+#        TRAIN_SET="total_steps=200" tools/train_default.sh   extra --set overrides (space separated)
+#        NPROC=2 tools/train_default.sh       train with torchrun on NPROC processes (gloo on CPU)
+#        RECORD_STEPS=300 SEEDS=0 CAR_FOLLOWING=Krauss TRAIN_SET="total_steps=5" COPY_TO=/tmp/x.pt \
+#            tools/train_default.sh /tmp/smoke    a smoke test of the whole pipeline (about a minute)
+#
+# Expected run time on this machine (2 CPU cores shared with other work; measured 2026-12-13 on parts):
+#   networks ~10 s; recording: a 600 s variant of the largest network (t_highway4, ~230 vehicles at
+#   once) took 21 s (~290 SUMO steps/s, 14 windows/s at --every 20), so 48 variants on 2 processes
+#   ~10-15 min, ~14k windows (~3M agent-windows); validation ~1 min; training 2400 steps of batch 8 at
+#   ~2 steps/s (threads 1 + 1 loader worker, max_agents 128, measured under load): ~20 min.
+#   Total: ~35-40 min.
+set -euo pipefail
+
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+WORK="${1:-$ROOT/work}"
+WORK="$(mkdir -p "$WORK" && cd "$WORK" && pwd)"
+PY="${PYTHON:-python}"
+RECORD_STEPS="${RECORD_STEPS:-6000}"            # steps (0.1 s) per training variant: 600 s of demand
+VAL_STEPS="${VAL_STEPS:-$(( RECORD_STEPS / 2 ))}"
+SEEDS="${SEEDS:-0 1}"
+CAR_FOLLOWING="${CAR_FOLLOWING:-Krauss IDM EIDM}"
+COPY_TO="${COPY_TO:-bridge/checkpoints/tsdit-s.pt}"
+cd "$ROOT"
+
+echo "== 1. training networks -> $WORK/nets" >&2
+"$PY" tools/make_networks.py --training "$WORK/nets"
+
+echo "== 2. recording the training networks -> $WORK/train/<network>" >&2
+mkdir -p "$WORK/train"
+find "$WORK/nets" -name '*.sumocfg' | sort > "$WORK/train/scenarios.txt"
+# two recordings at a time (libsumo: one simulation per process); each its own shard folder
+xargs -P 2 -I{} sh -c '"$0" -m bridge.record "$1" --out "$2/train/$(basename "$1" .sumocfg)" \
+    --seeds $3 --car-following $4 --steps "$5" --every 20 --no-progress' \
+    "$PY" {} "$WORK" "$SEEDS" "$CAR_FOLLOWING" "$RECORD_STEPS" < "$WORK/train/scenarios.txt"
+
+echo "== 3. recording the held-out validation networks -> $WORK/val" >&2
+"$PY" -m bridge.record networks/*/*.sumocfg --out "$WORK/val" --seeds 100 --car-following Krauss \
+    --steps "$VAL_STEPS" --every 50 --no-progress
+
+echo "== 4. training -> $WORK/train-default" >&2
+DATA="[$(find "$WORK/train" -name manifest.json -printf '%h\n' | sort | paste -sd, -)]"
+SETS=(--set "data=$DATA" --set "val=[$WORK/val]" --set "out=$WORK/train-default")
+for kv in ${TRAIN_SET:-}; do SETS+=(--set "$kv"); done
+if [[ "${NPROC:-1}" -gt 1 ]]; then
+    "$PY" -m torch.distributed.run --standalone --nproc_per_node "$NPROC" -m model.train \
+        configs/train-default.yaml "${SETS[@]}"
+else
+    "$PY" -m model.train configs/train-default.yaml "${SETS[@]}"
+fi
+
+mkdir -p "$(dirname "$COPY_TO")"
+cp "$WORK/train-default/best.pt" "$COPY_TO"
+echo "== done: $COPY_TO (metrics: $WORK/train-default/metrics.jsonl)" >&2
