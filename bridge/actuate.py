@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import logging
 
+import traci.constants as tc
+
 log = logging.getLogger(__name__)
 
 SPEED_MODE_DEFAULT = 31  # SUMO's default speed mode (all checks on)
@@ -30,7 +32,7 @@ class Actuator:
 
     def __init__(self, api):
         self.api = api
-        self.invalid_angle = float(api.constants.INVALID_DOUBLE_VALUE)
+        self.invalid_angle = float(tc.INVALID_DOUBLE_VALUE)
         self._routes: dict[str, tuple[str, ...]] = {}
         self._lane_len: dict[str, float] = {}
         self._lanes_to: dict[tuple[str, str], tuple[int, ...]] = {}

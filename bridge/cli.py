@@ -52,11 +52,43 @@ def _cmd_run(args) -> int:
     return loop.exit_code
 
 
+def _add_info(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser("info", help="what a checkpoint is: preset, parameters, training data, validation")
+    p.add_argument("checkpoint", nargs="?", help="checkpoint file (default: the bundled one)")
+    return p
+
+
+def _cmd_info(args) -> int:
+    import json
+
+    from bridge.policies import default_checkpoint
+    from model.checkpoint import load_checkpoint
+    from model.config import PRESETS
+
+    path = args.checkpoint or str(default_checkpoint())
+    model, extra = load_checkpoint(path)
+    cfg = model.cfg.to_dict()
+    preset = next((n for n, p in PRESETS.items() if {**p.to_dict(), "device": cfg["device"]} == cfg), None)
+    train_cfg = extra.get("train_config", {})
+    info = {
+        "checkpoint": path,
+        "preset": preset or train_cfg.get("preset"),
+        "parameters": model.num_parameters(),
+        "config": cfg,
+        "step": extra.get("step"),
+        "training_data": extra.get("manifest"),
+        "validation": extra.get("validation"),
+    }
+    sys.stdout.write(json.dumps(info, indent=2, default=str) + "\n")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tsdit-sumo", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_run(sub).set_defaults(func=_cmd_run)
+    _add_info(sub).set_defaults(func=_cmd_info)
     for register in _registrars():
         register(sub)
     return parser

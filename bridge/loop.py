@@ -29,7 +29,7 @@ from bridge import safety
 from bridge.actuate import Actuator
 from bridge.config import RunConfig
 from bridge.convert import centre_to_front, to_net
-from bridge.errors import InputError
+from bridge.errors import InputError, SimulationError
 from bridge.monitor import ClosedLoopMonitor
 from bridge.network import load_map
 from bridge.observe import Observer
@@ -108,8 +108,10 @@ def _step_count(cfg: RunConfig, begin: float, end_cfg: float | None, dt: float) 
 class Loop:
     """One run of one scenario with one policy. `run()` returns the summary dict."""
 
-    def __init__(self, cfg: RunConfig, policy: Policy | None = None):
+    def __init__(self, cfg: RunConfig, policy: Policy | None = None, on_step=None):
+        """`on_step(k, stats)`, when given, is called after every step (tools/soak.py samples memory)."""
         self.cfg = cfg
+        self.on_step = on_step
         self.scenario = load_scenario(cfg.scenario)
         self.policy = policy or make_policy(cfg.policy, cfg.checkpoint, cfg.device, cfg.threads)
         self.selector = LearnedSelector.parse(cfg.learned if self.policy.drives else "none", cfg.seed)
@@ -144,9 +146,15 @@ class Loop:
         t0 = time.perf_counter()
         try:
             with SumoSession(opts) as sim:
-                self._drive(sim, n_steps, stop)
+                try:
+                    self._drive(sim, n_steps, stop)
+                except self._connection_errors() as e:
+                    raise SimulationError(f"{self.scenario.config}: the connection to SUMO dropped ({e})") from None
         except KeyboardInterrupt:
             self.interrupted, self.exit_code = True, 130
+        except SimulationError:
+            self.interrupted, self.exit_code = True, 3
+            raise
         finally:
             signal.signal(signal.SIGTERM, old_term)
             wall = time.perf_counter() - t0
@@ -268,6 +276,8 @@ class Loop:
             k += 1
             st.steps = k
             bar.update(1)
+            if self.on_step is not None:
+                self.on_step(k, st)
             if stop.signum is not None:
                 self.interrupted, self.exit_code = True, 128 + stop.signum
                 break
@@ -303,7 +313,12 @@ class Loop:
         moves = []  # (frame row, vid, hint edge, hint lane, target, speed, yaw)
         for j, i in enumerate(fr.tolist()):
             vid = frame.ids[i]
-            edge, lane, pos, ri = act.where(vid) if vid in taken else self._take(act, taken, vid)
+            try:
+                edge, lane, pos, ri = act.where(vid) if vid in taken else self._take(act, taken, vid)
+            except self._traci_errors():  # removed between read and write (a TraCI client, a teleport)
+                st.handbacks["vanished"] += 1
+                taken.discard(vid)
+                continue
             if lane < 0 and not edge.startswith(":"):
                 st.handbacks["no_lane"] += 1
                 self._hand_back(act, taken, vid)
@@ -371,6 +386,12 @@ class Loop:
                 act.release(vid)
             except self._traci_errors():
                 pass  # the vehicle has just left: nothing to hand back
+
+    @staticmethod
+    def _connection_errors():
+        import traci
+
+        return (traci.FatalTraCIError, ConnectionError, BrokenPipeError)
 
     @staticmethod
     def _traci_errors():
