@@ -241,7 +241,9 @@ class Loop:
                 t = time.perf_counter()
                 scene = obs.scene(frame, learned_now)
                 t2 = time.perf_counter()
-                plan = self.policy.plan(scene, seed=cfg.seed * 1_000_003 + k)
+                # one seed for the whole run: the model's noise per agent slot stays the same from replan
+                # to replan, so a driver keeps its sampled "intent" instead of redrawing it every step
+                plan = self.policy.plan(scene, seed=cfg.seed)
                 t3 = time.perf_counter()
                 st.phase_s["tensorize"] += t2 - t
                 st.phase_s["infer"] += t3 - t2

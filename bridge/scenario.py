@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import gzip
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -101,10 +102,14 @@ def load_scenario(path: str | Path) -> Scenario:
 
 def check_network_file(net: Path) -> None:
     """Cheap structural check of a .net.xml (well-formed, a <net> root); lanes are checked on load."""
+    opener = gzip.open if net.suffix == ".gz" else open
     try:
-        for _event, el in ET.iterparse(net, events=("start",)):
+        with opener(net, "rb") as f:
+            events = ET.iterparse(f, events=("start",))
+            _event, el = next(events)
             if el.tag != "net":
                 raise InputError(str(net), f"not a SUMO network (root element <{el.tag}>)")
-            break
-    except ET.ParseError as e:
+    except (ET.ParseError, OSError, EOFError) as e:
         raise InputError(str(net), f"malformed XML ({e})") from None
+    except StopIteration:
+        raise InputError(str(net), "the file has no XML elements") from None
