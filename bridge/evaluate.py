@@ -29,6 +29,7 @@ import dataclasses
 import json
 import logging
 import multiprocessing
+import os
 from pathlib import Path
 from typing import Any
 
@@ -502,7 +503,8 @@ def evaluate_closed_loop(
         raise InputError("--rollouts", f"must be at least 1, got {rollouts}")
     out = Path(out)
     base = RunConfig(scenario=str(Path(scenario).resolve()), policy=policy, checkpoint=checkpoint,
-                     learned=learned, steps=steps, fcd=False, progress=False).validate("evaluate")  # fmt: skip
+                     learned=learned, steps=steps, fcd=False, progress=False,
+                     threads=max(1, (os.cpu_count() or 1) // max(1, jobs))).validate("evaluate")  # fmt: skip
     cfgs = {f"{policy}-s{k}": dataclasses.replace(base, seed=k, out=str(out / "rollouts" / f"{policy}-s{k}"))
             for k in range(rollouts)}  # fmt: skip
     ref_cfg = dataclasses.replace(base, policy="sumo", seed=0, out=str(out / "reference" / "sumo-s0"))

@@ -38,6 +38,7 @@ import json
 import logging
 import math
 import multiprocessing
+import os
 import time
 import traceback
 from collections.abc import Callable
@@ -89,6 +90,7 @@ class Case:
     learned: str
     replan_every: int
     checkpoint: str | None
+    threads: int | None = None  # torch threads of the case's process (set from -j: cores / jobs)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -206,7 +208,7 @@ def run_case(case: Case, out_dir: str) -> dict:
     cfg = RunConfig(
         scenario=case.scenario, policy=case.policy, checkpoint=case.checkpoint, learned=case.learned,
         steps=case.steps, seed=case.seed, replan_every=case.replan_every, out=out_dir, fcd=False,
-        progress=False,
+        progress=False, threads=case.threads,
     ).validate(case.name)  # fmt: skip
     summary = run_with_monitor(cfg)
     mon = Path(out_dir) / "monitor.json"
@@ -416,7 +418,10 @@ def regress(
     if ray_address:
         results = _run_ray(suite.cases, out, ray_address, case_fn)
     else:
-        results = _run_local(suite.cases, out, jobs, case_fn)
+        # torch threads per worker: the cores shared out (two 2-thread workers on 2 cores spin-wait ~50x slower)
+        threads = max(1, (os.cpu_count() or 1) // jobs)
+        cases = [dataclasses.replace(c, threads=threads) for c in suite.cases]
+        results = _run_local(cases, out, jobs, case_fn)
     wall = time.perf_counter() - t0
     if update_baseline:
         write_json_atomic(baseline_path, make_baseline(suite, results))

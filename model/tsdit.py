@@ -197,12 +197,31 @@ class TSDiT(nn.Module):
         l_ade = losses.weighted_ade(xy, gt, step_valid)
         l_fde = losses.fde(xy, gt, step_valid)
         l_virt = losses.virtual_huber(xy, gt, step_valid, cfg.huber_delta)
-        total = cfg.w_diffusion * l_diff + cfg.w_ade * l_ade + cfg.w_fde * l_fde + cfg.w_virtual * l_virt
+        # the first second decides closed-loop driving (a plan is followed for one to a few steps)
+        near = slice(0, min(cfg.near_steps, cfg.t_future))
+        l_near = losses.weighted_ade(xy[:, :, near], gt[:, :, near], step_valid[:, :, near])
+        total = (cfg.w_diffusion * l_diff + cfg.w_ade * l_ade + cfg.w_fde * l_fde + cfg.w_virtual * l_virt
+                 + cfg.w_near * l_near)  # fmt: skip
+        l_prior = enc.h.new_zeros(())
+        if cfg.use_diffusion and cfg.w_prior > 0:
+            # The decoder also learns from the latent the prior itself estimates (the denoiser's clean
+            # estimate at the sampled step t), so that at inference, where z comes from the sampler and
+            # not from the future, it decodes what the sampler delivers (measured: with teacher forcing
+            # alone, sampled-latent ADE at 8 s was 2.5x constant velocity while teacher-forced ADE was low).
+            ab = self.schedule.alpha_bar(t).to(z_t)[:, None, None]  # [B, 1, 1]
+            z0_hat = (z_t - torch.sqrt(1.0 - ab) * eps) / torch.sqrt(ab)  # [B, A, Dz]
+            if cfg.latent_clip > 0:
+                z0_hat = z0_hat.clamp(-cfg.latent_clip, cfg.latent_clip)
+            z_prior = z0_hat.detach() * enc.nb.predicted[..., None]  # [B, A, Dz]
+            xy_p, _, _ = self._integrate(self.decoder(enc.h, z_prior, enc.nb), enc.nb, scene.dt)
+            l_prior = (losses.weighted_ade(xy_p, gt, step_valid) + cfg.w_fde * losses.fde(xy_p, gt, step_valid)
+                       + cfg.w_near * losses.weighted_ade(xy_p[:, :, near], gt[:, :, near], step_valid[:, :, near]))
+            total = total + cfg.w_prior * l_prior
         with torch.no_grad():
             m = step_valid.to(xy.dtype)  # [B, A, T_f]
             ade_m = (torch.linalg.norm(xy - gt, dim=-1) * m).sum() / m.sum().clamp(min=1)
         return {"total": total, "diffusion": l_diff, "ade": l_ade, "fde": l_fde, "virtual": l_virt,
-                "ade_m": ade_m, "fde_m": l_fde.detach()}  # fmt: skip
+                "prior": l_prior, "near": l_near, "ade_m": ade_m, "fde_m": l_fde.detach()}  # fmt: skip
 
     def forward(self, scene: SceneTensors, future: FutureTensors) -> dict[str, torch.Tensor]:
         return self.loss(scene, future)
