@@ -128,6 +128,10 @@ def main(argv: list[str] | None = None) -> int:
     except SimulationError as e:
         print(f"tsdit-sumo: error: {e}", file=sys.stderr)
         return 3
+    except OSError as e:  # disk full, permissions: what was complete on disk stays valid
+        where = e.filename or "output"
+        print(f"tsdit-sumo: error: {where}: {e.strerror or e}", file=sys.stderr)
+        return 3
     except KeyboardInterrupt:
         return 130
 

@@ -56,6 +56,9 @@ def write_json_atomic(path: Path, data: dict) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as e:
+        Path(tmp).unlink(missing_ok=True)
+        raise OSError(e.errno, e.strerror, str(path)) from None  # name the file the user asked for
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise

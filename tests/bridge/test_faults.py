@@ -75,3 +75,28 @@ def test_non_finite_outputs_are_handed_back_and_the_rest_proceed(grid_cfg, tmp_p
     s = Loop(cfg, policy=_NaNForSome()).run()
     assert s["events"]["handbacks"]["non_finite"] > 100
     assert s["learned_vehicle_steps"] > s["events"]["handbacks"]["non_finite"]
+
+
+def test_disk_full_gives_one_line_error_and_keeps_the_last_complete_summary(grid_cfg, tmp_path, capsys):
+    import pytest
+
+    from bridge.cli import main
+
+    disk = tmp_path / "small"
+    disk.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=400k", "tmpfs", str(disk)], capture_output=True).returncode:
+        pytest.skip("cannot mount a small tmpfs here (needs root)")
+    try:
+        out = disk / "out"
+        assert main(["run", str(grid_cfg), "--policy", "cv", "--steps", "20", "--no-fcd", "--out", str(out)]) == 0
+        first = json.loads((out / "summary.json").read_text())
+        capsys.readouterr()
+        rc = main(["run", str(grid_cfg), "--policy", "cv", "--steps", "3000", "--out", str(out)])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert rc == 3
+        assert len(err) == 1 and "No space left on device" in err[0] and "Traceback" not in err[0]
+        # the summary on disk is the last complete one, never half a file
+        assert json.loads((out / "summary.json").read_text()) == first
+        assert not list(out.glob(".summary.json.*"))
+    finally:
+        subprocess.run(["umount", str(disk)], check=False)

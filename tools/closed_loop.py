@@ -1,0 +1,97 @@
+#!/usr/bin/env python3
+"""Closed-loop table for the README: every bundled network x {sumo, cv, tsdit, tsdit --no-safety}.
+
+Each run is `tsdit-sumo run` (through bridge.loop) with `--learned all`, in its own process
+(libsumo: one simulation per process), two at a time with one torch thread each. Writes
+closed_loop.json and closed_loop.md into --out:
+
+    python tools/closed_loop.py [--steps 3000] [--checkpoint PATH] [--out runs/closed-loop] [-j 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import json
+import logging
+import multiprocessing
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+NETWORKS = ("grid", "arterial", "highway", "roundabout")
+POLICIES = (("sumo", True), ("cv", True), ("tsdit", True), ("tsdit", False))
+
+
+def _one(args: tuple) -> dict:
+    network, policy, safety, steps, checkpoint, out, seed = args
+    from bridge.config import RunConfig
+    from bridge.loop import Loop
+
+    name = f"{network}-{policy}{'' if safety else '-nosafety'}"
+    cfg = RunConfig(scenario=str(ROOT / "networks" / network / f"{network}.sumocfg"), policy=policy,
+                    checkpoint=checkpoint, learned="all", steps=steps, seed=seed, out=str(Path(out) / name),
+                    fcd=False, progress=False, threads=1, safety=safety)  # fmt: skip
+    s = Loop(cfg).run()
+    mon = json.loads((Path(cfg.out) / "monitor.json").read_text())
+    return {"name": name, "network": network, "policy": policy, "safety": safety, "summary": s, "monitor": mon}
+
+
+def _row(r: dict, native: dict) -> dict:
+    s, m = r["summary"], r["monitor"]
+    ev = s["events"]
+    lvs = max(s["learned_vehicle_steps"], 1)
+    fixes = sum(ev["handbacks"].values()) + sum(ev["interventions"].values())
+    tr, nt = s["traffic"], native["summary"]["traffic"]
+    rel = lambda a, b: None if a is None or not b else round(100.0 * (a - b) / b, 1)  # noqa: E731
+    per = m["learned"]["per_1000_vkm"] if r["policy"] != "sumo" else m["all"]["per_1000_vkm"]
+    return {
+        "network": r["network"], "policy": r["policy"] + ("" if r["safety"] else " (no safety)"),
+        "vehicles": s["vehicles"]["seen"], "learned_vehicle_steps": s["learned_vehicle_steps"],
+        "vehicle_km": s["vehicle_km"], "collisions_sumo": ev["collisions"], "teleports": ev["teleports"],
+        "collisions_box": (m["learned"] if r["policy"] != "sumo" else m["all"])["collisions"],
+        "collisions_per_1000_vkm": per["collisions"]["value"],
+        "offroad_per_1000_vkm": per["offroad_events"]["value"],
+        "red_light_per_1000_vkm": per["red_light_violations"]["value"],
+        "handbacks": ev["handbacks"], "interventions": ev["interventions"],
+        "fixes_pct_of_learned_steps": round(100.0 * fixes / lvs, 3) if s["learned_vehicle_steps"] else None,
+        "mean_speed_mps": tr["mean_speed_mps"], "mean_speed_vs_native_pct": rel(tr["mean_speed_mps"], nt["mean_speed_mps"]),
+        "throughput_veh_per_h": tr["throughput_veh_per_h"],
+        "throughput_vs_native_pct": rel(tr["throughput_veh_per_h"], nt["throughput_veh_per_h"]),
+        "ms_per_step": round(1000.0 * s["wall_s"] / max(s["steps"], 1), 2),
+    }  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--checkpoint", default=None)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=str(ROOT / "runs" / "closed-loop"))
+    ap.add_argument("-j", "--jobs", type=int, default=2)
+    ap.add_argument("--networks", nargs="*", default=list(NETWORKS))
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    jobs = [(n, p, safe, args.steps, args.checkpoint, args.out, args.seed) for n in args.networks for p, safe in POLICIES]
+    ctx = multiprocessing.get_context("spawn")
+    with cf.ProcessPoolExecutor(max_workers=args.jobs, mp_context=ctx) as pool:
+        results = list(pool.map(_one, jobs))
+    native = {r["network"]: r for r in results if r["policy"] == "sumo"}
+    rows = [_row(r, native[r["network"]]) for r in results]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "closed_loop.json").write_text(json.dumps({"steps": args.steps, "seed": args.seed, "rows": rows}, indent=2) + "\n")
+    cols = ["network", "policy", "vehicles", "learned_vehicle_steps", "collisions_sumo", "collisions_box",
+            "collisions_per_1000_vkm", "red_light_per_1000_vkm", "offroad_per_1000_vkm", "teleports",
+            "fixes_pct_of_learned_steps", "mean_speed_mps", "mean_speed_vs_native_pct", "throughput_veh_per_h",
+            "throughput_vs_native_pct"]  # fmt: skip
+    fmt = lambda v: "" if v is None else (f"{v:.3g}" if isinstance(v, float) else str(v))  # noqa: E731
+    md = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    md += ["| " + " | ".join(fmt(r[c]) for c in cols) + " |" for r in rows]
+    (out / "closed_loop.md").write_text("\n".join(md) + "\n")
+    sys.stdout.write("\n".join(md) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
