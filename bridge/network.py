@@ -19,11 +19,12 @@ import numpy as np
 
 from bridge.convert import to_scene, vclass_to_agent_type
 from bridge.errors import InputError
+from model.data.lanes import resample_polylines
 from model.scene import LANE_ATTR_DIM, LANE_ATTR_SPEED, LANE_ATTR_WIDTH, NUM_AGENT_TYPES
 
 log = logging.getLogger(__name__)
 
-CACHE_VERSION = 2
+CACHE_VERSION = 3
 
 # Vehicle classes that make a lane "drivable" for road traffic (the model's agent types).
 ROAD_CLASSES = ("passenger", "truck", "bus", "delivery", "motorcycle", "bicycle")
@@ -62,47 +63,6 @@ class MapTensors:
     @property
     def num_pieces(self) -> int:
         return int(self.lane_xy.shape[0])
-
-
-def resample_polylines(
-    shapes: list[np.ndarray], spacing: float, points: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Resample polylines by arc length and cut them into pieces of at most `points` points.
-
-    Args:
-        shapes: N polylines, each [P_i, 2] (m), P_i >= 2.
-        spacing: distance between resampled points (m).
-        points: P, points per piece; consecutive pieces share their end/start point.
-    Returns:
-        xy [L, P, 2] f64, valid [L, P] bool, polyline index of each piece [L] i64.
-    """
-    n_pts = np.array([len(s) for s in shapes], dtype=np.int64)  # [N]
-    pts = np.concatenate(shapes, axis=0).astype(np.float64)  # [sum P_i, 2]
-    first = np.concatenate([[0], np.cumsum(n_pts)[:-1]])  # [N] index of each polyline's first point
-    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)  # [sum P_i - 1]
-    seg[(first[1:] - 1)] = 0.0  # no segment between the last point of one polyline and the next
-    cum = np.concatenate([[0.0], np.cumsum(seg)])  # [sum P_i] global arc length
-    length = cum[first + n_pts - 1] - cum[first]  # [N]
-    piece_len = spacing * (points - 1)
-    n_pieces = np.maximum(1, np.ceil(length / piece_len - 1e-9).astype(np.int64))  # [N]
-    poly = np.repeat(np.arange(len(shapes)), n_pieces)  # [L]
-    k = np.arange(len(poly)) - np.repeat(np.cumsum(n_pieces) - n_pieces, n_pieces)  # [L] piece index
-    s_local = k[:, None] * piece_len + np.arange(points)[None, :] * spacing  # [L, P]
-    valid = s_local <= length[poly][:, None] + 1e-6
-    # the last valid point of each piece lands exactly on the polyline's end
-    s_local = np.minimum(s_local, length[poly][:, None])
-    last_valid = valid.sum(1) - 1  # [L]
-    needs_end = (s_local[np.arange(len(poly)), last_valid] < length[poly] - 1e-6) & (last_valid < points - 1)
-    valid[np.arange(len(poly))[needs_end], last_valid[needs_end] + 1] = True
-    q = cum[first[poly]][:, None] + s_local  # [L, P] global arc length of each sample
-    lo = first[poly][:, None]
-    hi = (first + n_pts - 2)[poly][:, None]
-    idx = np.clip(np.searchsorted(cum, q, side="right") - 1, lo, hi)  # [L, P] segment start
-    seg_len = np.maximum(cum[idx + 1] - cum[idx], 1e-12)
-    frac = np.clip((q - cum[idx]) / seg_len, 0.0, 1.0)[..., None]
-    xy = pts[idx] * (1.0 - frac) + pts[idx + 1] * frac  # [L, P, 2]
-    xy[~valid] = 0.0
-    return xy, valid, poly
 
 
 def _file_hash(path: Path) -> str:

@@ -3,7 +3,8 @@ import pytest
 import sumolib
 
 from bridge.errors import InputError
-from bridge.network import build_map, load_map, resample_polylines
+from bridge.network import build_map, load_map
+from model.data.lanes import resample_polylines
 
 
 def _point_to_polyline(p, shape):
