@@ -10,13 +10,13 @@ batch_size: 8
 lr: 5.0e-4
 weight_decay: 0.01
 warmup_steps: 200
-total_steps: 5000          # ~45 min at ~2 steps/s on 2 CPU cores
+total_steps: 3600          # ~35 min at ~1.8 steps/s on 2 CPU cores
 min_lr_ratio: 0.05
 grad_clip: 1.0
 ema_decay: 0.995
 seed: 0
 log_every: 20
-eval_every: 500
+eval_every: 600
 ckpt_every: 200
 val_windows: 48
 val_samples: 6

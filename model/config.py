@@ -58,6 +58,7 @@ class ModelConfig:
     w_fde: float = 0.5  # weight of the FDE at each agent's last valid future step (m)
     w_virtual: float = 0.5  # weight of the Huber loss to the cubic "virtual trajectory" (m)
     w_prior: float = 1.0  # weight of ADE + w_fde * FDE decoded from the prior's own latent estimate (m)
+    residual_cv: bool = True  # the decoder predicts each step's departure from constant velocity
     w_near: float = 2.0  # weight of the ADE over the first `near_steps` steps (m)
     near_steps: int = 10  # steps of the near-term ADE (1 s at 0.1 s)
     huber_delta: float = 1.0  # Huber transition point of the virtual-trajectory loss (m)

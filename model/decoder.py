@@ -27,6 +27,9 @@ class TrajectoryDecoder(nn.Module):
         self.blocks = nn.ModuleList(AttentionBlock(d, cfg.heads, cfg.mlp_ratio) for _ in range(n))
         self.norm = nn.LayerNorm(d)
         self.head = MLP(d, 2 * d, 2 * cfg.t_future)
+        if cfg.residual_cv:  # start as constant velocity: the residual head outputs zero
+            nn.init.zeros_(self.head.net[-1].weight)
+            nn.init.zeros_(self.head.net[-1].bias)
 
     def forward(self, h: torch.Tensor, z: torch.Tensor, nb: Neighbours) -> torch.Tensor:
         # h [B, A, D], z [B, A, Dz] -> normalised deltas [B, A, T_f, 2] in each agent's frame

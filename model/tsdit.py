@@ -51,11 +51,13 @@ class Encoded:
         h: [B, A, D] scene feature of every agent.
         nb: neighbour indices and geometry (re-centred frame).
         ref: [B, 2] f64, m, the re-centring reference point in the scene frame.
+        speed: [B, A] f32, m/s, current speed (0 for agents missing now).
     """
 
     h: torch.Tensor  # [B, A, D]
     nb: Neighbours
     ref: torch.Tensor  # [B, 2] f64
+    speed: torch.Tensor  # [B, A]
 
 
 class TSDiT(nn.Module):
@@ -125,15 +127,20 @@ class TSDiT(nn.Module):
             stats.delta_scale_m,
             stats.speed_scale_mps,
         )  # [B, A, D]
-        return Encoded(h=h, nb=nb, ref=ref)
+        speed = torch.where(cur_valid, scene.agent_state[:, :, -1, 3], torch.zeros_like(cur_valid, dtype=torch.float32))
+        return Encoded(h=h, nb=nb, ref=ref, speed=speed)  # speed [B, A]
 
     # ---- geometry ----------------------------------------------------------------------------
     def _integrate(
-        self, deltas_n: torch.Tensor, nb: Neighbours, dt: float
+        self, deltas_n: torch.Tensor, enc: Encoded, dt: float
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Normalised agent-frame deltas [B, A, T_f, 2] -> xy [B, A, T_f, 2] (re-centred frame), yaw and
         speed [B, A, T_f]."""
+        nb = enc.nb
         d = deltas_n * float(self.norm_stats[0])  # [B, A, T_f, 2] m, agent frame
+        if self.cfg.residual_cv:
+            # the decoder predicts the departure from constant velocity along the current heading
+            d = d + torch.stack([enc.speed * dt, torch.zeros_like(enc.speed)], -1)[:, :, None, :]
         c, s = torch.cos(nb.yaw)[..., None], torch.sin(nb.yaw)[..., None]  # [B, A, 1] x2
         dx = c * d[..., 0] - s * d[..., 1]  # [B, A, T_f] scene frame
         dy = s * d[..., 0] + c * d[..., 1]  # [B, A, T_f]
@@ -193,7 +200,7 @@ class TSDiT(nn.Module):
             z_dec = enc.h.new_zeros(b, a, cfg.latent_dim)  # [B, A, Dz]
             l_diff = enc.h.new_zeros(())
         pred_n = self.decoder(enc.h, z_dec, enc.nb)  # [B, A, T_f, 2]
-        xy, _, _ = self._integrate(pred_n, enc.nb, scene.dt)  # [B, A, T_f, 2]
+        xy, _, _ = self._integrate(pred_n, enc, scene.dt)  # [B, A, T_f, 2]
         l_ade = losses.weighted_ade(xy, gt, step_valid)
         l_fde = losses.fde(xy, gt, step_valid)
         l_virt = losses.virtual_huber(xy, gt, step_valid, cfg.huber_delta)
@@ -213,7 +220,7 @@ class TSDiT(nn.Module):
             if cfg.latent_clip > 0:
                 z0_hat = z0_hat.clamp(-cfg.latent_clip, cfg.latent_clip)
             z_prior = z0_hat.detach() * enc.nb.predicted[..., None]  # [B, A, Dz]
-            xy_p, _, _ = self._integrate(self.decoder(enc.h, z_prior, enc.nb), enc.nb, scene.dt)
+            xy_p, _, _ = self._integrate(self.decoder(enc.h, z_prior, enc.nb), enc, scene.dt)
             l_prior = (losses.weighted_ade(xy_p, gt, step_valid) + cfg.w_fde * losses.fde(xy_p, gt, step_valid)
                        + cfg.w_near * losses.weighted_ade(xy_p[:, :, near], gt[:, :, near], step_valid[:, :, near]))
             total = total + cfg.w_prior * l_prior
@@ -271,7 +278,7 @@ class TSDiT(nn.Module):
             else:
                 z = h.new_zeros(k, a, cfg.latent_dim)  # [K, A, Dz]
             pred_n = self.decoder(h, z, enc.nb)  # [K, A, T_f, 2]
-        xy, yaw, speed = self._integrate(pred_n.float(), enc.nb, batch.dt)  # [K, A, T_f, 2], [K, A, T_f] x2
+        xy, yaw, speed = self._integrate(pred_n.float(), enc, batch.dt)  # [K, A, T_f, 2], [K, A, T_f] x2
         xy = (xy.to(torch.float64) + enc.ref[:, None, None]).float()  # [K, A, T_f, 2] scene frame
         finite = torch.isfinite(xy).all(-1) & torch.isfinite(yaw) & torch.isfinite(speed)  # [K, A, T_f]
         valid = finite & enc.nb.predicted[:, :, None]  # [K, A, T_f]

@@ -92,7 +92,7 @@ def test_agent_permutation_permutes_the_output(tiny_model, tiny_cfg, make_scene,
         for sc, nz in ((scene, noise), (permuted, noise[:, perm])):
             enc = m.encode(collate([sc]))
             z = m.sample_latent(nz, enc.h, enc.nb) * enc.nb.predicted[..., None]
-            outs.append(m._integrate(m.decoder(enc.h, z, enc.nb), enc.nb, sc.dt)[0])
+            outs.append(m._integrate(m.decoder(enc.h, z, enc.nb), enc, sc.dt)[0])
     torch.testing.assert_close(outs[1], outs[0][:, perm], atol=1e-5, rtol=0)
 
 
