@@ -115,6 +115,10 @@ class Actuator:
                     want = min(ok, key=lambda i: abs(i - want))
         return edge, want
 
+    def lane_change_safe(self, vid: str, direction: int) -> bool:
+        """SUMO's own safety check of a change by one lane to the left (+) or right (-)."""
+        return bool(self.api.vehicle.couldChangeLane(vid, 1 if direction > 0 else -1))
+
     def move(self, vid: str, edge: str, lane: int, front_xy: list[float], speed: float) -> None:
         """Place the vehicle's front bumper at `front_xy` (network coordinates) in the next step."""
         v = self.api.vehicle

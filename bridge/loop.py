@@ -335,6 +335,9 @@ class Loop:
                 st.released_at_route_end += 1
                 continue
             hint_edge, hint_lane = act.lane_hint(vid, edge, lane, pos, ri, lateral_all[j], speeds[j])
+            if self.cfg.safety and hint_edge and hint_lane != lane and not act.lane_change_safe(vid, hint_lane - lane):
+                st.interventions["lane_change_blocked"] += 1
+                hint_lane = lane  # SUMO's own gap check says the target lane is occupied: stay
             to_end = act.lane_length(f"{edge}_{lane}") - pos if lane >= 0 and not edge.startswith(":") else 0.0
             moves.append((i, vid, hint_edge, hint_lane, j, to_end))
         if not moves:
@@ -342,8 +345,12 @@ class Loop:
         sel = np.array([m[4] for m in moves], dtype=np.int64)
         target = target_all[sel]  # [n, 2]
         speed = plan.speed[pr[sel], age].astype(np.float64)  # [n]
-        yaw = plan.yaw[pr[sel], age].astype(np.float64)  # [n]
-        rows = np.array([m[0] for m in moves], dtype=np.int64)
+        # The box is turned by the vehicle's current heading, not the plan's: the plan's heading of a
+        # (nearly) standing vehicle is the direction of a millimetre of noise, and turning the box by it
+        # put the front bumper metres behind the vehicle (measured: a stopped car jumped back into its
+        # follower). Within one step the heading changes little, and SUMO aligns it with the lane.
+        rows = fr[sel]  # [n] frame rows of the vehicles moved
+        yaw = frame.yaw[rows]  # [n]
         ids = [m[1] for m in moves]
         slot = frame.slot[rows]
         skip = np.zeros(len(moves), dtype=bool)
@@ -355,7 +362,8 @@ class Loop:
                 frame.speed[rows], speed, env, self.dt, accel=table.accel[slot], decel=table.decel[slot],
                 emergency_decel=table.emergency_decel[slot], max_speed=table.max_speed[slot], tau=table.tau[slot],
             )  # fmt: skip
-            target = safety.clamp_advance(frame.xy[rows], target, speed, self.dt)
+            target, backwards = safety.clamp_advance(frame.xy[rows], target, speed, self.dt, frame.yaw[rows])
+            st.interventions["reverse"] += int(backwards.sum())
             for code in np.unique(cause[cause != safety.OK]):
                 st.interventions[safety.CAUSES[int(code)]] += int(np.sum(cause == code))
             others = np.setdiff1d(np.arange(frame.num_vehicles), rows)

@@ -8,9 +8,15 @@ Each learned vehicle's planned step is checked, vectorised over vehicles:
   vehicle can still stop comfortably;
 - right of way: where SUMO says the vehicle must yield to a foe approaching the same junction
   (`getJunctionFoes`) and the foe reaches the conflict point within a few seconds, the conflict
-  point is a standing obstacle (moved vehicles ignore junction priority otherwise);
+  point is a standing obstacle (moved vehicles ignore junction priority otherwise); so is a conflict
+  point that a foe already occupies, whoever has priority;
+- direction: no step backwards along the current heading (SUMO would place the vehicle behind
+  itself on its route, into its follower);
 - physical limits: speed within [0, the type's maxSpeed], acceleration within the type's `accel`,
   braking within its `emergencyDecel`;
+- junctions: near a junction the plan may not exceed the speed SUMO's own driver would take there
+  (`getSpeedWithoutTraCI`, which weighs links, foes and right of way) by more than a margin;
+- lane changes: a lane change SUMO's own gap check refuses (`couldChangeLane`) is not made;
 - boxes: a step whose box would overlap another vehicle's box is not written; the vehicle is handed
   to SUMO for that step.
 A violating step is corrected by clamping the longitudinal advance (or handing the vehicle to SUMO
@@ -26,12 +32,16 @@ import numpy as np
 from model.metrics import box_overlaps
 
 # cause codes of a guarded step
-OK, LEADER, SIGNAL, ACCEL, DECEL, SPEED = 0, 1, 2, 3, 4, 5
+OK, LEADER, SIGNAL, ACCEL, DECEL, SPEED, JUNCTION = 0, 1, 2, 3, 4, 5, 6
 CAUSES = {LEADER: "leader_gap", SIGNAL: "red_light", ACCEL: "accel_limit", DECEL: "decel_limit",
-          SPEED: "speed_limit"}  # fmt: skip
-STOP_MARGIN_M = 0.5  # stop this far before a red stop line
+          SPEED: "speed_limit", JUNCTION: "junction_priority"}  # fmt: skip
+JUNCTION_MARGIN_MPS = 1.0  # near a junction the plan may exceed SUMO's own driver's speed by this much
+STOP_MARGIN_M = 0.5
+TOLERANCE_MPS = 0.05
+REVERSE_TOLERANCE_M = 0.01  # a backward component above this (per step) counts as an intervention  # a plan within this of a limit passes (0.5 m/s^2 over a 0.1 s step)  # stop this far before a red stop line
 JUNCTION_LOOKAHEAD_M = 60.0  # look for junction foes this far ahead
-YIELD_HORIZON_S = 4.0  # yield to a foe with right of way that reaches the conflict point within this
+YIELD_HORIZON_S = 6.0
+FOE_AT_CONFLICT_M = 1.0  # a foe this close to (or past) the conflict point and not yet out blocks it  # yield to a foe with right of way that reaches the conflict point within this
 LOOKAHEAD_S = 6.0  # leader search distance: this many seconds at the current speed (at least 30 m)
 
 
@@ -43,11 +53,13 @@ class Surroundings:
         leader_gap: m, gap beyond minGap to the leader's back (inf: no leader in range).
         leader_speed: m/s (0 where there is no leader).
         stop_dist: m, distance to the next stop line that must be respected (inf: none).
+        sumo_speed: m/s, the speed SUMO's own driver would take near a junction (inf: not asked).
     """
 
     leader_gap: np.ndarray
     leader_speed: np.ndarray
     stop_dist: np.ndarray
+    sumo_speed: np.ndarray | None = None
 
 
 def read_surroundings(api, ids: list[str], speed_of: dict[str, float], speed: np.ndarray,
@@ -62,6 +74,7 @@ def read_surroundings(api, ids: list[str], speed_of: dict[str, float], speed: np
     gap = np.full(n, np.inf)
     lspeed = np.zeros(n)
     stop = np.full(n, np.inf)
+    sumo_speed = np.full(n, np.inf)
     for i, vid in enumerate(ids):
         reach = max(30.0, LOOKAHEAD_S * float(speed[i]))
         leader = v.getLeader(vid, reach)
@@ -70,17 +83,21 @@ def read_surroundings(api, ids: list[str], speed_of: dict[str, float], speed: np
             lspeed[i] = speed_of.get(leader[0], 0.0)
         if to_lane_end[i] > max(reach, JUNCTION_LOOKAHEAD_M):
             continue
+        # near a junction, also SUMO's own driver's speed for this vehicle (right of way, foes, links)
+        sumo_speed[i] = v.getSpeedWithoutTraCI(vid)
         for foe in v.getJunctionFoes(vid, JUNCTION_LOOKAHEAD_M):
-            foe_id, ego_dist, foe_dist, _ego_exit, _foe_exit, _el, _fl, ego_yields, _foe_yields = foe
+            foe_id, ego_dist, foe_dist, _ego_exit, foe_exit, _el, _fl, ego_yields, _foe_yields = foe
             foe_speed = speed_of.get(foe_id, 0.0)
-            if ego_yields and ego_dist > 0.0 and foe_dist / max(foe_speed, 0.5) < YIELD_HORIZON_S:
+            arriving = ego_yields and foe_dist / max(foe_speed, 0.5) < YIELD_HORIZON_S
+            occupying = foe_dist < FOE_AT_CONFLICT_M and foe_exit > 0.0  # in the conflict area, priority or not
+            if ego_dist > 0.0 and (arriving or occupying):
                 stop[i] = min(stop[i], ego_dist - STOP_MARGIN_M)
         tls = v.getNextTLS(vid)
         if tls:
             _tls, _link, dist, state = tls[0]
             if state in "rRu" or (state in "yY" and speed[i] ** 2 / (2.0 * decel[i]) < dist - STOP_MARGIN_M):
                 stop[i] = min(stop[i], dist - STOP_MARGIN_M)
-    return Surroundings(gap, lspeed, stop)
+    return Surroundings(gap, lspeed, stop, sumo_speed)
 
 
 def safe_speed(gap: np.ndarray, leader_speed: np.ndarray, decel: np.ndarray, tau: np.ndarray) -> np.ndarray:
@@ -99,7 +116,7 @@ def guard_speed(
     cause = np.zeros(len(v), dtype=np.int64)
 
     def clamp(limit: np.ndarray, code: int, below: bool = True) -> None:
-        hit = (v > limit + 1e-3) if below else (v < limit - 1e-3)
+        hit = (v > limit + TOLERANCE_MPS) if below else (v < limit - TOLERANCE_MPS)
         v[hit] = limit[hit]
         cause[hit & (cause == OK)] = code
 
@@ -108,17 +125,29 @@ def guard_speed(
     # the leader and the stop line: both may only slow the vehicle
     clamp(safe_speed(env.leader_gap, env.leader_speed, decel, tau), LEADER)
     clamp(safe_speed(env.stop_dist, np.zeros_like(v), decel, tau), SIGNAL)
+    if env.sumo_speed is not None:  # at a junction, never faster than SUMO's driver by more than the margin
+        clamp(env.sumo_speed + JUNCTION_MARGIN_MPS, JUNCTION)
     # the physical floor: never brake harder than the type's emergency deceleration
     clamp(np.maximum(speed_now - emergency_decel * dt, 0.0), DECEL, below=False)
     return np.maximum(v, 0.0), cause
 
 
-def clamp_advance(xy_now: np.ndarray, xy_plan: np.ndarray, speed: np.ndarray, dt: float) -> np.ndarray:
-    """Shorten each planned displacement [n, 2] to at most speed * dt, keeping its direction."""
+def clamp_advance(
+    xy_now: np.ndarray, xy_plan: np.ndarray, speed: np.ndarray, dt: float, yaw_now: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Shorten each planned displacement [n, 2] to at most speed * dt, keeping its direction, and
+    drop any backward component along the current heading yaw_now [n] (road vehicles do not reverse;
+    SUMO would place a target behind the vehicle behind it on its route). Returns the targets [n, 2]
+    and whether a backward component beyond REVERSE_TOLERANCE_M was dropped [n]."""
     d = xy_plan - xy_now  # [n, 2]
+    heading = np.stack([np.cos(yaw_now), np.sin(yaw_now)], -1)  # [n, 2]
+    along = (d * heading).sum(1)  # [n] m
+    back = along < 0.0
+    d[back] -= along[back, None] * heading[back]
+    reversed_ = along < -REVERSE_TOLERANCE_M
     dist = np.linalg.norm(d, axis=1)  # [n]
     scale = np.where(dist > speed * dt, speed * dt / np.maximum(dist, 1e-9), 1.0)
-    return xy_now + d * scale[:, None]
+    return xy_now + d * scale[:, None], reversed_
 
 
 def overlapping(xy_move: np.ndarray, yaw_move: np.ndarray, size_move: np.ndarray, xy_rest: np.ndarray,

@@ -1,11 +1,11 @@
 # Regression suite over the bundled networks: `tsdit-sumo regress networks/suite.yaml --out runs/regress`.
 # Paths are relative to this file. Baseline: networks/suite-baseline.json (--update-baseline rewrites it).
-# 4 scenarios x 2 policies x 1 seed, 600 steps (60 s) each: under a minute on 2 cores.
+# 4 scenarios x 3 policies x 1 seed, 600 steps (60 s) each: about two minutes on 2 cores.
 name: bundled
-description: native SUMO and constant-velocity drivers on the four bundled networks
+description: native SUMO, constant-velocity and the bundled TSDiT checkpoint on the four bundled networks
 steps: 600
 seeds: [0]
-policies: [sumo, cv]
+policies: [sumo, cv, tsdit]
 learned: all
 scenarios:
   - grid/grid.sumocfg

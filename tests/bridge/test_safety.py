@@ -35,8 +35,16 @@ def test_acceleration_and_speed_limits_apply():
 
 
 def test_advance_is_shortened_along_its_direction():
-    out = safety.clamp_advance(np.array([[0.0, 0.0]]), np.array([[3.0, 4.0]]), np.array([10.0]), 0.1)
+    out, back = safety.clamp_advance(np.array([[0.0, 0.0]]), np.array([[3.0, 4.0]]), np.array([10.0]), 0.1,
+                                     np.array([np.arctan2(4.0, 3.0)]))  # fmt: skip
     np.testing.assert_allclose(out, [[0.6, 0.8]])
+    assert not back.any()
+
+
+def test_a_step_backwards_is_dropped():
+    out, back = safety.clamp_advance(np.array([[0.0, 0.0]]), np.array([[-1.0, 0.5]]), np.array([10.0]), 0.1,
+                                     np.array([0.0]))  # fmt: skip
+    assert out[0, 0] == 0.0 and back.tolist() == [True]
 
 
 def test_overlap_detects_a_move_into_another_box():

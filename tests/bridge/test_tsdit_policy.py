@@ -1,0 +1,39 @@
+"""The bundled checkpoint driving SUMO for real."""
+
+import json
+
+from bridge.cli import main
+from bridge.config import RunConfig
+from bridge.loop import Loop
+from bridge.policies import default_checkpoint
+
+
+def _run(grid_cfg, out, **kw) -> dict:
+    cfg = RunConfig(scenario=str(grid_cfg), policy="tsdit", out=str(out), progress=False, threads=1, **kw)
+    return Loop(cfg.validate()).run()
+
+
+def test_bundled_checkpoint_drives_the_grid_without_collisions(grid_cfg, tmp_path):
+    s = _run(grid_cfg, tmp_path, steps=400, seed=0)
+    assert s["checkpoint"] == str(default_checkpoint())
+    assert s["learned_vehicle_steps"] > 1000
+    assert s["events"]["collisions"] == 0 and s["events"]["teleports"] == 0
+    mon = json.loads((tmp_path / "monitor.json").read_text())
+    assert mon["learned"]["collisions"] == 0
+
+
+def test_learned_run_is_deterministic_for_a_seed(grid_cfg, tmp_path):
+    a = _run(grid_cfg, tmp_path / "a", steps=200, seed=5)
+    b = _run(grid_cfg, tmp_path / "b", steps=200, seed=5)
+    for s in (a, b):
+        s.pop("wall_s"), s.pop("timing_ms_per_step")
+    assert a == b
+    body = lambda run: (tmp_path / run / "fcd.xml").read_bytes().split(b"-->", 1)[1]  # noqa: E731
+    assert body("a") == body("b")
+
+
+def test_info_describes_the_bundled_checkpoint(capsys):
+    assert main(["info"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["preset"] == "tsdit-s" and info["parameters"] > 100_000
+    assert info["validation"] and info["training_data"]
