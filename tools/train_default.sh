@@ -12,12 +12,10 @@
 #        RECORD_STEPS=300 SEEDS=0 CAR_FOLLOWING=Krauss TRAIN_SET="total_steps=5" COPY_TO=/tmp/x.pt \
 #            tools/train_default.sh /tmp/smoke    a smoke test of the whole pipeline (about a minute)
 #
-# Expected run time on this machine (2 CPU cores shared with other work; measured 2026-12-13 on parts):
-#   networks ~10 s; recording: a 600 s variant of the largest network (t_highway4, ~230 vehicles at
-#   once) took 21 s (~290 SUMO steps/s, 14 windows/s at --every 20), so 48 variants on 2 processes
-#   ~10-15 min, ~14k windows (~3M agent-windows); validation ~1 min; training 2400 steps of batch 8 at
-#   ~2 steps/s (threads 1 + 1 loader worker, max_agents 128, measured under load): ~20 min.
-#   Total: ~35-40 min.
+# Measured on this machine (2 CPU cores), 2026-12-13, for the bundled checkpoint:
+#   networks 8 s; recording the 48 training variants on 2 processes and the validation set: 11 min
+#   (14,160 windows, 2.0 M agent-windows; 232 validation windows); training configs/train-default.yaml,
+#   3,600 steps of batch 8 at ~2 steps/s (1 torch thread + 1 loader worker): 29 min. Total: ~40 min.
 set -euo pipefail
 
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"

@@ -100,3 +100,31 @@ def test_disk_full_gives_one_line_error_and_keeps_the_last_complete_summary(grid
         assert not list(out.glob(".summary.json.*"))
     finally:
         subprocess.run(["umount", str(disk)], check=False)
+
+
+class _RemovesAVehicle(ConstantVelocityPolicy):
+    """Constant velocity; while planning (after the read, before the write) it removes one learned
+    vehicle from SUMO for real, as another TraCI client might."""
+
+    def __init__(self):
+        super().__init__()
+        self.removed = []
+
+    def plan(self, scene, seed):
+        import libsumo
+
+        p = super().plan(scene, seed)
+        ids = libsumo.vehicle.getIDList()
+        if len(ids) > 3 and len(self.removed) < 5:
+            libsumo.vehicle.remove(ids[1])
+            self.removed.append(ids[1])
+        return p
+
+
+def test_vehicle_removed_between_read_and_write_is_counted_and_the_run_goes_on(grid_cfg, tmp_path):
+    policy = _RemovesAVehicle()
+    cfg = RunConfig(scenario=str(grid_cfg), policy="cv", steps=300, out=str(tmp_path), progress=False)
+    s = Loop(cfg, policy=policy).run()
+    assert len(policy.removed) == 5
+    assert s["events"]["handbacks"]["vanished"] == 5
+    assert s["steps"] == 300
