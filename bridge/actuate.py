@@ -115,6 +115,14 @@ class Actuator:
                     want = min(ok, key=lambda i: abs(i - want))
         return edge, want
 
+    def lane_required(self, vid: str, edge: str, lane_index: int, route_index: int) -> bool:
+        """True when the current lane does not continue the route (the vehicle must change lanes)."""
+        route = self._routes.get(vid, ())
+        if route_index + 1 >= len(route) or edge.startswith(":"):
+            return False
+        ok = self.lanes_to(edge, route[route_index + 1])
+        return bool(ok) and lane_index not in ok
+
     def lane_change_safe(self, vid: str, direction: int) -> bool:
         """SUMO's own safety check of a change by one lane to the left (+) or right (-)."""
         return bool(self.api.vehicle.couldChangeLane(vid, 1 if direction > 0 else -1))

@@ -335,9 +335,11 @@ class Loop:
                 st.released_at_route_end += 1
                 continue
             hint_edge, hint_lane = act.lane_hint(vid, edge, lane, pos, ri, lateral_all[j], speeds[j])
-            if self.cfg.safety and hint_edge and hint_lane != lane and not act.lane_change_safe(vid, hint_lane - lane):
+            if (self.cfg.safety and hint_edge and hint_lane != lane and not act.lane_required(vid, edge, lane, ri)
+                    and not act.lane_change_safe(vid, hint_lane - lane)):
                 st.interventions["lane_change_blocked"] += 1
-                hint_lane = lane  # SUMO's own gap check says the target lane is occupied: stay
+                hint_lane = lane  # an optional change SUMO's own gap check refuses: stay (a change the
+                # route needs is made; the box check below still guards it)
             to_end = act.lane_length(f"{edge}_{lane}") - pos if lane >= 0 and not edge.startswith(":") else 0.0
             moves.append((i, vid, hint_edge, hint_lane, j, to_end))
         if not moves:

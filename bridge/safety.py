@@ -41,7 +41,7 @@ TOLERANCE_MPS = 0.05
 REVERSE_TOLERANCE_M = 0.01  # a backward component above this (per step) counts as an intervention  # a plan within this of a limit passes (0.5 m/s^2 over a 0.1 s step)  # stop this far before a red stop line
 JUNCTION_LOOKAHEAD_M = 60.0  # look for junction foes this far ahead
 YIELD_HORIZON_S = 6.0
-FOE_AT_CONFLICT_M = 1.0  # a foe this close to (or past) the conflict point and not yet out blocks it  # yield to a foe with right of way that reaches the conflict point within this
+FOE_MOVING_MPS = 1.0  # a foe slower than this is standing, not arriving  # yield to a foe with right of way that reaches the conflict point within this
 LOOKAHEAD_S = 6.0  # leader search distance: this many seconds at the current speed (at least 30 m)
 
 
@@ -88,8 +88,9 @@ def read_surroundings(api, ids: list[str], speed_of: dict[str, float], speed: np
         for foe in v.getJunctionFoes(vid, JUNCTION_LOOKAHEAD_M):
             foe_id, ego_dist, foe_dist, _ego_exit, foe_exit, _el, _fl, ego_yields, _foe_yields = foe
             foe_speed = speed_of.get(foe_id, 0.0)
-            arriving = ego_yields and foe_dist / max(foe_speed, 0.5) < YIELD_HORIZON_S
-            occupying = foe_dist < FOE_AT_CONFLICT_M and foe_exit > 0.0  # in the conflict area, priority or not
+            # a foe that stands (at its own red light, say) is not arriving: yielding to it deadlocks
+            arriving = ego_yields and foe_speed > FOE_MOVING_MPS and foe_dist / foe_speed < YIELD_HORIZON_S
+            occupying = foe_dist <= 0.0 < foe_exit and foe_speed > FOE_MOVING_MPS  # crossing the conflict area now
             if ego_dist > 0.0 and (arriving or occupying):
                 stop[i] = min(stop[i], ego_dist - STOP_MARGIN_M)
         tls = v.getNextTLS(vid)
