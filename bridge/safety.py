@@ -90,7 +90,7 @@ def read_surroundings(api, ids: list[str], speed_of: dict[str, float], speed: np
             foe_speed = speed_of.get(foe_id, 0.0)
             # a foe that stands (at its own red light, say) is not arriving: yielding to it deadlocks
             arriving = ego_yields and foe_speed > FOE_MOVING_MPS and foe_dist / foe_speed < YIELD_HORIZON_S
-            occupying = foe_dist <= 0.0 < foe_exit and foe_speed > FOE_MOVING_MPS  # crossing the conflict area now
+            occupying = foe_dist <= 0.0 < foe_exit  # in the conflict area already, priority or not
             if ego_dist > 0.0 and (arriving or occupying):
                 stop[i] = min(stop[i], ego_dist - STOP_MARGIN_M)
         tls = v.getNextTLS(vid)

@@ -48,7 +48,10 @@ def make_shards(
     return folder
 
 
-def test_open_loop_without_checkpoint_scores_baselines_only(tmp_path):
+def test_open_loop_without_checkpoint_scores_baselines_only(tmp_path, monkeypatch):
+    import bridge.policies
+
+    monkeypatch.setattr(bridge.policies, "default_checkpoint", lambda: tmp_path / "no-bundled.pt")
     data = make_shards(tmp_path / "data")
     m = evaluate_open_loop(data, tmp_path / "out", checkpoint=None, k=2)
     saved = json.loads((tmp_path / "out" / "metrics.json").read_text())
