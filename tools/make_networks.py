@@ -148,6 +148,11 @@ class PlainNet:
         _run(args, cwd=tmp)
 
 
+def _netgenerate(net_file: Path, tmp: Path, seed: int, args: Sequence[str | float | os.PathLike[str]]) -> None:
+    """netgenerate with the options every generated network shares (seed, output, no warnings)."""
+    _run([BIN / "netgenerate", *args, "--seed", seed, "--output-file", net_file, "--no-warnings"], cwd=tmp)
+
+
 def grid_builder(
     n_x: int,
     n_y: int,
@@ -160,9 +165,11 @@ def grid_builder(
     """Signalised grid (netgenerate --grid); every inner junction gets a traffic light."""
 
     def build(net_file: Path, tmp: Path, seed: int) -> None:
-        _run(
+        _netgenerate(
+            net_file,
+            tmp,
+            seed,
             [
-                BIN / "netgenerate",
                 "--grid",
                 "--grid.x-number",
                 n_x,
@@ -182,13 +189,7 @@ def grid_builder(
                 "--tls.default-type",
                 tls_type,
                 "--no-turnarounds",
-                "--seed",
-                seed,
-                "--output-file",
-                net_file,
-                "--no-warnings",
             ],
-            cwd=tmp,
         )
 
     return build
@@ -198,9 +199,11 @@ def spider_builder(
     arms: int, circles: int, radius: float, lanes: int, tls_type: str = "actuated"
 ) -> Callable[[Path, Path, int], None]:
     def build(net_file: Path, tmp: Path, seed: int) -> None:
-        _run(
+        _netgenerate(
+            net_file,
+            tmp,
+            seed,
             [
-                BIN / "netgenerate",
                 "--spider",
                 "--spider.arm-number",
                 arms,
@@ -219,13 +222,7 @@ def spider_builder(
                 "--tls.default-type",
                 tls_type,
                 "--no-turnarounds",
-                "--seed",
-                seed,
-                "--output-file",
-                net_file,
-                "--no-warnings",
             ],
-            cwd=tmp,
         )
 
     return build
@@ -233,9 +230,11 @@ def spider_builder(
 
 def random_builder(iterations: int, lanes: int) -> Callable[[Path, Path, int], None]:
     def build(net_file: Path, tmp: Path, seed: int) -> None:
-        _run(
+        _netgenerate(
+            net_file,
+            tmp,
+            seed,
             [
-                BIN / "netgenerate",
                 "--rand",
                 "--rand.iterations",
                 iterations,
@@ -258,13 +257,7 @@ def random_builder(iterations: int, lanes: int) -> Callable[[Path, Path, int], N
                 "actuated",
                 "--no-turnarounds.except-deadend",
                 "--junctions.join",
-                "--seed",
-                seed,
-                "--output-file",
-                net_file,
-                "--no-warnings",
             ],
-            cwd=tmp,
         )
 
     return build
