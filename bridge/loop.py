@@ -174,9 +174,8 @@ class Loop:
         obs = Observer(api, self.map, T_HISTORY, self.dt)
         self.table = obs.table
         self.monitor = ClosedLoopMonitor(self.map, obs.signals, dt=self.dt) if cfg.monitor else None
-        self.intervened: set[str] = set()
         act = Actuator(api)
-        self._sim_start = sim.time
+        active_collisions: set[tuple[str, str]] = set()  # pairs in contact at the last step
         chosen: dict[str, bool] = {}
         taken: set[str] = set()  # under our control right now
         finished: set[str] = set()  # released at their route's end: SUMO's for good
@@ -273,8 +272,8 @@ class Loop:
                     st.travel_times.append(api.simulation.getTime() - st.depart.pop(vid))
             st.teleports += int(api.simulation.getStartingTeleportNumber())
             pairs = {(c.collider, c.victim) for c in api.simulation.getCollisions()}
-            st.collisions += len(pairs - getattr(self, "_active_collisions", set()))
-            self._active_collisions = pairs
+            st.collisions += len(pairs - active_collisions)  # a pair counts once while in contact
+            active_collisions = pairs
             row = st.ring[k % RING_STEPS]
             row[: len(PHASES)] = [st.phase_s[p] - before[p] for p in PHASES]
             row[-1] = row[: len(PHASES)].sum()
@@ -287,7 +286,6 @@ class Loop:
                 self.interrupted, self.exit_code = True, 128 + stop.signum
                 break
         bar.close()
-        self._sim_end = sim.time
 
     def _write(self, act, api, frame, plan, plan_of, age, learned_now, taken, finished, last_target) -> None:
         """Move every learned vehicle to the next pose of its plan (guarded unless --no-safety)."""
@@ -372,7 +370,6 @@ class Loop:
             size = np.stack([table.length, table.width], axis=-1)
             skip = safety.overlapping(target, yaw, size[slot], frame.xy[others], frame.yaw[others], size[frame.slot[others]])
             st.interventions["box_overlap"] += int(skip.sum())
-            self.intervened.update(np.asarray(ids)[cause != safety.OK].tolist())
         front = centre_to_front(target, yaw, table.length[slot])  # [n, 2]
         front_l, speed_l = front.tolist(), speed.tolist()
         for j, (_i, vid, hint_edge, hint_lane, *_rest) in enumerate(moves):
