@@ -1,21 +1,31 @@
 """The only place that moves vehicles in SUMO (DESIGN.md section 8 lists what SUMO really does).
 
-- A learned vehicle is taken with `setSpeedMode(0)` and `setLaneChangeMode(0)` once; then each step
-  `setSpeed(v)` and `moveToXY(..., keepRoute=1)`: the move replaces that step's car-following, the
-  route is kept, and the reported speed equals `v`.
+- A learned vehicle is taken with `setSpeedMode(0)` and `setLaneChangeMode(0)` once; from then on SUMO
+  applies no car-following, right-of-way or lane-changing model to it.
+- Each step, a planned move is written in one of two ways (both counted in `summary.json`,
+  `events.moves`):
+  - `along`: the target lies on the vehicle's current lane (or its route through a junction), within
+    `ALONG_LAT_M` of the lane's centre line. The move is a speed command, `setSpeed(advance / dt)`:
+    SUMO advances the vehicle exactly that far along its lane and route. One call instead of a map
+    matching (measured on the 500-vehicle bench scenario: `moveToXY` ~12 us a call, `setSpeed` ~1 us).
+    Only with SUMO's default Euler update, where a step advances by the new speed times the step.
+  - `xy`: a lane change, a lateral offset, or a ballistic-update scenario. `setSpeed(v)` and
+    `moveToXY(..., keepRoute=1)` with a lane hint: the vehicle is placed at the target on its route.
 - The angle passed to `moveToXY` is SUMO's "invalid" value: with a real angle, SUMO's map matching
   refused to leave an internal junction lane for the next route edge (measured: the vehicle stopped
   at the internal lane's end); without it, matching is by position along the route.
-- The lane hint keeps the model's lateral choice (the lane nearest its target) but, near the end of
-  an edge, only among lanes that connect to the next edge of the route: SUMO obeys a lane hint even
-  when it leads nowhere, and a vehicle on a lane without a connection stops at the lane's end.
-- A vehicle under `moveToXY` never arrives, so it is released to SUMO shortly before its route ends.
+- The lane hint is the lane whose centre is nearest the target but, near the end of an edge, only
+  among lanes that connect to the next edge of the route: SUMO obeys a lane hint even when it leads
+  nowhere, and a vehicle on a lane without a connection stops at the lane's end.
+- A vehicle under bridge control never arrives, so it is released to SUMO shortly before its route ends.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 
+import numpy as np
 import traci.constants as tc
 
 log = logging.getLogger(__name__)
@@ -23,20 +33,91 @@ log = logging.getLogger(__name__)
 SPEED_MODE_DEFAULT = 31  # SUMO's default speed mode (all checks on)
 LANE_CHANGE_MODE_DEFAULT = 1621  # SUMO's default lane change mode
 DECISION_TIME_S = 3.0  # within this many seconds of an edge's end, the lane must continue the route
-DECISION_MIN_M = 25.0
-LANE_WIDTH_M = 3.2  # lateral offset per lane when turning the model's lateral target into a lane index
+DECISION_MIN_M = 25.0  # ... and within at least this many metres
+ALONG_LAT_M = 0.3  # a target within this of the lane's centre line is written as a speed command (m)
+
+
+@dataclasses.dataclass(frozen=True)
+class LaneInfo:
+    """What the actuator needs of one lane (read once per lane)."""
+
+    edge: str  # the lane's edge (":..." for a junction's internal edge)
+    index: int  # lane index on the edge
+    length: float  # m
+    width: float  # m
+    lanes: int  # lanes of the edge
+    internal: bool  # a junction's internal lane
+
+
+@dataclasses.dataclass(frozen=True)
+class Located:
+    """Where the vehicles to be moved are (arrays [n], one row per vehicle id asked for).
+
+    Attributes:
+        present: the vehicle is still in the simulation (False: removed since the read).
+        lanes: each vehicle's LaneInfo (None where absent or not on a lane).
+        pos: m, position on the lane (front bumper).
+        lat: m, lateral offset from the lane's centre line, left positive.
+        route_index: index of the current edge in the route.
+        route_len: edges in the route.
+    """
+
+    present: np.ndarray
+    lanes: list[LaneInfo | None]
+    pos: np.ndarray
+    lat: np.ndarray
+    route_index: np.ndarray
+    route_len: np.ndarray
+
+    @property
+    def lane_index(self) -> np.ndarray:
+        """i64 [n], lane index on the edge (-1 off lane)."""
+        return np.array([info.index if info is not None else -1 for info in self.lanes], dtype=np.int64)
+
+    @property
+    def on_lane(self) -> np.ndarray:
+        return np.array([info is not None for info in self.lanes], dtype=bool)
+
+    @property
+    def internal(self) -> np.ndarray:
+        return np.array([info is not None and info.internal for info in self.lanes], dtype=bool)
+
+    @property
+    def to_end(self) -> np.ndarray:
+        """m to the end of the current lane (0 on a junction or off lane)."""
+        length = np.array([info.length if info is not None and not info.internal else 0.0 for info in self.lanes])
+        return np.where(length > 0.0, length - self.pos, 0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class LanePlan:
+    """The lane decision of every located vehicle (arrays [n]).
+
+    Attributes:
+        hint_edge / hint_lane: the lane hint for `moveToXY` ("" / -1 on a junction: the route decides).
+        required: the current lane does not continue the route, so a change is needed.
+        release: near the end of its route: hand it to SUMO for good, so it can arrive.
+        along: the move can be written as a speed command (see the module docstring).
+    """
+
+    hint_edge: list[str]
+    hint_lane: np.ndarray
+    required: np.ndarray
+    release: np.ndarray
+    along: np.ndarray
 
 
 class Actuator:
     """Takes, moves and releases vehicles; caches the lane topology it needs as it goes."""
 
-    def __init__(self, api):
+    def __init__(self, api, euler: bool = True):
+        """`euler`: SUMO uses its default Euler position update (False: ballistic; every move is `xy`)."""
         self.api = api
+        self.euler = euler
         self.invalid_angle = float(tc.INVALID_DOUBLE_VALUE)
         self._routes: dict[str, tuple[str, ...]] = {}
-        self._lane_len: dict[str, float] = {}
+        self._lane_info: dict[str, LaneInfo | None] = {}
         self._lanes_to: dict[tuple[str, str], tuple[int, ...]] = {}
-        self._lane_count: dict[str, int] = {}
 
     # ---- ownership ---------------------------------------------------------------------------
     def take(self, vid: str) -> None:
@@ -58,17 +139,19 @@ class Actuator:
         self._routes.pop(vid, None)
 
     # ---- topology caches ---------------------------------------------------------------------
-    def lane_length(self, lane: str) -> float:
-        n = self._lane_len.get(lane)
-        if n is None:
-            n = self._lane_len[lane] = float(self.api.lane.getLength(lane))
-        return n
-
-    def lane_count(self, edge: str) -> int:
-        n = self._lane_count.get(edge)
-        if n is None:
-            n = self._lane_count[edge] = int(self.api.edge.getLaneNumber(edge))
-        return n
+    def lane_info(self, lane: str) -> LaneInfo | None:
+        """LaneInfo of a lane id (None for "": not on a lane)."""
+        if lane in self._lane_info:
+            return self._lane_info[lane]
+        info = None
+        edge, _, idx = lane.rpartition("_")
+        if edge and idx.isdigit():
+            internal = edge.startswith(":")
+            lanes = 1 if internal else int(self.api.edge.getLaneNumber(edge))
+            info = LaneInfo(edge, int(idx), float(self.api.lane.getLength(lane)),
+                            float(self.api.lane.getWidth(lane)), lanes, internal)  # fmt: skip
+        self._lane_info[lane] = info
+        return info
 
     def lanes_to(self, edge: str, next_edge: str) -> tuple[int, ...]:
         """Indices of `edge`'s lanes with a connection to `next_edge` (sorted)."""
@@ -76,52 +159,68 @@ class Actuator:
         idx = self._lanes_to.get(key)
         if idx is None:
             ok = []
-            for i in range(self.lane_count(edge)):
+            for i in range(int(self.api.edge.getLaneNumber(edge))):
                 links = self.api.lane.getLinks(f"{edge}_{i}")
                 if any(str(link[0]).rsplit("_", 1)[0] == next_edge for link in links):
                     ok.append(i)
             idx = self._lanes_to[key] = tuple(ok)
         return idx
 
+    def route(self, vid: str) -> tuple[str, ...]:
+        """The route of a vehicle taken by the bridge (empty for others)."""
+        return self._routes.get(vid, ())
+
     # ---- per step ----------------------------------------------------------------------------
-    def where(self, vid: str) -> tuple[str, int, float, int]:
-        """(edge or internal-lane edge, lane index, position on lane m, route index) of a vehicle."""
+    def locate(self, vids: list[str], errors: tuple[type[BaseException], ...]) -> Located:
+        """Lane, position and route progress of each vehicle; a vehicle that raises one of `errors`
+        (removed since the read) is marked absent."""
         v = self.api.vehicle
-        lane = v.getLaneID(vid)
-        edge, _, idx = lane.rpartition("_")
-        return edge, int(idx) if idx.isdigit() else -1, float(v.getLanePosition(vid)), int(v.getRouteIndex(vid))
+        n = len(vids)
+        present = np.ones(n, dtype=bool)
+        lanes: list[LaneInfo | None] = [None] * n
+        pos, lat = np.zeros(n), np.zeros(n)
+        ri, rl = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
+        for j, vid in enumerate(vids):
+            try:
+                lanes[j] = self.lane_info(v.getLaneID(vid))
+                pos[j] = v.getLanePosition(vid)
+                lat[j] = v.getLateralLanePosition(vid)
+                ri[j] = v.getRouteIndex(vid)
+            except errors:
+                present[j] = False
+                continue
+            rl[j] = len(self._routes.get(vid, ()))
+        return Located(present, lanes, pos, lat, ri, rl)
 
-    def near_route_end(self, vid: str, edge: str, lane_index: int, pos: float, route_index: int, speed: float) -> bool:
-        route = self._routes.get(vid, ())
-        if not route or route_index != len(route) - 1 or edge.startswith(":"):
-            return False
-        remaining = self.lane_length(f"{edge}_{lane_index}") - pos
-        return remaining < DECISION_MIN_M + DECISION_TIME_S * speed
-
-    def lane_hint(
-        self, vid: str, edge: str, lane_index: int, pos: float, route_index: int, lateral_m: float, speed: float
-    ) -> tuple[str, int]:
-        """Edge and lane index to hint for a move whose target lies `lateral_m` left of the current lane."""
-        if edge.startswith(":") or lane_index < 0:
-            return "", -1  # on a junction: the route decides the next lane
-        n = self.lane_count(edge)
-        want = min(max(lane_index + round(lateral_m / LANE_WIDTH_M), 0), n - 1)
-        route = self._routes.get(vid, ())
-        if route_index + 1 < len(route):
-            remaining = self.lane_length(f"{edge}_{lane_index}") - pos
-            if remaining < DECISION_MIN_M + DECISION_TIME_S * speed:
-                ok = self.lanes_to(edge, route[route_index + 1])
-                if ok and want not in ok:
-                    want = min(ok, key=lambda i: abs(i - want))
-        return edge, want
-
-    def lane_required(self, vid: str, edge: str, lane_index: int, route_index: int) -> bool:
-        """True when the current lane does not continue the route (the vehicle must change lanes)."""
-        route = self._routes.get(vid, ())
-        if route_index + 1 >= len(route) or edge.startswith(":"):
-            return False
-        ok = self.lanes_to(edge, route[route_index + 1])
-        return bool(ok) and lane_index not in ok
+    def plan_lanes(self, vids: list[str], loc: Located, lateral: np.ndarray, lateral_ahead: np.ndarray,
+                   speed: np.ndarray) -> LanePlan:  # fmt: skip
+        """The lane decision for moves whose targets lie `lateral` [n] m left of each vehicle now, and
+        whose plans lie `lateral_ahead` [n] m left a second later."""
+        n = len(vids)
+        internal, on_lane, to_end = loc.internal, loc.on_lane, loc.to_end
+        lane = loc.lane_index
+        width = np.array([info.width if info is not None else 3.2 for info in loc.lanes])
+        count = np.array([info.lanes if info is not None else 1 for info in loc.lanes], dtype=np.int64)
+        offset = loc.lat + lateral  # [n] m, the target's offset from the current lane's centre line
+        normal = on_lane & ~internal
+        want = np.where(normal, np.clip(lane + np.round(offset / width).astype(np.int64), 0, count - 1), -1)
+        near_end = normal & (to_end < DECISION_MIN_M + DECISION_TIME_S * speed)
+        release = near_end & (loc.route_index == loc.route_len - 1) & (loc.route_len > 0)
+        required = np.zeros(n, dtype=bool)
+        for j in np.flatnonzero(normal & (loc.route_index + 1 < loc.route_len)):
+            if not near_end[j] and want[j] == lane[j]:
+                continue  # no decision to make: staying on a lane far from its end
+            info = loc.lanes[j]
+            ok = self.lanes_to(info.edge, self._routes[vids[j]][loc.route_index[j] + 1])
+            if not ok:
+                continue
+            required[j] = lane[j] not in ok
+            if near_end[j] and want[j] not in ok:
+                want[j] = min(ok, key=lambda i, w=want[j]: abs(i - w))
+        hint_edge = [info.edge if normal[j] else "" for j, info in enumerate(loc.lanes)]
+        drift = np.maximum(np.abs(offset), np.abs(loc.lat + lateral_ahead))  # [n] m off the centre line
+        along = on_lane & (internal | (want == lane)) & (drift < ALONG_LAT_M) & self.euler
+        return LanePlan(hint_edge, want, required, release, along)
 
     def lane_change_safe(self, vid: str, direction: int) -> bool:
         """SUMO's own safety check of a change by one lane to the left (+) or right (-)."""
@@ -132,3 +231,7 @@ class Actuator:
         v = self.api.vehicle
         v.setSpeed(vid, speed if speed > 0.0 else 0.0)
         v.moveToXY(vid, edge, lane, front_xy[0], front_xy[1], self.invalid_angle, 1)
+
+    def advance(self, vid: str, speed: float) -> None:
+        """Drive the vehicle `speed * dt` along its lane and route in the next step (Euler update)."""
+        self.api.vehicle.setSpeed(vid, speed if speed > 0.0 else 0.0)

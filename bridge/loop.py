@@ -26,10 +26,11 @@ from pathlib import Path
 import numpy as np
 
 from bridge import safety
-from bridge.actuate import Actuator
+from bridge.actuate import ALONG_LAT_M, Actuator
 from bridge.config import RunConfig
 from bridge.convert import centre_to_front, to_net
 from bridge.errors import InputError, SimulationError
+from bridge.events import EventLog
 from bridge.monitor import ClosedLoopMonitor
 from bridge.network import load_map
 from bridge.observe import Observer
@@ -43,6 +44,7 @@ log = logging.getLogger(__name__)
 
 PHASES = ("read", "tensorize", "infer", "write", "sumo")
 RING_STEPS = 4096
+LOOKAHEAD_STEPS = 10  # plan steps ahead that decide whether a move leaves the lane's centre line
 
 
 def write_json_atomic(path: Path, data: dict) -> None:
@@ -79,6 +81,7 @@ class RunStats:
     emergency_brakes: int = 0
     handbacks: collections.Counter = dataclasses.field(default_factory=collections.Counter)
     interventions: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+    moves: collections.Counter = dataclasses.field(default_factory=collections.Counter)  # "along" / "xy" writes
     speed_sum: float = 0.0
     vehicle_steps: int = 0
     vehicle_m: float = 0.0
@@ -131,6 +134,7 @@ class Loop:
         self.map = load_map(self.scenario.net_file)
         self.out = Path(cfg.out)
         self.stats = RunStats()
+        self.events: EventLog | None = None
         self.interrupted = False
         self.exit_code = 0
 
@@ -147,6 +151,9 @@ class Loop:
         stop = _Stop()
         old_term = signal.signal(signal.SIGTERM, stop)
         t0 = time.perf_counter()
+        self.events = EventLog(self.out)
+        # the summary's counters are the event log's: a count and its rows in interventions.csv agree
+        self.stats.handbacks, self.stats.interventions = self.events.counts["handback"], self.events.counts["intervention"]
         try:
             with SumoSession(opts) as sim:
                 try:
@@ -155,16 +162,24 @@ class Loop:
                     raise SimulationError(f"{self.scenario.config}: the connection to SUMO dropped ({e})") from None
         except KeyboardInterrupt:
             self.interrupted, self.exit_code = True, 130
-        except SimulationError:
+        except (SimulationError, OSError):  # SUMO gone, or an output could not be written (disk full)
             self.interrupted, self.exit_code = True, 3
             raise
         finally:
             signal.signal(signal.SIGTERM, old_term)
             wall = time.perf_counter() - t0
+            close_error = None
+            try:
+                self.events.close()
+            except OSError as e:
+                close_error = e
+                self.interrupted, self.exit_code = True, 3
             summary = self.summary(wall)
             write_json_atomic(self.out / "summary.json", summary)
             if getattr(self, "monitor", None) is not None:
                 self.monitor.save(self.out)
+            if close_error is not None:
+                raise close_error
         return summary
 
     def _drive(self, sim: SumoSession, n_steps: int | None, stop: _Stop) -> None:
@@ -172,9 +187,10 @@ class Loop:
 
         api, st, cfg = sim.api, self.stats, self.cfg
         obs = Observer(api, self.map, T_HISTORY, self.dt)
+        self.signals = obs.signals
         self.table = obs.table
         self.monitor = ClosedLoopMonitor(self.map, obs.signals, dt=self.dt) if cfg.monitor else None
-        act = Actuator(api)
+        act = Actuator(api, euler=str(api.simulation.getOption("step-method.ballistic")).lower() != "true")
         active_collisions: set[tuple[str, str]] = set()  # pairs in contact at the last step
         chosen: dict[str, bool] = {}
         taken: set[str] = set()  # under our control right now
@@ -215,9 +231,8 @@ class Loop:
                 if moved:
                     rows = np.fromiter((idx[v] for v in moved), np.int64, len(moved))
                     err = np.linalg.norm(frame.xy[rows] - np.stack([last_target[v] for v in moved]), axis=1)
-                    for v in np.asarray(moved)[err > cfg.snap_tolerance_m]:
-                        st.handbacks["snapped"] += 1
-                        self._hand_back(act, taken, str(v))
+                    far = rows[err > cfg.snap_tolerance_m]
+                    self._hand_back_rows(act, taken, frame, far, "snapped")
             # emergency braking: deceleration at or beyond the vehicle type's emergency limit
             speeds = frame.speed
             prev = np.fromiter((prev_speed.get(v, math.nan) for v in ids), np.float64, len(ids))
@@ -289,13 +304,10 @@ class Loop:
 
     def _write(self, act, api, frame, plan, plan_of, age, learned_now, taken, finished, last_target) -> None:
         """Move every learned vehicle to the next pose of its plan (guarded unless --no-safety)."""
-        st, table = self.stats, self.table
-        horizon = plan.xy.shape[1]
-        if age >= horizon:
-            for i in np.flatnonzero(learned_now):
-                if frame.ids[i] in plan_of:
-                    st.handbacks["plan_exhausted"] += 1
-                    self._hand_back(act, taken, frame.ids[i])
+        st, table, ev, t_s = self.stats, self.table, self.events, frame.time_s
+        if age >= plan.xy.shape[1]:
+            rows = [i for i in np.flatnonzero(learned_now) if frame.ids[i] in plan_of]
+            self._hand_back_rows(act, taken, frame, rows, "plan_exhausted")
             return
         # frame rows and plan rows of the learned vehicles that have a plan
         pairs = [(i, plan_of[v]) for i, v in enumerate(frame.ids) if learned_now[i] and v in plan_of]
@@ -304,92 +316,128 @@ class Loop:
         fr = np.array([p[0] for p in pairs], dtype=np.int64)  # [n] frame rows
         pr = np.array([p[1] for p in pairs], dtype=np.int64)  # [n] plan rows
         ok = plan.valid[pr, age]
-        for i in fr[~ok]:
-            st.handbacks["non_finite"] += 1
-            self._hand_back(act, taken, frame.ids[i])
+        self._hand_back_rows(act, taken, frame, fr[~ok], "non_finite")
         fr, pr = fr[ok], pr[ok]
-        target_all = to_net(plan.xy[pr, age], self.map.origin)  # [n, 2] box centre, net coordinates
-        d = target_all - frame.xy[fr]  # [n, 2]
-        yaw_now = frame.yaw[fr]
-        lateral_all = (-np.sin(yaw_now) * d[:, 0] + np.cos(yaw_now) * d[:, 1]).tolist()  # [n] m, left positive
-        speeds = frame.speed[fr].tolist()
-        moves = []  # (frame row, vid, hint edge, hint lane, target, speed, yaw)
-        for j, i in enumerate(fr.tolist()):
-            vid = frame.ids[i]
-            try:
-                edge, lane, pos, ri = act.where(vid) if vid in taken else self._take(act, taken, vid)
-            except self._traci_errors():  # removed between read and write (a TraCI client, a teleport)
-                st.handbacks["vanished"] += 1
-                taken.discard(vid)
-                continue
-            if lane < 0 and not edge.startswith(":"):
-                st.handbacks["no_lane"] += 1
-                self._hand_back(act, taken, vid)
-                continue
-            if act.near_route_end(vid, edge, lane, pos, ri, speeds[j]):
-                act.release(vid)
-                taken.discard(vid)
-                finished.add(vid)
-                st.released_at_route_end += 1
-                continue
-            hint_edge, hint_lane = act.lane_hint(vid, edge, lane, pos, ri, lateral_all[j], speeds[j])
-            if (self.cfg.safety and hint_edge and hint_lane != lane and not act.lane_required(vid, edge, lane, ri)
-                    and not act.lane_change_safe(vid, hint_lane - lane)):
-                st.interventions["lane_change_blocked"] += 1
-                hint_lane = lane  # an optional change SUMO's own gap check refuses: stay (a change the
-                # route needs is made; the box check below still guards it)
-            to_end = act.lane_length(f"{edge}_{lane}") - pos if lane >= 0 and not edge.startswith(":") else 0.0
-            moves.append((i, vid, hint_edge, hint_lane, j, to_end))
-        if not moves:
+        vids = [frame.ids[i] for i in fr]
+        errors = self._traci_errors()
+        for vid in vids:
+            if vid not in taken:
+                try:
+                    act.take(vid)
+                    taken.add(vid)
+                except errors:
+                    pass  # removed since the read: located as absent below
+        loc = act.locate(vids, errors)
+        gone = ~loc.present  # removed between read and write (a TraCI client, a teleport)
+        ev.add("handback", "vanished", t_s, [v for v, g in zip(vids, gone) if g], frame.xy[fr[gone]])
+        taken.difference_update(v for v, g in zip(vids, gone) if g)
+        no_lane = loc.present & ~loc.on_lane
+        self._hand_back_rows(act, taken, frame, fr[no_lane], "no_lane")
+        target = to_net(plan.xy[pr, age], self.map.origin)  # [n, 2] box centre, net coordinates
+        d = target - frame.xy[fr]  # [n, 2]
+        yaw = frame.yaw[fr]  # [n] current heading
+        lateral = -np.sin(yaw) * d[:, 0] + np.cos(yaw) * d[:, 1]  # [n] m, left positive
+        # the plan LOOKAHEAD_STEPS ahead decides whether the vehicle is leaving its lane's centre line
+        # (a lane change in progress is placed step by step; a single step's drift is too small to see)
+        ahead = to_net(plan.xy[pr, min(age + LOOKAHEAD_STEPS, plan.xy.shape[1] - 1)], self.map.origin) - frame.xy[fr]
+        lateral_ahead = -np.sin(yaw) * ahead[:, 0] + np.cos(yaw) * ahead[:, 1]  # [n] m, left positive
+        lanes = act.plan_lanes(vids, loc, lateral, lateral_ahead, frame.speed[fr])
+        for j in np.flatnonzero(lanes.release & loc.present):
+            act.release(vids[j])
+            taken.discard(vids[j])
+            finished.add(vids[j])
+            st.released_at_route_end += 1
+        keep = loc.present & loc.on_lane & ~lanes.release  # [n] the vehicles moved this step
+        cur_lane = loc.lane_index
+        hint_lane = lanes.hint_lane.copy()
+        along = lanes.along.copy()
+        if self.cfg.safety:
+            change = np.flatnonzero(keep & (hint_lane >= 0) & (hint_lane != cur_lane) & ~lanes.required)
+            blocked = [j for j in change if not act.lane_change_safe(vids[j], int(hint_lane[j] - cur_lane[j]))]
+            # an optional change SUMO's own gap check refuses: stay (a change the route needs is made;
+            # the box check below still guards it)
+            ev.add("intervention", "lane_change_blocked", t_s, [vids[j] for j in blocked], frame.xy[fr[blocked]])
+            for j in blocked:
+                hint_lane[j] = cur_lane[j]
+                along[j] = max(abs(loc.lat[j] + lateral[j]), abs(loc.lat[j] + lateral_ahead[j])) < ALONG_LAT_M and act.euler
+        sel = np.flatnonzero(keep)
+        if not len(sel):
             return
-        sel = np.array([m[4] for m in moves], dtype=np.int64)
-        target = target_all[sel]  # [n, 2]
-        speed = plan.speed[pr[sel], age].astype(np.float64)  # [n]
+        fr, pr, target, yaw = fr[sel], pr[sel], target[sel], yaw[sel]
+        ids = [vids[j] for j in sel]
+        speed = plan.speed[pr, age].astype(np.float64)  # [n]
         # The box is turned by the vehicle's current heading, not the plan's: the plan's heading of a
         # (nearly) standing vehicle is the direction of a millimetre of noise, and turning the box by it
         # put the front bumper metres behind the vehicle (measured: a stopped car jumped back into its
         # follower). Within one step the heading changes little, and SUMO aligns it with the lane.
-        rows = fr[sel]  # [n] frame rows of the vehicles moved
-        yaw = frame.yaw[rows]  # [n]
-        ids = [m[1] for m in moves]
-        slot = frame.slot[rows]
-        skip = np.zeros(len(moves), dtype=bool)
+        slot = frame.slot[fr]
+        skip = np.zeros(len(sel), dtype=bool)
         if self.cfg.safety:
             speed_of = dict(zip(frame.ids, frame.speed.tolist()))
-            to_end = np.array([m[5] for m in moves])
-            env = safety.read_surroundings(api, ids, speed_of, frame.speed[rows], table.decel[slot], to_end)
+            env = safety.read_surroundings(api, ids, speed_of, frame.speed[fr], table.decel[slot], loc.to_end[sel],
+                                           self._signals_at_end(act, frame, ids, loc, sel))  # fmt: skip
             speed, cause = safety.guard_speed(
-                frame.speed[rows], speed, env, self.dt, accel=table.accel[slot], decel=table.decel[slot],
+                frame.speed[fr], speed, env, self.dt, accel=table.accel[slot], decel=table.decel[slot],
                 emergency_decel=table.emergency_decel[slot], max_speed=table.max_speed[slot], tau=table.tau[slot],
             )  # fmt: skip
-            target, backwards = safety.clamp_advance(frame.xy[rows], target, speed, self.dt, frame.yaw[rows])
-            st.interventions["reverse"] += int(backwards.sum())
+            target, backwards = safety.clamp_advance(frame.xy[fr], target, speed, self.dt, yaw)
+            ev.add("intervention", "reverse", t_s, [v for v, b in zip(ids, backwards) if b], frame.xy[fr[backwards]])
             for code in np.unique(cause[cause != safety.OK]):
-                st.interventions[safety.CAUSES[int(code)]] += int(np.sum(cause == code))
-            others = np.setdiff1d(np.arange(frame.num_vehicles), rows)
+                hit = cause == code
+                ev.add("intervention", safety.CAUSES[int(code)], t_s, [v for v, h in zip(ids, hit) if h], frame.xy[fr[hit]])
+            others = np.setdiff1d(np.arange(frame.num_vehicles), fr)
             size = np.stack([table.length, table.width], axis=-1)
             skip = safety.overlapping(target, yaw, size[slot], frame.xy[others], frame.yaw[others], size[frame.slot[others]])
-            st.interventions["box_overlap"] += int(skip.sum())
-        front = centre_to_front(target, yaw, table.length[slot])  # [n, 2]
-        front_l, speed_l = front.tolist(), speed.tolist()
-        for j, (_i, vid, hint_edge, hint_lane, *_rest) in enumerate(moves):
+            ev.add("intervention", "box_overlap", t_s, [v for v, s in zip(ids, skip) if s], frame.xy[fr[skip]])
+        # a speed command advances the vehicle along its lane by the target's component along its heading
+        advance = np.maximum(((target - frame.xy[fr]) * np.stack([np.cos(yaw), np.sin(yaw)], -1)).sum(1), 0.0) / self.dt
+        front = centre_to_front(target, yaw, table.length[slot]).tolist()  # [n, 2]
+        speed_l, advance_l, along_l = speed.tolist(), advance.tolist(), along[sel].tolist()
+        hint_edge = [lanes.hint_edge[j] for j in sel]
+        hint_l = hint_lane[sel].tolist()
+        failed = []
+        for j, vid in enumerate(ids):
             if skip[j]:
                 self._hand_back(act, taken, vid)
                 continue
             try:
-                act.move(vid, hint_edge, hint_lane, front_l[j], speed_l[j])
-            except self._traci_errors():
-                st.handbacks["move_failed"] += 1
+                if along_l[j]:
+                    act.advance(vid, advance_l[j])
+                else:
+                    act.move(vid, hint_edge[j], hint_l[j], front[j], speed_l[j])
+            except errors:
+                failed.append(j)
                 self._hand_back(act, taken, vid)
                 continue
             last_target[vid] = target[j]
             st.learned.add(vid)
-            st.learned_vehicle_steps += 1
+        moved = ~skip
+        moved[failed] = False
+        ev.add("handback", "move_failed", t_s, [ids[j] for j in failed], frame.xy[fr[failed]])
+        st.learned_vehicle_steps += int(moved.sum())
+        st.moves["along"] += int((moved & along[sel]).sum())
+        st.moves["xy"] += int((moved & ~along[sel]).sum())
 
-    def _take(self, act: Actuator, taken: set, vid: str):
-        act.take(vid)
-        taken.add(vid)
-        return act.where(vid)
+    def _signals_at_end(self, act: Actuator, frame, ids: list[str], loc, sel: np.ndarray) -> list[str]:
+        """State character of the signal link at the end of each vehicle's lane towards its next route
+        edge ("" where there is none, or the vehicle is on a junction)."""
+        link_char, chars = self.signals.link_char, frame.signal_chars
+        out = []
+        for vid, j in zip(ids, sel.tolist()):
+            info, route, ri = loc.lanes[j], act.route(vid), int(loc.route_index[j])
+            c = -1
+            if info is not None and not info.internal and ri + 1 < len(route):
+                c = link_char.get((f"{info.edge}_{info.index}", route[ri + 1]), -1)
+            out.append(chars[c] if c >= 0 else "")
+        return out
+
+    def _hand_back_rows(self, act: Actuator, taken: set, frame, rows, cause: str) -> None:
+        """Hand the vehicles at frame `rows` back to SUMO for this step and log why."""
+        rows = np.asarray(rows, dtype=np.int64)
+        vids = [frame.ids[i] for i in rows]
+        self.events.add("handback", cause, frame.time_s, vids, frame.xy[rows])
+        for vid in vids:
+            self._hand_back(act, taken, vid)
 
     def _hand_back(self, act: Actuator, taken: set, vid: str) -> None:
         if vid in taken:
@@ -445,6 +493,7 @@ class Loop:
                 "emergency_brakes": st.emergency_brakes,
                 "handbacks": dict(sorted(st.handbacks.items())),
                 "interventions": dict(sorted(st.interventions.items())),
+                "moves": {"along": st.moves["along"], "xy": st.moves["xy"]},
             },
             "traffic": {
                 "mean_speed_mps": round(st.speed_sum / st.vehicle_steps, 6) if st.vehicle_steps else None,

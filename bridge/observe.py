@@ -35,6 +35,7 @@ class Frame:
         yaw: [A] f64, rad, counter-clockwise from +x.
         speed: [A] f64, m/s.
         signal_state: [S] i64, SignalState of each controlled link.
+        signal_chars: SUMO's state strings of every traffic light, concatenated (SignalLayout order).
     """
 
     time_s: float
@@ -44,6 +45,7 @@ class Frame:
     yaw: np.ndarray
     speed: np.ndarray
     signal_state: np.ndarray
+    signal_chars: str = ""
 
     @property
     def num_vehicles(self) -> int:
@@ -61,6 +63,8 @@ class SignalLayout:
         stop_dir: [S, 2] f64, unit driving direction at the stop line.
         stop_width: [S] f64, width of the incoming lane (m).
         in_lane: [S] incoming lane id of each link.
+        link_char: (incoming lane, outgoing edge) -> index of that link's character in the state
+            string (the first such link).
     """
 
     tls_ids: tuple[str, ...]
@@ -69,6 +73,7 @@ class SignalLayout:
     stop_dir: np.ndarray
     stop_width: np.ndarray
     in_lane: tuple[str, ...]
+    link_char: dict[tuple[str, str], int] = dataclasses.field(default_factory=dict)
 
     @property
     def num_signals(self) -> int:
@@ -78,6 +83,7 @@ class SignalLayout:
     def read(api, map_: MapTensors) -> SignalLayout:
         lane_index = {lid: i for i, lid in enumerate(map_.lane_ids)}
         tls_ids, char_index, xy, direction, width, in_lanes = [], [], [], [], [], []
+        link_char: dict[tuple[str, str], int] = {}
         offset = 0
         for tls in api.trafficlight.getIDList():
             links = api.trafficlight.getControlledLinks(tls)
@@ -85,6 +91,7 @@ class SignalLayout:
             seen = set()
             for k, group in enumerate(links):
                 for in_lane, out_lane, _via in group:
+                    link_char.setdefault((in_lane, out_lane.rpartition("_")[0]), offset + k)
                     if (in_lane, out_lane) in seen or in_lane not in lane_index:
                         continue
                     seen.add((in_lane, out_lane))
@@ -104,14 +111,16 @@ class SignalLayout:
             stop_dir=np.asarray(direction, dtype=np.float64).reshape(-1, 2),
             stop_width=np.asarray(width, dtype=np.float64),
             in_lane=tuple(in_lanes),
+            link_char=link_char,
         )
 
-    def state(self, api) -> np.ndarray:
-        """Current SignalState [S] of every link: one getter per traffic light, one lookup."""
+    def state(self, api) -> tuple[np.ndarray, str]:
+        """Current SignalState [S] of every link and the concatenated state strings: one getter per
+        traffic light, one lookup."""
         if not self.tls_ids:
-            return np.zeros(0, dtype=np.int64)
+            return np.zeros(0, dtype=np.int64), ""
         chars = "".join(api.trafficlight.getRedYellowGreenState(t) for t in self.tls_ids)
-        return signal_chars_to_state(chars)[self.char_index]
+        return signal_chars_to_state(chars)[self.char_index], chars
 
 
 class VehicleTable:
@@ -236,11 +245,11 @@ class Observer:
         yaw = sumo_angle_to_yaw(angle)
         xy = front_to_centre(front, yaw, table.length[slot])
         table.push(slot, xy, yaw, speed)
-        state = self.signals.state(api)
+        state, chars = self.signals.state(api)
         self.signal_hist = np.roll(self.signal_hist, -1, axis=1)
         if len(state):
             self.signal_hist[:, -1] = state
-        return Frame(api.simulation.getTime(), ids, slot, xy, yaw, speed, state)
+        return Frame(api.simulation.getTime(), ids, slot, xy, yaw, speed, state, chars)
 
     def scene(self, frame: Frame, predicted: np.ndarray) -> SceneTensors:
         """SceneTensors for every vehicle of `frame`; `predicted` [A] bool marks the learned ones."""

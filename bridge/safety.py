@@ -63,11 +63,14 @@ class Surroundings:
 
 
 def read_surroundings(api, ids: list[str], speed_of: dict[str, float], speed: np.ndarray,
-                      decel: np.ndarray, to_lane_end: np.ndarray) -> Surroundings:  # fmt: skip
-    """One getLeader per vehicle; getJunctionFoes and getNextTLS for those near the end of their lane.
+                      decel: np.ndarray, to_lane_end: np.ndarray,
+                      signal_at_end: list[str] | None = None) -> Surroundings:  # fmt: skip
+    """One getLeader per vehicle; getJunctionFoes and the next signal for those near the end of their lane.
 
     `to_lane_end` [n] (m) is the distance to the end of the current lane; a junction (its foes and
-    its signal) can only be reached within the look-ahead when that is short.
+    its signal) can only be reached within the look-ahead when that is short. `signal_at_end` [n]:
+    the state character of the signal link at the end of each vehicle's lane on its route, known from
+    the frame ("" where there is none: SUMO's `getNextTLS` is asked, ~9 us a call).
     """
     v = api.vehicle
     n = len(ids)
@@ -93,7 +96,8 @@ def read_surroundings(api, ids: list[str], speed_of: dict[str, float], speed: np
             occupying = foe_dist <= 0.0 < foe_exit  # in the conflict area already, priority or not
             if ego_dist > 0.0 and (arriving or occupying):
                 stop[i] = min(stop[i], ego_dist - STOP_MARGIN_M)
-        tls = v.getNextTLS(vid)
+        known = signal_at_end[i] if signal_at_end is not None else ""
+        tls = [(None, None, to_lane_end[i], known)] if known else v.getNextTLS(vid)
         if tls:
             _tls, _link, dist, state = tls[0]
             if state in "rRu" or (state in "yY" and speed[i] ** 2 / (2.0 * decel[i]) < dist - STOP_MARGIN_M):

@@ -95,9 +95,13 @@ def test_disk_full_gives_one_line_error_and_keeps_the_last_complete_summary(grid
         err = capsys.readouterr().err.strip().splitlines()
         assert rc == 3
         assert len(err) == 1 and "No space left on device" in err[0] and "Traceback" not in err[0]
-        # the summary on disk is the last complete one, never half a file
-        assert json.loads((out / "summary.json").read_text()) == first
-        assert not list(out.glob(".summary.json.*"))
+        # the summary on disk is complete, never half a file: the interrupted run's where it still fit,
+        # else the last complete one
+        last = json.loads((out / "summary.json").read_text())
+        assert last == first or (last["interrupted"] and last["steps"] < 3000)
+        assert not list(out.glob(".summary.json.*")) and not list(out.glob(".interventions.csv.*"))
+        rows = (out / "interventions.csv").read_text().splitlines()  # whole rows only, or the last run's file
+        assert rows[0] == "time_s,vehicle,kind,cause,x,y" and all(len(r.split(",")) == 6 for r in rows)
     finally:
         subprocess.run(["umount", str(disk)], check=False)
 

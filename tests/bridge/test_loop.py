@@ -71,6 +71,31 @@ def test_safety_layer_prevents_the_collisions_of_constant_velocity(grid_cfg, tmp
     assert s["events"]["interventions"]["red_light"] > 0
 
 
+def test_every_intervention_and_hand_back_is_a_row_of_interventions_csv(grid_cfg, tmp_path):
+    import collections
+    import csv
+
+    s = _run(grid_cfg, tmp_path, policy="cv", steps=1500, seed=0, safety=True)
+    with open(tmp_path / "interventions.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    counted = collections.Counter((r["kind"], r["cause"]) for r in rows)
+    expected = {("intervention", c): n for c, n in s["events"]["interventions"].items()}
+    expected.update({("handback", c): n for c, n in s["events"]["handbacks"].items()})
+    assert counted == {k: n for k, n in expected.items() if n}
+    assert counted[("intervention", "leader_gap")] > 0
+    times = [float(r["time_s"]) for r in rows]
+    assert times == sorted(times) and all(r["vehicle"] for r in rows)
+
+
+def test_lane_following_moves_are_speed_commands_and_lane_changes_are_placed(grid_cfg, tmp_path):
+    """Most learned steps follow the lane (one setSpeed); each step is written one way or the other."""
+    s = _run(grid_cfg, tmp_path, policy="tsdit", steps=600, seed=0)
+    moves = s["events"]["moves"]
+    assert moves["along"] + moves["xy"] == s["learned_vehicle_steps"] > 0
+    assert moves["along"] > 0.5 * s["learned_vehicle_steps"]
+    assert s["events"]["collisions"] == 0
+
+
 def test_ratio_selection_is_deterministic_and_seeded():
     ids = [f"veh{i}" for i in range(2000)]
     a = [LearnedSelector.parse("ratio:0.3", seed=1).chooses(v, "car", "passenger") for v in ids]

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from bridge import safety
 
@@ -51,3 +52,38 @@ def test_overlap_detects_a_move_into_another_box():
     hit = safety.overlapping(np.array([[0.0, 0.0], [50.0, 0.0]]), np.zeros(2), np.array([[5.0, 2.0]] * 2),
                              np.array([[3.0, 0.5]]), np.array([0.3]), np.array([[5.0, 2.0]]))  # fmt: skip
     assert hit.tolist() == [True, False]
+
+
+def test_signal_at_lane_end_from_the_frame_agrees_with_sumos_next_tls(grid_cfg, tmp_path):
+    """The safety layer reads the signal at a lane's end from the frame's state strings instead of
+    asking getNextTLS per vehicle; over 300 steps of the grid, both give the same state and distance."""
+    from bridge.actuate import Actuator
+    from bridge.network import load_map
+    from bridge.observe import Observer
+    from bridge.scenario import load_scenario
+    from bridge.session import SessionOptions, SumoSession
+
+    scenario = load_scenario(grid_cfg)
+    map_ = load_map(scenario.net_file, cache_dir=tmp_path)
+    checked = 0
+    with SumoSession(SessionOptions(config=scenario.config, out_dir=None)) as sim:
+        api = sim.api
+        obs = Observer(api, map_, 11, 0.1)
+        act = Actuator(api)
+        for _ in range(300):
+            sim.step()
+            frame = obs.read()
+            for vid in frame.ids:
+                lane, route, ri = api.vehicle.getLaneID(vid), api.vehicle.getRoute(vid), api.vehicle.getRouteIndex(vid)
+                info = act.lane_info(lane)
+                if info is None or info.internal or ri + 1 >= len(route):
+                    continue
+                c = obs.signals.link_char.get((lane, route[ri + 1]))
+                if c is None:
+                    continue
+                tls = api.vehicle.getNextTLS(vid)
+                assert tls, vid
+                assert tls[0][3] == frame.signal_chars[c]
+                assert tls[0][2] == pytest.approx(info.length - api.vehicle.getLanePosition(vid), abs=1e-6)
+                checked += 1
+    assert checked > 1000

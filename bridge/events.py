@@ -1,0 +1,70 @@
+"""interventions.csv: where the model needed help, one row per safety intervention or hand-back.
+
+Columns: `time_s` (simulation time of the step), `vehicle`, `kind` (`intervention` or `handback`),
+`cause` (the same names as `summary.json`'s `events.interventions` / `events.handbacks`), `x`, `y`
+(box centre before the move, network coordinates, m). Rows are streamed to `.interventions.csv.part`
+as the run goes (memory does not grow with run length) and the file is renamed into place when the run
+ends, so a reader never sees a half-written `interventions.csv`.
+"""
+
+from __future__ import annotations
+
+import collections
+import os
+from pathlib import Path
+
+import numpy as np
+
+HEADER = "time_s,vehicle,kind,cause,x,y\n"
+KINDS = ("intervention", "handback")
+
+
+class EventLog:
+    """Counts events by cause (the summary's counters) and streams them to interventions.csv."""
+
+    def __init__(self, out_dir: Path | None):
+        self.counts = {kind: collections.Counter() for kind in KINDS}
+        self.path = None if out_dir is None else Path(out_dir) / "interventions.csv"
+        self._part = None if self.path is None else self.path.with_name(f".{self.path.name}.part")
+        self._f = None
+        if self._part is not None:
+            self._f = open(self._part, "w", encoding="utf-8", newline="")  # noqa: SIM115 (closed in close())
+            self._f.write(HEADER)
+
+    def add(self, kind: str, cause: str, time_s: float, vids, xy: np.ndarray) -> None:
+        """Count and log one event per vehicle in `vids` [n] at `xy` [n, 2]."""
+        n = len(vids)
+        if n == 0:
+            return
+        self.counts[kind][cause] += n
+        if self._f is not None:
+            t = f"{time_s:.2f}"
+            rows = np.asarray(xy, dtype=np.float64).reshape(n, 2).tolist()
+            try:
+                self._f.writelines(f"{t},{vid},{kind},{cause},{p[0]:.2f},{p[1]:.2f}\n" for vid, p in zip(vids, rows))
+            except OSError as e:
+                self._discard()
+                raise OSError(e.errno, e.strerror, str(self.path)) from None
+
+    def close(self) -> None:
+        """Flush and rename the file into place (idempotent). A file that could not be written whole
+        (disk full) is removed, never renamed into place."""
+        if self._f is None:
+            return
+        try:
+            self._f.flush()
+            os.fsync(self._f.fileno())
+            self._f.close()
+        except OSError as e:
+            self._discard()
+            raise OSError(e.errno, e.strerror, str(self.path)) from None
+        self._f = None
+        os.replace(self._part, self.path)
+
+    def _discard(self) -> None:
+        f, self._f = self._f, None
+        try:
+            f.close()
+        except OSError:
+            pass  # its buffer could not be written either: the file goes anyway
+        self._part.unlink(missing_ok=True)
