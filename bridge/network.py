@@ -46,6 +46,7 @@ class MapTensors:
         lane_length: [N_lanes] f32, m (SUMO's lane length).
         junction_shapes: list of [N_j, 2] f64 polygons (network coordinates) of junction areas.
         bounds: [4] f64, (xmin, ymin, xmax, ymax) of the network (m).
+        key: the network file's hash and the resampling settings (the scenes' `map_key`).
     """
 
     origin: np.ndarray
@@ -59,6 +60,7 @@ class MapTensors:
     lane_length: np.ndarray
     junction_shapes: list
     bounds: np.ndarray
+    key: str = ""
 
     @property
     def num_pieces(self) -> int:
@@ -171,11 +173,11 @@ def load_map(
                     lane_shapes=_ragged_load(z["shapes_flat"], z["shapes_len"]),
                     lane_width=z["lane_width"], lane_length=z["lane_length"],
                     junction_shapes=_ragged_load(z["junctions_flat"], z["junctions_len"]),
-                    bounds=z["bounds"],
+                    bounds=z["bounds"], key=key,
                 )  # fmt: skip
         except (OSError, KeyError, ValueError) as e:
             log.warning("ignoring unreadable map cache %s (%s)", path, e)
-    m = build_map(net_file, spacing, points)
+    m = dataclasses.replace(build_map(net_file, spacing, points), key=key)
     try:
         cache_dir.mkdir(parents=True, exist_ok=True)
         sf, sl = _ragged_save(m.lane_shapes)

@@ -264,5 +264,6 @@ class Observer:
             predicted=torch.from_numpy(np.asarray(predicted, dtype=bool)),
             signal_state=torch.from_numpy(self.signal_hist.copy()),
             dt=float(self.dt),
+            map_key=self.map.key,
             **self._map_torch,
         )

@@ -19,6 +19,7 @@ from model.config import ModelConfig
 from model.layers import (
     MLP,
     AttentionBlock,
+    KeyTree,
     gather_rows,
     knn_indices,
     relative_features,
@@ -60,6 +61,29 @@ class Neighbours:
     signal_rel: torch.Tensor  # [B, A, Ks, R]
 
 
+@dataclasses.dataclass(frozen=True)
+class MapEncoding:
+    """What the encoder keeps of one static map, built once per `SceneTensors.map_key` (see
+    `TSDiT.encode`): the lane pieces' geometry, a k-d tree over their centroids, and the keys and
+    values every HD Map Former layer derives from the lane tokens. Lane tokens depend on a piece's
+    points relative to its own centroid and on its attributes only, so they do not change with the
+    agents or the re-centring.
+
+    Attributes:
+        centroid: [L, 2] f64, m, scene frame, centroid of each lane piece.
+        direction: [L, 2] f32, unit direction first -> last valid point (0 if degenerate).
+        valid: [L] bool, the piece has points.
+        tree: k-d tree over the valid centroids (scene frame).
+        lane_kv: per HD Map Former layer, [1, L, 2D] keys and values of every lane token.
+    """
+
+    centroid: torch.Tensor  # [L, 2] f64
+    direction: torch.Tensor  # [L, 2] f32
+    valid: torch.Tensor  # [L] bool
+    tree: KeyTree
+    lane_kv: tuple[torch.Tensor, ...]  # [1, L, 2D] each
+
+
 def lane_geometry(lane_xy: torch.Tensor, lane_valid: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """Centroid [B, L, 2], unit direction first->last valid point [B, L, 2] (0 if degenerate) and
     piece validity [B, L] of every lane piece (lane_xy [B, L, P, 2], lane_valid [B, L, P])."""
@@ -90,6 +114,7 @@ def build_neighbours(
     lane_piece_valid: torch.Tensor | None,  # [B, L]
     signal_xy: torch.Tensor | None,  # [B, S, 2]
     signal_valid: torch.Tensor | None,  # [B, S]
+    lane_knn: tuple[torch.Tensor, torch.Tensor] | None = None,  # [B, A, Kl] x2, precomputed nearest lanes
 ) -> Neighbours:
     """Nearest agents, lanes and signals of every agent at the current step, with their geometry."""
     xy = agent_state[:, :, -1, :2]  # [B, A, 2]
@@ -108,7 +133,9 @@ def build_neighbours(
         return z, z.bool(), torch.zeros(*z.shape, a_rel.shape[-1], device=xy.device)
 
     if lane_centroid is not None:
-        l_idx, l_mask = knn_indices(xy, valid, lane_centroid, lane_piece_valid, cfg.k_lanes, cfg.knn_chunk)
+        if lane_knn is None:
+            lane_knn = knn_indices(xy, valid, lane_centroid, lane_piece_valid, cfg.k_lanes, cfg.knn_chunk)
+        l_idx, l_mask = lane_knn
         l_rel = relative_features(xy, yaw, gather_rows(lane_centroid, l_idx), gather_rows(lane_dir, l_idx), s)
     else:
         l_idx, l_mask, l_rel = empty()
@@ -294,17 +321,30 @@ class MapFormer(nn.Module):
         where[nb.lane_mask] = inv
         return tok[None], where  # [1, U, D], [B, A, Kl]
 
+    def encode_map(self, lane_xy: torch.Tensor, lane_valid: torch.Tensor, lane_attr: torch.Tensor) -> MapEncoding:
+        """MapEncoding of one scene's lanes (lane_xy [L, P, 2] scene frame, lane_valid [L, P],
+        lane_attr [L, Dl])."""
+        xy64 = lane_xy.to(torch.float64)[None]  # [1, L, P, 2]
+        centroid, direction, valid = lane_geometry(xy64, lane_valid[None])  # [1, L, 2] f64, .., [1, L]
+        rel = (xy64[0] - centroid[0][:, None]).float()  # [L, P, 2] points relative to their centroid
+        tok = self.lanes(rel, lane_valid, lane_attr, torch.zeros_like(rel[:, 0]))  # [L, D]
+        tree = KeyTree.build(centroid[0].cpu().numpy(), valid[0].cpu().numpy())
+        lane_kv = tuple(block.token_kv(tok[None]) for block in self.lane_blocks)  # [1, L, 2D] each
+        return MapEncoding(centroid[0], direction[0].float(), valid[0], tree, lane_kv)
+
     def forward(
         self,
         x: torch.Tensor,  # [B, A, D]
-        lane_tok: torch.Tensor,  # [1, U, D]
-        lane_where: torch.Tensor,  # [B, A, Kl] indices into lane_tok
+        lane_tok: torch.Tensor | None,  # [1, U, D] (None with lane_kv)
+        lane_where: torch.Tensor,  # [B, A, Kl] indices into lane_tok (into the map's lanes with lane_kv)
         signal_tok: torch.Tensor,  # [B, S, D]
         nb: Neighbours,
+        lane_kv: tuple[torch.Tensor, ...] | None = None,  # MapEncoding.lane_kv
     ) -> torch.Tensor:
-        for sa, la, ga in zip(self.self_blocks, self.lane_blocks, self.signal_blocks):
+        for i, (sa, la, ga) in enumerate(zip(self.self_blocks, self.lane_blocks, self.signal_blocks)):
             x = sa(x, x, nb.agent_idx, nb.agent_mask, nb.agent_rel)  # [B, A, D]
-            x = la(x, lane_tok, lane_where, nb.lane_mask, nb.lane_rel)  # [B, A, D]
+            kv = lane_kv[i] if lane_kv is not None else None
+            x = la(x, lane_tok, lane_where, nb.lane_mask, nb.lane_rel, kv)  # [B, A, D]
             x = ga(x, signal_tok, nb.signal_idx, nb.signal_mask, nb.signal_rel)  # [B, A, D]
         return x + self.out(self.out_norm(x))  # [B, A, D]
 
@@ -334,6 +374,7 @@ class SceneEncoder(nn.Module):
         nb: Neighbours,
         delta_scale: float,
         speed_scale: float,
+        map_enc: MapEncoding | None = None,
     ) -> torch.Tensor:
         x = self.embed(
             agent_state, agent_valid, agent_size, agent_type, delta_scale, speed_scale
@@ -341,7 +382,10 @@ class SceneEncoder(nn.Module):
         if self.agent_former is not None:
             x = self.agent_former(x, nb)  # [B, A, D]
         if self.map_former is not None:
-            lane_tok, where = self.map_former.lane_tokens(lane_xy, lane_valid, lane_attr, lane_centroid, nb)
             sig_tok = self.map_former.signals(signal_state)  # [B, S, D]
-            x = self.map_former(x, lane_tok, where, sig_tok, nb)  # [B, A, D]
+            if map_enc is not None:  # the map's lane keys and values, encoded once
+                x = self.map_former(x, None, nb.lane_idx, sig_tok, nb, map_enc.lane_kv)  # [B, A, D]
+            else:
+                lane_tok, where = self.map_former.lane_tokens(lane_xy, lane_valid, lane_attr, lane_centroid, nb)
+                x = self.map_former(x, lane_tok, where, sig_tok, nb)  # [B, A, D]
         return self.norm(x)  # [B, A, D]

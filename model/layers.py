@@ -80,20 +80,40 @@ def _knn_kdtree(
     b, q = query_xy.shape[:2]
     idx = np.zeros((b, q, kk), np.int64)  # [B, Q, k']
     mask = np.zeros((b, q, kk), bool)  # [B, Q, k']
-    qv = query_valid.cpu().numpy()  # [B, Q]
     for i in range(b):
-        keep = np.flatnonzero(key_valid[i].cpu().numpy())  # [N_valid]
-        rows = np.flatnonzero(qv[i])  # [Q_valid]
-        if keep.size == 0 or rows.size == 0:
-            continue
-        tree = cKDTree(key_xy[i].detach().cpu().numpy().astype(np.float64)[keep])
-        dist, j = tree.query(query_xy[i].detach().cpu().numpy().astype(np.float64)[rows], k=kk)
-        dist, j = dist.reshape(rows.size, kk), j.reshape(rows.size, kk)  # [Q_valid, k']
-        ok = np.isfinite(dist)  # [Q_valid, k'] (missing neighbours: inf, index N_valid)
-        idx[i, rows] = np.where(ok, keep[np.minimum(j, keep.size - 1)], 0)
-        mask[i, rows] = ok
+        tree = KeyTree.build(key_xy[i].detach().cpu().numpy().astype(np.float64), key_valid[i].cpu().numpy())
+        idx[i], mask[i] = tree.query(query_xy[i].detach().cpu().numpy().astype(np.float64), query_valid[i].cpu().numpy(), kk)
     dev = query_xy.device
     return torch.from_numpy(idx).to(dev), torch.from_numpy(mask).to(dev)
+
+
+class KeyTree:
+    """A k-d tree over the valid keys of one scene, kept to answer nearest-key queries (CPU)."""
+
+    def __init__(self, tree: cKDTree | None, keep: np.ndarray):
+        self.tree = tree
+        self.keep = keep  # [N_valid] i64, key index of each tree point
+
+    @staticmethod
+    def build(key_xy: np.ndarray, key_valid: np.ndarray) -> KeyTree:
+        """key_xy [N, 2] f64 m, key_valid [N] bool."""
+        keep = np.flatnonzero(key_valid)
+        return KeyTree(cKDTree(key_xy[keep]) if keep.size else None, keep)
+
+    def query(self, query_xy: np.ndarray, query_valid: np.ndarray, kk: int) -> tuple[np.ndarray, np.ndarray]:
+        """The kk nearest keys of each query (query_xy [Q, 2] f64 in the keys' frame) -> idx, mask
+        [Q, kk] (missing neighbours and invalid queries: masked, index 0)."""
+        q = len(query_xy)
+        idx, mask = np.zeros((q, kk), np.int64), np.zeros((q, kk), bool)
+        rows = np.flatnonzero(query_valid)
+        if self.tree is None or rows.size == 0 or kk == 0:
+            return idx, mask
+        dist, j = self.tree.query(query_xy[rows], k=kk)
+        dist, j = dist.reshape(rows.size, kk), j.reshape(rows.size, kk)  # [Q_valid, k'] (missing: inf, index N_valid)
+        ok = np.isfinite(dist)
+        idx[rows] = np.where(ok, self.keep[np.minimum(j, self.keep.size - 1)], 0)
+        mask[rows] = ok
+        return idx, mask
 
 
 def gather_tokens(tokens: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -172,13 +192,15 @@ class LocalAttention(nn.Module):
         mask: torch.Tensor,  # [B or 1, Q, k] bool
         rel: torch.Tensor,  # [B or 1, Q, k, REL_DIM]
         rel_kv: torch.Tensor | None = None,  # [B or 1, Q, k, 2D] precomputed rel_embed(rel)
+        kv_tok: torch.Tensor | None = None,  # [B or 1, N, 2D] precomputed self.kv(tokens)
     ) -> torch.Tensor:
         b, q, d = x.shape
         k, h = idx.shape[-1], self.heads
         if k == 0:
             return torch.zeros_like(x)
         rel_kv = self.rel_embed(rel) if rel_kv is None else rel_kv  # [B or 1, Q, k, 2D]
-        kv = gather_tokens(self.kv(tokens), idx)  # [B, Q, k, 2D] (a fresh tensor: safe to add in place)
+        kv_tok = self.kv(tokens) if kv_tok is None else kv_tok  # [B or 1, N, 2D]
+        kv = gather_tokens(kv_tok, idx)  # [B, Q, k, 2D] (a fresh tensor: safe to add in place)
         kv = kv.add_(rel_kv) if rel_kv.shape[0] == kv.shape[0] else kv + rel_kv  # [B, Q, k, 2D]
         key, val = kv.view(b, q, k, 2, h, d // h).unbind(3)  # [B, Q, k, H, Dh] x2
         qh = self.q(x).view(b, q, 1, h, d // h)  # [B, Q, 1, H, Dh]
@@ -200,6 +222,10 @@ class AttentionBlock(nn.Module):
         self.norm_mlp = nn.LayerNorm(d)
         self.mlp = MLP(d, int(d * mlp_ratio), d)
 
+    def token_kv(self, tokens: torch.Tensor) -> torch.Tensor:
+        """Keys and values of un-normalised tokens [.., N, D] -> [.., N, 2D] (cacheable for static tokens)."""
+        return self.attn.kv(self.norm_kv(tokens))
+
     def forward(
         self,
         x: torch.Tensor,  # [B, Q, D]
@@ -207,8 +233,11 @@ class AttentionBlock(nn.Module):
         idx: torch.Tensor,  # [B or 1, Q, k]
         mask: torch.Tensor,  # [B or 1, Q, k]
         rel: torch.Tensor,  # [B or 1, Q, k, REL_DIM]
+        kv_tok: torch.Tensor | None = None,  # [B or 1, N, 2D] precomputed token_kv(tokens)
     ) -> torch.Tensor:
-        x = x + self.attn(self.norm_q(x), self.norm_kv(tokens), idx, mask, rel)  # [B, Q, D]
+        if kv_tok is None:
+            kv_tok = self.token_kv(tokens)  # [B or 1, N, 2D]
+        x = x + self.attn(self.norm_q(x), tokens, idx, mask, rel, kv_tok=kv_tok)  # [B, Q, D]
         return x + self.mlp(self.norm_mlp(x))  # [B, Q, D]
 
 

@@ -69,6 +69,9 @@ def _check(name: str, t: torch.Tensor, shape: Sequence[int | None], dtype: torch
         raise ValueError(f"{name}: contains non-finite values")
 
 
+_NOT_TENSORS = ("dt", "map_key")  # SceneTensors fields that are not tensors
+
+
 @dataclasses.dataclass(frozen=True)
 class SceneTensors:
     """One traffic scene (or a batch of them, with a leading `B` on every tensor field).
@@ -88,6 +91,9 @@ class SceneTensors:
         signal_valid: [S] bool, the stop line exists (False: padding).
         origin: [2] f64, network coordinates (m) of the scene frame's origin.
         dt: float, step length (s) of the history and of the predicted future.
+        map_key: identifies the map: scenes with the same non-empty key carry identical lane tensors
+            (the bridge passes the network file's hash), so `generate()` may reuse what it encoded of
+            the lanes. "" (the default): nothing is reused.
     """
 
     agent_state: torch.Tensor  # [A, T_h, 4] f32
@@ -103,6 +109,7 @@ class SceneTensors:
     signal_valid: torch.Tensor  # [S] bool
     origin: torch.Tensor  # [2] f64
     dt: float = STEP_S
+    map_key: str = ""
 
     # ---- sizes -------------------------------------------------------------------------------
     @property
@@ -151,6 +158,8 @@ class SceneTensors:
         _check("origin", self.origin, [*b, 2], torch.float64)
         if not (isinstance(self.dt, float) and self.dt > 0 and np.isfinite(self.dt)):
             raise ValueError(f"dt: {self.dt!r}, expected a positive float (s)")
+        if not isinstance(self.map_key, str):
+            raise ValueError(f"map_key: {self.map_key!r}, expected a str")
         if t < 2:
             raise ValueError(f"agent_state: {t} history steps, need at least 2")
         if a and bool((self.agent_type < 0).any() | (self.agent_type >= NUM_AGENT_TYPES).any()):
@@ -165,7 +174,7 @@ class SceneTensors:
         """A copy with every tensor on `device` (origin stays float64)."""
         return dataclasses.replace(
             self,
-            **{f.name: getattr(self, f.name).to(device) for f in dataclasses.fields(self) if f.name != "dt"},
+            **{f.name: getattr(self, f.name).to(device) for f in dataclasses.fields(self) if f.name not in _NOT_TENSORS},
         )
 
     @staticmethod
@@ -178,11 +187,12 @@ class SceneTensors:
             "signal_state": torch.int64, "signal_valid": torch.bool, "origin": torch.float64,
         }  # fmt: skip
         dt = float(arrays.pop("dt", STEP_S))
+        map_key = str(arrays.pop("map_key", ""))
         unknown = set(arrays) - set(dtypes)
         if unknown:
             raise ValueError(f"unknown SceneTensors fields: {sorted(unknown)}")
         fields = {k: torch.as_tensor(np.ascontiguousarray(v)).to(dtypes[k]) for k, v in arrays.items()}
-        return SceneTensors(**fields, dt=dt)
+        return SceneTensors(**fields, dt=dt, map_key=map_key)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -235,13 +245,14 @@ def collate(scenes: Sequence[SceneTensors]) -> SceneTensors:
     if len(dts) != 1:
         raise ValueError(f"collate: scenes with different dt {sorted(dts)}")
     out = {}
+    keys = {s.map_key for s in scenes}
     for f in dataclasses.fields(SceneTensors):
-        if f.name == "dt":
+        if f.name in _NOT_TENSORS:
             continue
         ts = [getattr(s, f.name) for s in scenes]
         shape = [max(t.shape[i] for t in ts) for i in range(ts[0].ndim)]
         out[f.name] = torch.stack([_pad_to(t, shape) for t in ts])
-    return SceneTensors(**out, dt=dts.pop())
+    return SceneTensors(**out, dt=dts.pop(), map_key=keys.pop() if len(keys) == 1 else "")
 
 
 def collate_future(futures: Sequence[FutureTensors], num_agents: int) -> FutureTensors:

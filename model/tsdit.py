@@ -20,11 +20,12 @@ from model import losses
 from model.config import ModelConfig, NormStats
 from model.decoder import TrajectoryDecoder
 from model.diffusion import Denoiser, FutureEncoder, NoiseSchedule
-from model.encoder import Neighbours, SceneEncoder, build_neighbours, lane_geometry
+from model.encoder import MapEncoding, Neighbours, SceneEncoder, build_neighbours, lane_geometry
 from model.scene import FutureTensors, SceneTensors, Trajectories, collate
 
 STILL_M = 1e-3  # a step shorter than this keeps the previous heading (m)
 NOISE_BLOCK = 256  # agents per block of start noise (see agent_noise)
+MAP_CACHE_SIZE = 4  # maps whose MapEncoding generate() keeps (see SceneTensors.map_key)
 
 
 def agent_noise(
@@ -73,7 +74,18 @@ class TSDiT(nn.Module):
         self.schedule = NoiseSchedule.from_config(cfg)
         stats = norm if norm is not None else NormStats()
         self.register_buffer("norm_stats", torch.tensor(stats.to_list(), dtype=torch.float64))
+        # MapEncoding per (map_key, lanes, points, device, bf16): used at inference only, dropped
+        # whenever the mode or the weights change
+        self._map_cache: dict[tuple, MapEncoding] = {}
         self.to(cfg.device)
+
+    def train(self, mode: bool = True) -> TSDiT:
+        self._map_cache.clear()
+        return super().train(mode)
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        self._map_cache.clear()
+        return super().load_state_dict(state_dict, strict=strict, assign=assign)
 
     # ---- normalisation statistics ------------------------------------------------------------
     @property
@@ -92,6 +104,20 @@ class TSDiT(nn.Module):
         return sum(p.numel() for p in self.parameters())
 
     # ---- encoding ----------------------------------------------------------------------------
+    def map_encoding(self, scene: SceneTensors) -> MapEncoding | None:
+        """The cached MapEncoding of a keyed scene (a batch of one) at inference; None otherwise."""
+        if not (self.cfg.use_map_former and scene.map_key and scene.agent_state.shape[0] == 1
+                and not self.training and torch.is_inference_mode_enabled()):  # fmt: skip
+            return None
+        key = (scene.map_key, *scene.lane_xy.shape[1:3], str(self.device), torch.is_autocast_enabled("cpu"))
+        enc = self._map_cache.get(key)
+        if enc is None:
+            enc = self.encoder.map_former.encode_map(scene.lane_xy[0], scene.lane_valid[0], scene.lane_attr[0])
+            while len(self._map_cache) >= MAP_CACHE_SIZE:
+                self._map_cache.pop(next(iter(self._map_cache)))
+            self._map_cache[key] = enc
+        return enc
+
     def encode(self, scene: SceneTensors) -> Encoded:
         """Re-centre a batched scene, find neighbours once, run the encoder."""
         cfg = self.cfg
@@ -101,9 +127,18 @@ class TSDiT(nn.Module):
         ref = (cur * w).sum(1) / w.sum(1).clamp(min=1)  # [B, 2] f64
         state = scene.agent_state.clone()  # [B, A, T, 4]
         state[..., :2] = (scene.agent_state[..., :2].to(torch.float64) - ref[:, None, None]).float()
-        lane_xy = (scene.lane_xy.to(torch.float64) - ref[:, None, None]).float()  # [B, L, P, 2]
         sig_xy = (scene.signal_xy.to(torch.float64) - ref[:, None]).float()  # [B, S, 2]
-        if cfg.use_map_former:
+        map_enc = self.map_encoding(scene)
+        lane_xy = None
+        if map_enc is not None:  # a known map: its geometry and lane keys/values are encoded already
+            centroid = (map_enc.centroid - ref[0]).float()[None]  # [1, L, 2] re-centred
+            k_lanes = min(cfg.k_lanes, centroid.shape[1])
+            idx, mask = map_enc.tree.query(cur[0].cpu().numpy(), cur_valid[0].cpu().numpy(), k_lanes)  # [A, Kl] x2
+            lane_knn = (torch.from_numpy(idx)[None].to(self.device), torch.from_numpy(mask)[None].to(self.device))
+            nb = build_neighbours(cfg, state, scene.agent_valid, scene.predicted, centroid, map_enc.direction[None],
+                                  map_enc.valid[None], sig_xy, scene.signal_valid, lane_knn)  # fmt: skip
+        elif cfg.use_map_former:
+            lane_xy = (scene.lane_xy.to(torch.float64) - ref[:, None, None]).float()  # [B, L, P, 2]
             centroid, direction, piece_valid = lane_geometry(lane_xy, scene.lane_valid)  # [B, L, 2] ...
             nb = build_neighbours(cfg, state, scene.agent_valid, scene.predicted, centroid, direction,
                                   piece_valid, sig_xy, scene.signal_valid)  # fmt: skip
@@ -126,6 +161,7 @@ class TSDiT(nn.Module):
             nb,
             stats.delta_scale_m,
             stats.speed_scale_mps,
+            map_enc,
         )  # [B, A, D]
         speed = torch.where(cur_valid, scene.agent_state[:, :, -1, 3], torch.zeros_like(cur_valid, dtype=torch.float32))
         return Encoded(h=h, nb=nb, ref=ref, speed=speed)  # speed [B, A]

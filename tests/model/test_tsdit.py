@@ -258,3 +258,37 @@ def test_degenerate_scenes_generate(tiny_model, make_scene, kw):
     out = _gen(tiny_model, scene)
     assert out.xy.shape == (2, scene.num_agents, tiny_model.cfg.t_future, 2)
     assert out.valid.all()
+
+
+def test_a_keyed_map_is_encoded_once_and_gives_the_same_trajectories(tiny_model, make_scene):
+    """With a map_key, generate() keeps the map's lane encoding and reuses it; the output is that of
+    the uncached path (float rounding aside), for the first call and the ones after."""
+    scene, _ = make_scene(num_agents=8, extra_lanes=20)
+    keyed = dataclasses.replace(scene, map_key="net-a")
+    plain = _gen(tiny_model, scene)
+    first = _gen(tiny_model, keyed)
+    assert len(tiny_model._map_cache) == 1
+    again = _gen(tiny_model, keyed)
+    assert torch.equal(first.xy, again.xy)
+    torch.testing.assert_close(first.xy, plain.xy, atol=1e-3, rtol=0)
+    # other agents on the same map reuse the encoding too
+    moved = dataclasses.replace(keyed, agent_state=keyed.agent_state + torch.tensor([3.0, -2.0, 0.0, 0.0]))
+    torch.testing.assert_close(_gen(tiny_model, moved).xy, _gen(tiny_model, dataclasses.replace(moved, map_key="")).xy,
+                               atol=1e-3, rtol=0)  # fmt: skip
+    assert len(tiny_model._map_cache) == 1
+
+
+def test_the_map_cache_is_dropped_when_the_weights_or_the_mode_change(tiny_model, make_scene):
+    scene, _ = make_scene(num_agents=4)
+    keyed = dataclasses.replace(scene, map_key="net-b")
+    _gen(tiny_model, keyed)
+    assert tiny_model._map_cache
+    tiny_model.load_state_dict(tiny_model.state_dict())
+    assert not tiny_model._map_cache
+    _gen(tiny_model, keyed)
+    tiny_model.train()
+    assert not tiny_model._map_cache
+    tiny_model.eval()
+    with torch.no_grad():
+        tiny_model.encode(collate([keyed]))  # training-style calls (no inference mode) never fill it
+    assert not tiny_model._map_cache
