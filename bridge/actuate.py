@@ -4,8 +4,8 @@
   applies no car-following, right-of-way or lane-changing model to it.
 - Each step, a planned move is written in one of two ways (both counted in `summary.json`,
   `events.moves`):
-  - `along`: the target lies on the vehicle's current lane (or its route through a junction), within
-    `ALONG_LAT_M` of the lane's centre line. The move is a speed command, `setSpeed(advance / dt)`:
+  - `along`: the target lies on the vehicle's current lane within `ALONG_LAT_M` of its centre line,
+    now and a second ahead (no lane change in progress), or on a junction's internal lane. The move is a speed command, `setSpeed(advance / dt)`:
     SUMO advances the vehicle exactly that far along its lane and route. One call instead of a map
     matching (measured on the 500-vehicle bench scenario: `moveToXY` ~12 us a call, `setSpeed` ~1 us).
     Only with SUMO's default Euler update, where a step advances by the new speed times the step.
@@ -35,6 +35,7 @@ LANE_CHANGE_MODE_DEFAULT = 1621  # SUMO's default lane change mode
 DECISION_TIME_S = 3.0  # within this many seconds of an edge's end, the lane must continue the route
 DECISION_MIN_M = 25.0  # ... and within at least this many metres
 ALONG_LAT_M = 0.3  # a target within this of the lane's centre line is written as a speed command (m)
+AHEAD_S = 1.0  # how far ahead (s) `lateral_ahead` looks (the loop's LOOKAHEAD_STEPS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -218,8 +219,12 @@ class Actuator:
             if near_end[j] and want[j] not in ok:
                 want[j] = min(ok, key=lambda i, w=want[j]: abs(i - w))
         hint_edge = [info.edge if normal[j] else "" for j, info in enumerate(loc.lanes)]
-        drift = np.maximum(np.abs(offset), np.abs(loc.lat + lateral_ahead))  # [n] m off the centre line
-        along = on_lane & (internal | (want == lane)) & (drift < ALONG_LAT_M) & self.euler
+        # the plan a second ahead shows a lane change in progress, as long as that second is spent on
+        # this lane (further on, the lateral offset is the turn at the junction, which SUMO's internal
+        # lane already drives)
+        stays = to_end > speed * AHEAD_S + DECISION_MIN_M * 0.2
+        drift = np.maximum(np.abs(offset), np.where(stays, np.abs(loc.lat + lateral_ahead), 0.0))  # [n] m
+        along = on_lane & (internal | ((want == lane) & (drift < ALONG_LAT_M))) & self.euler
         return LanePlan(hint_edge, want, required, release, along)
 
     def lane_change_safe(self, vid: str, direction: int) -> bool:

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from bridge import safety
-from bridge.actuate import ALONG_LAT_M, Actuator
+from bridge.actuate import AHEAD_S, ALONG_LAT_M, Actuator
 from bridge.config import RunConfig
 from bridge.convert import centre_to_front, to_net
 from bridge.errors import InputError, SimulationError
@@ -44,7 +44,7 @@ log = logging.getLogger(__name__)
 
 PHASES = ("read", "tensorize", "infer", "write", "sumo")
 RING_STEPS = 4096
-LOOKAHEAD_STEPS = 10  # plan steps ahead that decide whether a move leaves the lane's centre line
+LOOKAHEAD_STEPS = round(AHEAD_S / STEP_S)  # plan steps ahead that show a lane change in progress
 
 
 def write_json_atomic(path: Path, data: dict) -> None:
@@ -359,7 +359,7 @@ class Loop:
             ev.add("intervention", "lane_change_blocked", t_s, [vids[j] for j in blocked], frame.xy[fr[blocked]])
             for j in blocked:
                 hint_lane[j] = cur_lane[j]
-                along[j] = max(abs(loc.lat[j] + lateral[j]), abs(loc.lat[j] + lateral_ahead[j])) < ALONG_LAT_M and act.euler
+                along[j] = abs(loc.lat[j] + lateral[j]) < ALONG_LAT_M and act.euler
         sel = np.flatnonzero(keep)
         if not len(sel):
             return

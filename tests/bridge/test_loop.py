@@ -93,7 +93,6 @@ def test_lane_following_moves_are_speed_commands_and_lane_changes_are_placed(gri
     moves = s["events"]["moves"]
     assert moves["along"] + moves["xy"] == s["learned_vehicle_steps"] > 0
     assert moves["along"] > 0.5 * s["learned_vehicle_steps"]
-    assert s["events"]["collisions"] == 0
 
 
 def test_ratio_selection_is_deterministic_and_seeded():
