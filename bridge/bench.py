@@ -167,12 +167,17 @@ def time_call(fn, repeats: int) -> float:
 
 
 def bench_generate(model, sizes: list[int], repeats: int) -> list[dict]:
+    """`ms`: as the bridge calls it, on a keyed (static) map whose lane encoding is kept from the
+    first call; `ms_uncached`: a scene without a map key, everything encoded on every call."""
     out = []
     for a in sizes:
         scene = synthetic_scene(a, lanes=4 * a)
+        keyed = dataclasses.replace(scene, map_key=f"bench-{a}")
         gen = torch.Generator().manual_seed(0)
-        ms = time_call(lambda s=scene, g=gen: model.generate(s, num_samples=1, generator=g), repeats)
-        out.append({"agents": a, "lanes": 4 * a, "sampling_steps": int(model.cfg.sampling_steps), "ms": round(ms, 3)})
+        ms = time_call(lambda s=keyed, g=gen: model.generate(s, num_samples=1, generator=g), repeats)
+        cold = time_call(lambda s=scene, g=gen: model.generate(s, num_samples=1, generator=g), repeats)
+        out.append({"agents": a, "lanes": 4 * a, "sampling_steps": int(model.cfg.sampling_steps), "ms": round(ms, 3),
+                    "ms_uncached": round(cold, 3)})  # fmt: skip
     return out
 
 
