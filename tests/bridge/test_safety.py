@@ -22,6 +22,15 @@ def test_close_leader_and_red_light_clamp_the_speed():
     assert cause.tolist() == [safety.LEADER, safety.SIGNAL]
 
 
+def test_near_a_junction_the_margin_over_sumos_driver_applies_only_while_that_driver_goes():
+    inf = np.full(3, np.inf)
+    # SUMO's driver: speeding up from 3 m/s / waiting at standstill / braking from 5 m/s
+    env = safety.Surroundings(inf, np.zeros(3), inf, sumo_speed=np.array([3.2, 0.0, 4.6]))
+    v, cause = safety.guard_speed(np.array([3.0, 0.0, 5.0]), np.array([3.25, 0.2, 5.0]), env, 0.1, **_limits(3))
+    np.testing.assert_allclose(v, [3.25, 0.0, 4.6])  # the first within the margin
+    assert cause.tolist() == [safety.OK, safety.JUNCTION, safety.JUNCTION]
+
+
 def test_braking_never_exceeds_the_emergency_deceleration():
     env = safety.Surroundings(np.array([0.0]), np.array([0.0]), np.array([np.inf]))
     v, cause = safety.guard_speed(np.array([20.0]), np.array([20.0]), env, 0.1, **_limits(1))
