@@ -71,11 +71,17 @@ def main(argv: list[str] | None = None) -> int:
     every = 600  # a sample each simulated minute
     samples: list[dict] = []
 
+    last = {"vehicle_steps": 0}
+
     def on_step(k: int, st) -> None:
         if k % every == 0:
             ring = st.ring[np.arange(k - every, k) % len(st.ring), -1] * 1e3
+            # vehicles in the network on average over the minute: step time grows with them, not with time
+            present = (st.vehicle_steps - last["vehicle_steps"]) / every
+            last["vehicle_steps"] = st.vehicle_steps
             samples.append({"step": k, "sim_min": k * 0.1 / 60, "rss_mb": round(rss_mb(), 1),
-                            "step_ms_median": round(float(np.median(ring)), 3), "vehicles_seen": len(st.seen)})  # fmt: skip
+                            "step_ms_median": round(float(np.median(ring)), 3), "vehicles_seen": len(st.seen),
+                            "vehicles_present": round(present, 1)})  # fmt: skip
 
     summary = Loop(cfg, on_step=on_step).run()
     n = max(1, len(samples) // 6)
@@ -84,8 +90,10 @@ def main(argv: list[str] | None = None) -> int:
     report = {
         "network": args.network, "policy": args.policy, "sim_hours": args.sim_hours,
         "replan_every": args.replan_every, "steps": summary["steps"], "wall_s": summary["wall_s"],
-        "start": {"rss_mb": mean(start, "rss_mb"), "step_ms": mean(start, "step_ms_median")},
-        "end": {"rss_mb": mean(end, "rss_mb"), "step_ms": mean(end, "step_ms_median")},
+        "start": {k: mean(start, f) for k, f in (("rss_mb", "rss_mb"), ("step_ms", "step_ms_median"),
+                                                   ("vehicles", "vehicles_present"))},
+        "end": {k: mean(end, f) for k, f in (("rss_mb", "rss_mb"), ("step_ms", "step_ms_median"),
+                                               ("vehicles", "vehicles_present"))},
         "collisions": summary["events"]["collisions"], "teleports": summary["events"]["teleports"],
         "interventions": summary["events"]["interventions"], "handbacks": summary["events"]["handbacks"],
         "learned_vehicle_steps": summary["learned_vehicle_steps"], "samples": samples,
@@ -109,6 +117,10 @@ def _plot(samples: list[dict], path: Path) -> None:
     ax[0].set(xlabel="simulated minutes", ylabel="RSS (MB)", title="memory")
     ax[1].plot(t, [s["step_ms_median"] for s in samples])
     ax[1].set(xlabel="simulated minutes", ylabel="ms per step (median over a minute)", title="step time")
+    if all("vehicles_present" in s for s in samples):
+        twin = ax[1].twinx()
+        twin.plot(t, [s["vehicles_present"] for s in samples], color="tab:gray", linestyle="--")
+        twin.set_ylabel("vehicles in the network (dashed)")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
