@@ -36,6 +36,7 @@ DECISION_TIME_S = 3.0  # within this many seconds of an edge's end, the lane mus
 DECISION_MIN_M = 25.0  # ... and within at least this many metres
 ALONG_LAT_M = 0.3  # a target within this of the lane's centre line is written as a speed command (m)
 AHEAD_S = 1.0  # how far ahead (s) `lateral_ahead` looks (the loop's LOOKAHEAD_STEPS)
+AHEAD_MARGIN_M = 5.0  # ... and it counts only while that second ends this far before the lane's end
 
 
 @dataclasses.dataclass(frozen=True)
@@ -222,7 +223,7 @@ class Actuator:
         # the plan a second ahead shows a lane change in progress, as long as that second is spent on
         # this lane (further on, the lateral offset is the turn at the junction, which SUMO's internal
         # lane already drives)
-        stays = to_end > speed * AHEAD_S + DECISION_MIN_M * 0.2
+        stays = to_end > speed * AHEAD_S + AHEAD_MARGIN_M
         drift = np.maximum(np.abs(offset), np.where(stays, np.abs(loc.lat + lateral_ahead), 0.0))  # [n] m
         along = on_lane & (internal | ((want == lane) & (drift < ALONG_LAT_M))) & self.euler
         return LanePlan(hint_edge, want, required, release, along)
