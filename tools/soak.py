@@ -4,7 +4,7 @@
 Reports memory (RSS) and step time at the start and at the end (no growth beyond noise expected),
 collisions and interventions, as JSON (and a PNG of RSS and step time over the run):
 
-    python tools/soak.py [--network grid] [--sim-hours 1.0] [--policy tsdit] [--out runs/soak]
+    python tools/soak.py [--network grid] [--sim-hours 1.0] [--policy tsdit] [--no-safety] [--out runs/soak]
 """
 
 from __future__ import annotations
@@ -61,13 +61,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sim-hours", type=float, default=1.0)
     ap.add_argument("--policy", default="tsdit", choices=["tsdit", "cv", "sumo"])
     ap.add_argument("--replan-every", type=int, default=5)
+    ap.add_argument("--no-safety", dest="safety", action="store_false",
+                    help="the model's raw driving (no jams: a steady load for the memory and step-time check)")
     ap.add_argument("--out", default=str(ROOT / "runs" / "soak"))
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     seconds = args.sim_hours * 3600.0
     steps = int(round(seconds / 0.1))
     cfg = RunConfig(scenario=str(soak_scenario(args.network, seconds)), policy=args.policy, steps=steps,
-                    replan_every=args.replan_every, out=args.out, fcd=False, progress=None)  # fmt: skip
+                    replan_every=args.replan_every, out=args.out, fcd=False, progress=None,
+                    safety=args.safety)  # fmt: skip
     every = 600  # a sample each simulated minute
     samples: list[dict] = []
 
@@ -88,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     start, end = samples[1 : 1 + n], samples[-n:]  # skip the first (warm-up) minute
     mean = lambda xs, k: round(float(np.mean([x[k] for x in xs])), 3)  # noqa: E731
     report = {
-        "network": args.network, "policy": args.policy, "sim_hours": args.sim_hours,
+        "network": args.network, "policy": args.policy, "safety": args.safety, "sim_hours": args.sim_hours,
         "replan_every": args.replan_every, "steps": summary["steps"], "wall_s": summary["wall_s"],
         "start": {k: mean(start, f) for k, f in (("rss_mb", "rss_mb"), ("step_ms", "step_ms_median"),
                                                    ("vehicles", "vehicles_present"))},
