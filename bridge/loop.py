@@ -135,6 +135,7 @@ class Loop:
         self.out = Path(cfg.out)
         self.stats = RunStats()
         self.events: EventLog | None = None
+        self.signals = None  # the SignalLayout, once SUMO runs
         self.interrupted = False
         self.exit_code = 0
 
