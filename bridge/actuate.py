@@ -62,6 +62,10 @@ class Located:
         lat: m, lateral offset from the lane's centre line, left positive.
         route_index: index of the current edge in the route.
         route_len: edges in the route.
+        lane_index: i64, lane index on the edge (-1 off lane).
+        on_lane: the vehicle is on a lane.
+        internal: the lane is a junction's internal lane.
+        to_end: m to the end of the current lane (0 on a junction or off lane).
     """
 
     present: np.ndarray
@@ -70,25 +74,20 @@ class Located:
     lat: np.ndarray
     route_index: np.ndarray
     route_len: np.ndarray
+    lane_index: np.ndarray
+    on_lane: np.ndarray
+    internal: np.ndarray
+    to_end: np.ndarray
 
-    @property
-    def lane_index(self) -> np.ndarray:
-        """i64 [n], lane index on the edge (-1 off lane)."""
-        return np.array([info.index if info is not None else -1 for info in self.lanes], dtype=np.int64)
-
-    @property
-    def on_lane(self) -> np.ndarray:
-        return np.array([info is not None for info in self.lanes], dtype=bool)
-
-    @property
-    def internal(self) -> np.ndarray:
-        return np.array([info is not None and info.internal for info in self.lanes], dtype=bool)
-
-    @property
-    def to_end(self) -> np.ndarray:
-        """m to the end of the current lane (0 on a junction or off lane)."""
-        length = np.array([info.length if info is not None and not info.internal else 0.0 for info in self.lanes])
-        return np.where(length > 0.0, length - self.pos, 0.0)
+    @staticmethod
+    def of(present, lanes, pos, lat, route_index, route_len) -> Located:
+        """Derive the per-lane arrays once (the write path reads them several times a step)."""
+        on_lane = np.array([info is not None for info in lanes], dtype=bool)
+        internal = np.array([info is not None and info.internal for info in lanes], dtype=bool)
+        lane_index = np.array([info.index if info is not None else -1 for info in lanes], dtype=np.int64)
+        length = np.array([info.length if info is not None and not info.internal else 0.0 for info in lanes])
+        to_end = np.where(length > 0.0, length - pos, 0.0)
+        return Located(present, lanes, pos, lat, route_index, route_len, lane_index, on_lane, internal, to_end)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -192,7 +191,7 @@ class Actuator:
                 present[j] = False
                 continue
             rl[j] = len(self._routes.get(vid, ()))
-        return Located(present, lanes, pos, lat, ri, rl)
+        return Located.of(present, lanes, pos, lat, ri, rl)
 
     def plan_lanes(self, vids: list[str], loc: Located, lateral: np.ndarray, lateral_ahead: np.ndarray,
                    speed: np.ndarray) -> LanePlan:  # fmt: skip

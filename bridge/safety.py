@@ -15,7 +15,8 @@ Each learned vehicle's planned step is checked, vectorised over vehicles:
 - physical limits: speed within [0, the type's maxSpeed], acceleration within the type's `accel`,
   braking within its `emergencyDecel`;
 - junctions: near a junction the plan may not exceed the speed SUMO's own driver would take there
-  (`getSpeedWithoutTraCI`, which weighs links, foes and right of way) by more than a margin;
+  (`getSpeedWithoutTraCI`, which weighs links, foes and right of way) by more than a margin while
+  that driver drives on, nor at all where it brakes or waits;
 - lane changes: a lane change SUMO's own gap check refuses (`couldChangeLane`) is not made;
 - boxes: a step whose box would overlap another vehicle's box is not written; the vehicle is handed
   to SUMO for that step.
@@ -36,12 +37,12 @@ OK, LEADER, SIGNAL, ACCEL, DECEL, SPEED, JUNCTION = 0, 1, 2, 3, 4, 5, 6
 CAUSES = {LEADER: "leader_gap", SIGNAL: "red_light", ACCEL: "accel_limit", DECEL: "decel_limit",
           SPEED: "speed_limit", JUNCTION: "junction_priority"}  # fmt: skip
 JUNCTION_MARGIN_MPS = 1.0  # near a junction the plan may exceed SUMO's own driver's speed by this much
-STOP_MARGIN_M = 0.5
-TOLERANCE_MPS = 0.05
-REVERSE_TOLERANCE_M = 0.01  # a backward component above this (per step) counts as an intervention  # a plan within this of a limit passes (0.5 m/s^2 over a 0.1 s step)  # stop this far before a red stop line
+STOP_MARGIN_M = 0.5  # stop this far before a red stop line
+TOLERANCE_MPS = 0.05  # a plan within this of a limit passes (0.5 m/s^2 over a 0.1 s step)
+REVERSE_TOLERANCE_M = 0.01  # a backward component above this (per step) counts as an intervention
 JUNCTION_LOOKAHEAD_M = 60.0  # look for junction foes this far ahead
-YIELD_HORIZON_S = 6.0
-FOE_MOVING_MPS = 1.0  # a foe slower than this is standing, not arriving  # yield to a foe with right of way that reaches the conflict point within this
+YIELD_HORIZON_S = 6.0  # yield to a foe with right of way that reaches the conflict point within this
+FOE_MOVING_MPS = 1.0  # a foe slower than this is standing, not arriving
 LOOKAHEAD_S = 6.0  # leader search distance: this many seconds at the current speed (at least 30 m)
 
 

@@ -87,7 +87,7 @@ def test_every_intervention_and_hand_back_is_a_row_of_interventions_csv(grid_cfg
     assert times == sorted(times) and all(r["vehicle"] for r in rows)
 
 
-def test_lane_following_moves_are_speed_commands_and_lane_changes_are_placed(grid_cfg, tmp_path):
+def test_every_learned_step_is_written_once_and_most_as_speed_commands(grid_cfg, tmp_path):
     """Most learned steps follow the lane (one setSpeed); each step is written one way or the other."""
     s = _run(grid_cfg, tmp_path, policy="tsdit", steps=600, seed=0)
     moves = s["events"]["moves"]
