@@ -66,6 +66,8 @@ class Located:
         on_lane: the vehicle is on a lane.
         internal: the lane is a junction's internal lane.
         to_end: m to the end of the current lane (0 on a junction or off lane).
+        width: m, the lane's width (3.2 off lane).
+        lane_count: i64, lanes of the current edge (1 off lane).
     """
 
     present: np.ndarray
@@ -78,16 +80,23 @@ class Located:
     on_lane: np.ndarray
     internal: np.ndarray
     to_end: np.ndarray
+    width: np.ndarray
+    lane_count: np.ndarray
 
     @staticmethod
     def of(present, lanes, pos, lat, route_index, route_len) -> Located:
         """Derive the per-lane arrays once (the write path reads them several times a step)."""
-        on_lane = np.array([info is not None for info in lanes], dtype=bool)
-        internal = np.array([info is not None and info.internal for info in lanes], dtype=bool)
-        lane_index = np.array([info.index if info is not None else -1 for info in lanes], dtype=np.int64)
-        length = np.array([info.length if info is not None and not info.internal else 0.0 for info in lanes])
+        n = len(lanes)
+        on_lane = np.fromiter((info is not None for info in lanes), bool, n)
+        internal = np.fromiter((info is not None and info.internal for info in lanes), bool, n)
+        lane_index = np.fromiter((info.index if info is not None else -1 for info in lanes), np.int64, n)
+        length = np.fromiter((info.length if info is not None and not info.internal else 0.0 for info in lanes),
+                             np.float64, n)  # fmt: skip
+        width = np.fromiter((info.width if info is not None else 3.2 for info in lanes), np.float64, n)
+        count = np.fromiter((info.lanes if info is not None else 1 for info in lanes), np.int64, n)
         to_end = np.where(length > 0.0, length - pos, 0.0)
-        return Located(present, lanes, pos, lat, route_index, route_len, lane_index, on_lane, internal, to_end)
+        return Located(present, lanes, pos, lat, route_index, route_len, lane_index, on_lane, internal, to_end,
+                       width, count)  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
@@ -177,20 +186,27 @@ class Actuator:
         (removed since the read) is marked absent."""
         v = self.api.vehicle
         n = len(vids)
-        present = np.ones(n, dtype=bool)
-        lanes: list[LaneInfo | None] = [None] * n
-        pos, lat = np.zeros(n), np.zeros(n)
-        ri, rl = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
-        for j, vid in enumerate(vids):
-            try:
-                lanes[j] = self.lane_info(v.getLaneID(vid))
-                pos[j] = v.getLanePosition(vid)
-                lat[j] = v.getLateralLanePosition(vid)
-                ri[j] = v.getRouteIndex(vid)
-            except errors:
-                present[j] = False
-                continue
-            rl[j] = len(self._routes.get(vid, ()))
+        try:  # the common case, no vehicle gone: one bound getter per column
+            lane_ids = [v.getLaneID(i) for i in vids]
+            pos = np.fromiter(map(v.getLanePosition, vids), np.float64, n)
+            lat = np.fromiter(map(v.getLateralLanePosition, vids), np.float64, n)
+            ri = np.fromiter(map(v.getRouteIndex, vids), np.int64, n)
+            present = np.ones(n, dtype=bool)
+        except errors:  # some vehicle left since the read: find which, one by one
+            lane_ids, pos, lat = [""] * n, np.zeros(n), np.zeros(n)
+            ri, present = np.zeros(n, dtype=np.int64), np.ones(n, dtype=bool)
+            for j, vid in enumerate(vids):
+                try:
+                    lane_ids[j] = v.getLaneID(vid)
+                    pos[j], lat[j], ri[j] = v.getLanePosition(vid), v.getLateralLanePosition(vid), v.getRouteIndex(vid)
+                except errors:
+                    present[j] = False
+        info = self._lane_info
+        lanes = [info[lane] if lane in info else self.lane_info(lane) for lane in lane_ids]
+        for j in np.flatnonzero(~present):
+            lanes[j] = None
+        routes = self._routes
+        rl = np.fromiter((len(routes.get(vid, ())) for vid in vids), np.int64, n)
         return Located.of(present, lanes, pos, lat, ri, rl)
 
     def plan_lanes(self, vids: list[str], loc: Located, lateral: np.ndarray, lateral_ahead: np.ndarray,
@@ -200,17 +216,16 @@ class Actuator:
         n = len(vids)
         internal, on_lane, to_end = loc.internal, loc.on_lane, loc.to_end
         lane = loc.lane_index
-        width = np.array([info.width if info is not None else 3.2 for info in loc.lanes])
-        count = np.array([info.lanes if info is not None else 1 for info in loc.lanes], dtype=np.int64)
+        width, count = loc.width, loc.lane_count
         offset = loc.lat + lateral  # [n] m, the target's offset from the current lane's centre line
         normal = on_lane & ~internal
         want = np.where(normal, np.clip(lane + np.round(offset / width).astype(np.int64), 0, count - 1), -1)
         near_end = normal & (to_end < DECISION_MIN_M + DECISION_TIME_S * speed)
         release = near_end & (loc.route_index == loc.route_len - 1) & (loc.route_len > 0)
         required = np.zeros(n, dtype=bool)
-        for j in np.flatnonzero(normal & (loc.route_index + 1 < loc.route_len)):
-            if not near_end[j] and want[j] == lane[j]:
-                continue  # no decision to make: staying on a lane far from its end
+        # a decision to make: near a lane's end, or leaving the lane (staying far from its end needs none)
+        decide = normal & (loc.route_index + 1 < loc.route_len) & (near_end | (want != lane))
+        for j in np.flatnonzero(decide):
             info = loc.lanes[j]
             ok = self.lanes_to(info.edge, self._routes[vids[j]][loc.route_index[j] + 1])
             if not ok:
@@ -218,7 +233,7 @@ class Actuator:
             required[j] = lane[j] not in ok
             if near_end[j] and want[j] not in ok:
                 want[j] = min(ok, key=lambda i, w=want[j]: abs(i - w))
-        hint_edge = [info.edge if normal[j] else "" for j, info in enumerate(loc.lanes)]
+        hint_edge = [info.edge if is_normal else "" for info, is_normal in zip(loc.lanes, normal.tolist())]
         # the plan a second ahead shows a lane change in progress, as long as that second is spent on
         # this lane (further on, the lateral offset is the turn at the junction, which SUMO's internal
         # lane already drives)
@@ -237,6 +252,19 @@ class Actuator:
         v.setSpeed(vid, speed if speed > 0.0 else 0.0)
         v.moveToXY(vid, edge, lane, front_xy[0], front_xy[1], self.invalid_angle, 1)
 
-    def advance(self, vid: str, speed: float) -> None:
-        """Drive the vehicle `speed * dt` along its lane and route in the next step (Euler update)."""
-        self.api.vehicle.setSpeed(vid, speed if speed > 0.0 else 0.0)
+    def advance_all(self, vids: list[str], speeds: list[float], errors: tuple[type[BaseException], ...]) -> list[int]:
+        """Drive each vehicle `speed * dt` along its lane and route in the next step (Euler update);
+        returns the positions in `vids` of the vehicles that raised one of `errors` (gone)."""
+        set_speed = self.api.vehicle.setSpeed
+        try:
+            for vid, speed in zip(vids, speeds):
+                set_speed(vid, speed if speed > 0.0 else 0.0)
+            return []
+        except errors:  # some vehicle left since the read: one by one, to find which
+            failed = []
+            for j, (vid, speed) in enumerate(zip(vids, speeds)):
+                try:
+                    set_speed(vid, speed if speed > 0.0 else 0.0)
+                except errors:
+                    failed.append(j)
+            return failed

@@ -15,7 +15,6 @@ import collections
 import dataclasses
 import json
 import logging
-import math
 import os
 import signal
 import sys
@@ -45,6 +44,11 @@ log = logging.getLogger(__name__)
 PHASES = ("read", "tensorize", "infer", "write", "sumo")
 RING_STEPS = 4096
 LOOKAHEAD_STEPS = round(AHEAD_S / STEP_S)  # plan steps ahead that show a lane change in progress
+
+
+def _where(ids: list[str], mask: np.ndarray) -> list[str]:
+    """The ids [n] where `mask` [n] is set."""
+    return [ids[j] for j in np.flatnonzero(mask).tolist()] if mask.any() else []
 
 
 def write_json_atomic(path: Path, data: dict) -> None:
@@ -199,8 +203,8 @@ class Loop:
         plan: Plan | None = None
         plan_of: dict[str, int] = {}  # vehicle id -> row in `plan`
         plan_step = 0
-        last_target: dict[str, np.ndarray] = {}  # vehicle id -> box centre it was moved to (net)
-        prev_speed: dict[str, float] = {}
+        last_ids: list[str] = []  # the vehicles moved at the last step ...
+        last_xy = np.zeros((0, 2))  # ... and the box centres they were moved to [n, 2] (net)
         show = sys.stderr.isatty() if cfg.progress is None else cfg.progress
         bar = tqdm(total=n_steps, disable=not show, unit="step", desc=self.scenario.config.stem)
         k = 0
@@ -218,29 +222,24 @@ class Loop:
             for vid in [v for v in chosen if v not in current]:
                 chosen.pop(vid)
                 finished.discard(vid)
-                last_target.pop(vid, None)
-                prev_speed.pop(vid, None)
             table = obs.table
             for vid, s in zip(ids, frame.slot):
                 if vid not in chosen:
                     chosen[vid] = self.selector.chooses(vid, table.vtype[s], table.vclass[s])
                     st.seen.add(vid)
             # moves SUMO placed far from their target (silent snapping) are hand-backs
-            if last_target:
+            if last_ids:
                 idx = {vid: i for i, vid in enumerate(ids)}
-                moved = [v for v in last_target if v in idx]
-                if moved:
-                    rows = np.fromiter((idx[v] for v in moved), np.int64, len(moved))
-                    err = np.linalg.norm(frame.xy[rows] - np.stack([last_target[v] for v in moved]), axis=1)
-                    far = rows[err > cfg.snap_tolerance_m]
-                    self._hand_back_rows(act, taken, frame, far, "snapped")
+                rows = np.fromiter((idx.get(v, -1) for v in last_ids), np.int64, len(last_ids))
+                here = rows >= 0
+                err = np.linalg.norm(frame.xy[rows[here]] - last_xy[here], axis=1)
+                self._hand_back_rows(act, taken, frame, rows[here][err > cfg.snap_tolerance_m], "snapped")
             # emergency braking: deceleration at or beyond the vehicle type's emergency limit
             speeds = frame.speed
-            prev = np.fromiter((prev_speed.get(v, math.nan) for v in ids), np.float64, len(ids))
-            decel = (prev - speeds) / self.dt
+            # (the history keeps speeds in f32: hence the tolerance, far below any type's decel limits)
+            decel = (table.previous_speed(frame.slot) - speeds.astype(np.float32)) / self.dt
             lim = table.emergency_decel[frame.slot]
-            st.emergency_brakes += int(np.sum(np.nan_to_num(decel, nan=0.0) >= lim - 1e-6))
-            prev_speed = dict(zip(ids, speeds.tolist()))
+            st.emergency_brakes += int(np.sum(np.nan_to_num(decel, nan=0.0) >= lim - 1e-3))
             st.speed_sum += float(speeds.sum())
             st.vehicle_steps += len(ids)
             st.vehicle_m += float(speeds.sum()) * self.dt
@@ -271,9 +270,9 @@ class Loop:
 
             # ---- write back ----
             t_write = time.perf_counter()
-            last_target = {}
+            last_ids, last_xy = [], last_xy[:0]
             if plan is not None and plan_of:
-                self._write(act, api, frame, plan, plan_of, k - plan_step, learned_now, taken, finished, last_target)
+                last_ids, last_xy = self._write(act, api, frame, plan, plan_of, k - plan_step, learned_now, taken, finished)
             t_step = time.perf_counter()
             st.phase_s["write"] += t_step - t_write
 
@@ -303,35 +302,36 @@ class Loop:
                 break
         bar.close()
 
-    def _write(self, act, api, frame, plan, plan_of, age, learned_now, taken, finished, last_target) -> None:
-        """Move every learned vehicle to the next pose of its plan (guarded unless --no-safety)."""
+    def _write(self, act, api, frame, plan, plan_of, age, learned_now, taken, finished) -> tuple[list[str], np.ndarray]:
+        """Move every learned vehicle to the next pose of its plan (guarded unless --no-safety); returns the
+        ids of the vehicles moved and their targets [n, 2] (box centre, net coordinates)."""
+        nothing = ([], np.zeros((0, 2)))
         st, table, ev, t_s = self.stats, self.table, self.events, frame.time_s
         if age >= plan.xy.shape[1]:
             rows = [i for i in np.flatnonzero(learned_now) if frame.ids[i] in plan_of]
             self._hand_back_rows(act, taken, frame, rows, "plan_exhausted")
-            return
+            return nothing
         # frame rows and plan rows of the learned vehicles that have a plan
-        pairs = [(i, plan_of[v]) for i, v in enumerate(frame.ids) if learned_now[i] and v in plan_of]
+        pairs = [(i, plan_of[v]) for i, (v, on) in enumerate(zip(frame.ids, learned_now.tolist())) if on and v in plan_of]
         if not pairs:
-            return
+            return nothing
         fr = np.array([p[0] for p in pairs], dtype=np.int64)  # [n] frame rows
         pr = np.array([p[1] for p in pairs], dtype=np.int64)  # [n] plan rows
         ok = plan.valid[pr, age]
         self._hand_back_rows(act, taken, frame, fr[~ok], "non_finite")
         fr, pr = fr[ok], pr[ok]
-        vids = [frame.ids[i] for i in fr]
+        vids = [frame.ids[i] for i in fr.tolist()]
         errors = self._traci_errors()
-        for vid in vids:
-            if vid not in taken:
-                try:
-                    act.take(vid)
-                    taken.add(vid)
-                except errors:
-                    pass  # removed since the read: located as absent below
+        for vid in [v for v in vids if v not in taken]:
+            try:
+                act.take(vid)
+                taken.add(vid)
+            except errors:
+                pass  # removed since the read: located as absent below
         loc = act.locate(vids, errors)
         gone = ~loc.present  # removed between read and write (a TraCI client, a teleport)
-        ev.add("handback", "vanished", t_s, [v for v, g in zip(vids, gone) if g], frame.xy[fr[gone]])
-        taken.difference_update(v for v, g in zip(vids, gone) if g)
+        ev.add("handback", "vanished", t_s, _where(vids, gone), frame.xy[fr[gone]])
+        taken.difference_update(_where(vids, gone))
         no_lane = loc.present & ~loc.on_lane
         self._hand_back_rows(act, taken, frame, fr[no_lane], "no_lane")
         target = to_net(plan.xy[pr, age], self.map.origin)  # [n, 2] box centre, net coordinates
@@ -363,9 +363,9 @@ class Loop:
                 along[j] = abs(loc.lat[j] + lateral[j]) < ALONG_LAT_M and act.euler
         sel = np.flatnonzero(keep)
         if not len(sel):
-            return
+            return nothing
         fr, pr, target, yaw = fr[sel], pr[sel], target[sel], yaw[sel]
-        ids = [vids[j] for j in sel]
+        ids = [vids[j] for j in sel.tolist()]
         speed = plan.speed[pr, age].astype(np.float64)  # [n]
         # The box is turned by the vehicle's current heading, not the plan's: the plan's heading of a
         # (nearly) standing vehicle is the direction of a millimetre of noise, and turning the box by it
@@ -375,57 +375,59 @@ class Loop:
         skip = np.zeros(len(sel), dtype=bool)
         if self.cfg.safety:
             speed_of = dict(zip(frame.ids, frame.speed.tolist()))
-            env = safety.read_surroundings(api, ids, speed_of, frame.speed[fr], table.decel[slot], loc.to_end[sel],
-                                           self._signals_at_end(act, frame, ids, loc, sel))  # fmt: skip
+            top = np.minimum(table.max_speed[slot], frame.speed[fr] + table.accel[slot] * self.dt)  # [n] m/s
+            env = safety.read_surroundings(
+                api, ids, speed_of, frame.speed[fr], table.decel[slot], loc.to_end[sel], top, table.tau[slot],
+                lambda rows: self._signals_at_end(act, frame, [ids[r] for r in rows.tolist()], loc, sel[rows]),
+            )  # fmt: skip
             speed, cause = safety.guard_speed(
                 frame.speed[fr], speed, env, self.dt, accel=table.accel[slot], decel=table.decel[slot],
                 emergency_decel=table.emergency_decel[slot], max_speed=table.max_speed[slot], tau=table.tau[slot],
             )  # fmt: skip
             target, backwards = safety.clamp_advance(frame.xy[fr], target, speed, self.dt, yaw)
-            ev.add("intervention", "reverse", t_s, [v for v, b in zip(ids, backwards) if b], frame.xy[fr[backwards]])
+            ev.add("intervention", "reverse", t_s, _where(ids, backwards), frame.xy[fr[backwards]])
             for code in np.unique(cause[cause != safety.OK]):
                 hit = cause == code
-                ev.add("intervention", safety.CAUSES[int(code)], t_s, [v for v, h in zip(ids, hit) if h], frame.xy[fr[hit]])
-            others = np.setdiff1d(np.arange(frame.num_vehicles), fr)
+                ev.add("intervention", safety.CAUSES[int(code)], t_s, _where(ids, hit), frame.xy[fr[hit]])
+            rest = np.ones(frame.num_vehicles, dtype=bool)
+            rest[fr] = False
+            others = np.flatnonzero(rest)
             size = np.stack([table.length, table.width], axis=-1)
             skip = safety.overlapping(target, yaw, size[slot], frame.xy[others], frame.yaw[others], size[frame.slot[others]])
-            ev.add("intervention", "box_overlap", t_s, [v for v, s in zip(ids, skip) if s], frame.xy[fr[skip]])
+            ev.add("intervention", "box_overlap", t_s, _where(ids, skip), frame.xy[fr[skip]])
         # a speed command advances the vehicle along its lane by the target's component along its heading
         advance = np.maximum(((target - frame.xy[fr]) * np.stack([np.cos(yaw), np.sin(yaw)], -1)).sum(1), 0.0) / self.dt
         front = centre_to_front(target, yaw, table.length[slot]).tolist()  # [n, 2]
-        speed_l, advance_l, along_l = speed.tolist(), advance.tolist(), along[sel].tolist()
-        hint_edge = [lanes.hint_edge[j] for j in sel]
-        hint_l = hint_lane[sel].tolist()
-        failed = []
-        for j, vid in enumerate(ids):
-            if skip[j]:
-                self._hand_back(act, taken, vid)
-                continue
+        for j in np.flatnonzero(skip).tolist():
+            self._hand_back(act, taken, ids[j])
+        along_sel = along[sel] & ~skip
+        rows = np.flatnonzero(along_sel).tolist()
+        failed = act.advance_all([ids[j] for j in rows], advance[along_sel].tolist(), errors)
+        failed = [rows[j] for j in failed]
+        for j in np.flatnonzero(~along_sel & ~skip).tolist():
             try:
-                if along_l[j]:
-                    act.advance(vid, advance_l[j])
-                else:
-                    act.move(vid, hint_edge[j], hint_l[j], front[j], speed_l[j])
+                act.move(ids[j], lanes.hint_edge[sel[j]], int(hint_lane[sel[j]]), front[j], float(speed[j]))
             except errors:
                 failed.append(j)
-                self._hand_back(act, taken, vid)
-                continue
-            last_target[vid] = target[j]
-            st.learned.add(vid)
+        for j in failed:
+            self._hand_back(act, taken, ids[j])
         moved = ~skip
         moved[failed] = False
+        moved_ids = _where(ids, moved)
+        st.learned.update(moved_ids)
         ev.add("handback", "move_failed", t_s, [ids[j] for j in failed], frame.xy[fr[failed]])
         st.learned_vehicle_steps += int(moved.sum())
         st.moves["along"] += int((moved & along[sel]).sum())
         st.moves["xy"] += int((moved & ~along[sel]).sum())
+        return moved_ids, target[moved]
 
     def _signals_at_end(self, act: Actuator, frame, ids: list[str], loc, sel: np.ndarray) -> list[str]:
         """State character of the signal link at the end of each vehicle's lane towards its next route
         edge ("" where there is none, or the vehicle is on a junction)."""
-        link_char, chars = self.signals.link_char, frame.signal_chars
+        link_char, chars, lanes = self.signals.link_char, frame.signal_chars, loc.lanes
         out = []
-        for vid, j in zip(ids, sel.tolist()):
-            info, route, ri = loc.lanes[j], act.route(vid), int(loc.route_index[j])
+        for vid, j, ri in zip(ids, sel.tolist(), loc.route_index[sel].tolist()):
+            info, route = lanes[j], act.route(vid)
             c = -1
             if info is not None and not info.internal and ri + 1 < len(route):
                 c = link_char.get((f"{info.edge}_{info.index}", route[ri + 1]), -1)

@@ -202,6 +202,11 @@ class VehicleTable:
         self.hist[slot, self.head, 3] = speed
         self.hist_valid[slot, self.head] = True
 
+    def previous_speed(self, slot: np.ndarray) -> np.ndarray:
+        """Speed [A] f32 (m/s) of `slot` [A] at the step before the current one (NaN where not seen then)."""
+        col = (self.head - 1) % self.t_history
+        return np.where(self.hist_valid[slot, col], self.hist[slot, col, 3], np.float32(np.nan))
+
     def history(self, slot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Chronological history of `slot` [A]: state [A, T_h, 4] f32 and valid [A, T_h] (last = now)."""
         cols = (self.head + 1 + np.arange(self.t_history)) % self.t_history  # [T_h] oldest first
@@ -239,9 +244,9 @@ class Observer:
         slot = np.fromiter(
             (known[i] if i in known else table.admit(api, i) for i in ids), dtype=np.int64, count=len(ids)
         )
-        front = np.array([v.getPosition(i) for i in ids], dtype=np.float64).reshape(-1, 2)  # [A, 2]
-        angle = np.fromiter((v.getAngle(i) for i in ids), dtype=np.float64, count=len(ids))  # [A] deg
-        speed = np.fromiter((v.getSpeed(i) for i in ids), dtype=np.float64, count=len(ids))  # [A]
+        front = np.array(list(map(v.getPosition, ids)), dtype=np.float64).reshape(-1, 2)  # [A, 2]
+        angle = np.fromiter(map(v.getAngle, ids), dtype=np.float64, count=len(ids))  # [A] deg
+        speed = np.fromiter(map(v.getSpeed, ids), dtype=np.float64, count=len(ids))  # [A]
         yaw = sumo_angle_to_yaw(angle)
         xy = front_to_centre(front, yaw, table.length[slot])
         table.push(slot, xy, yaw, speed)

@@ -27,6 +27,7 @@ for the step), and every correction is counted by cause.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import numpy as np
 
@@ -64,14 +65,20 @@ class Surroundings:
 
 
 def read_surroundings(api, ids: list[str], speed_of: dict[str, float], speed: np.ndarray,
-                      decel: np.ndarray, to_lane_end: np.ndarray,
-                      signal_at_end: list[str] | None = None) -> Surroundings:  # fmt: skip
-    """One getLeader per vehicle; getJunctionFoes and the next signal for those near the end of their lane.
+                      decel: np.ndarray, to_lane_end: np.ndarray, top_speed: np.ndarray | None = None,
+                      tau: np.ndarray | None = None,
+                      signal_at_end: Callable[[np.ndarray], list[str]] | None = None) -> Surroundings:  # fmt: skip
+    """One getLeader per vehicle; SUMO's junction speed for those near the end of their lane; the
+    junction's foes and signal for those that could reach its stop line too fast to stop.
 
-    `to_lane_end` [n] (m) is the distance to the end of the current lane; a junction (its foes and
-    its signal) can only be reached within the look-ahead when that is short. `signal_at_end` [n]:
-    the state character of the signal link at the end of each vehicle's lane on its route, known from
-    the frame ("" where there is none: SUMO's `getNextTLS` is asked, ~9 us a call).
+    `to_lane_end` [n] (m) is the distance to the end of the current lane; a junction can only be
+    reached within the look-ahead when that is short. `top_speed` [n] (m/s), when given with the
+    Krauss `tau` [n] (s), is the fastest speed the guard lets each vehicle drive this step: a stop
+    line beyond `stopping_gap(top_speed)` cannot slow it (every conflict point and stop line lies at
+    or beyond the lane's end), so its foes and signal are not asked. `signal_at_end(rows)`
+    gives, for the vehicles at `rows` [k], the state character of the signal link at the end of each
+    one's lane on its route, known from the frame ("" where there is none: SUMO's `getNextTLS` is
+    asked, ~9 us a call).
     """
     v = api.vehicle
     n = len(ids)
@@ -79,16 +86,24 @@ def read_surroundings(api, ids: list[str], speed_of: dict[str, float], speed: np
     lspeed = np.zeros(n)
     stop = np.full(n, np.inf)
     sumo_speed = np.full(n, np.inf)
-    for i, vid in enumerate(ids):
-        reach = max(30.0, LOOKAHEAD_S * float(speed[i]))
-        leader = v.getLeader(vid, reach)
+    reach = np.maximum(30.0, LOOKAHEAD_S * np.asarray(speed, dtype=np.float64))  # [n] m
+    get_leader = v.getLeader
+    for i, (vid, r) in enumerate(zip(ids, reach.tolist())):
+        leader = get_leader(vid, r)
         if leader and leader[0]:
             gap[i] = leader[1]
             lspeed[i] = speed_of.get(leader[0], 0.0)
-        if to_lane_end[i] > max(reach, JUNCTION_LOOKAHEAD_M):
-            continue
-        # near a junction, also SUMO's own driver's speed for this vehicle (right of way, foes, links)
-        sumo_speed[i] = v.getSpeedWithoutTraCI(vid)
+    near = to_lane_end <= np.maximum(reach, JUNCTION_LOOKAHEAD_M)  # [n] near a junction
+    # near a junction, also SUMO's own driver's speed for this vehicle (right of way, foes, links)
+    sumo_speed[near] = np.fromiter(map(v.getSpeedWithoutTraCI, [ids[i] for i in np.flatnonzero(near).tolist()]),
+                                   np.float64, int(near.sum()))  # fmt: skip
+    binding = near.copy()
+    if top_speed is not None and tau is not None:
+        binding &= to_lane_end - STOP_MARGIN_M <= stopping_gap(top_speed + TOLERANCE_MPS, decel, tau) + 1.0
+    rows = np.flatnonzero(binding)  # [k]
+    known = signal_at_end(rows) if signal_at_end is not None else [""] * len(rows)
+    for i, state_at_end in zip(rows.tolist(), known):
+        vid = ids[i]
         for foe in v.getJunctionFoes(vid, JUNCTION_LOOKAHEAD_M):
             foe_id, ego_dist, foe_dist, _ego_exit, foe_exit, _el, _fl, ego_yields, _foe_yields = foe
             foe_speed = speed_of.get(foe_id, 0.0)
@@ -97,13 +112,18 @@ def read_surroundings(api, ids: list[str], speed_of: dict[str, float], speed: np
             occupying = foe_dist <= 0.0 < foe_exit  # in the conflict area already, priority or not
             if ego_dist > 0.0 and (arriving or occupying):
                 stop[i] = min(stop[i], ego_dist - STOP_MARGIN_M)
-        known = signal_at_end[i] if signal_at_end is not None else ""
-        tls = [(None, None, to_lane_end[i], known)] if known else v.getNextTLS(vid)
+        tls = [(None, None, to_lane_end[i], state_at_end)] if state_at_end else v.getNextTLS(vid)
         if tls:
             _tls, _link, dist, state = tls[0]
             if state in "rRu" or (state in "yY" and speed[i] ** 2 / (2.0 * decel[i]) < dist - STOP_MARGIN_M):
                 stop[i] = min(stop[i], dist - STOP_MARGIN_M)
     return Surroundings(gap, lspeed, stop, sumo_speed)
+
+
+def stopping_gap(v: np.ndarray, decel: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    """The gap [n] (m) whose Krauss safe speed behind a standing obstacle is `v` [n] (m/s): the inverse
+    of `safe_speed(gap, 0, ...)`; an obstacle further away cannot slow a vehicle driving at most `v`."""
+    return v * (v + 2.0 * decel * tau) / (2.0 * decel)
 
 
 def safe_speed(gap: np.ndarray, leader_speed: np.ndarray, decel: np.ndarray, tau: np.ndarray) -> np.ndarray:

@@ -31,6 +31,20 @@ def test_near_a_junction_the_margin_over_sumos_driver_applies_only_while_that_dr
     assert cause.tolist() == [safety.OK, safety.JUNCTION, safety.JUNCTION]
 
 
+def test_a_stop_line_beyond_the_stopping_gap_never_slows_the_fastest_allowed_speed():
+    # the write path asks a junction's foes and signal only within this gap: beyond it, the signal
+    # clamp cannot bind, so skipping the query changes no step
+    v = np.array([0.0, 0.3, 5.0, 14.0, 30.0])
+    decel, tau = np.full(5, 4.5), np.full(5, 1.0)
+    gap = safety.stopping_gap(v, decel, tau)
+    np.testing.assert_allclose(safety.safe_speed(gap, np.zeros(5), decel, tau), v, atol=1e-9)
+    assert (safety.safe_speed(gap + 0.5, np.zeros(5), decel, tau) > v).all()
+    env = safety.Surroundings(np.full(5, np.inf), np.zeros(5), gap)
+    out, cause = safety.guard_speed(v, v, env, 0.1, **_limits(5))
+    np.testing.assert_allclose(out, v)
+    assert (cause == safety.OK).all()
+
+
 def test_braking_never_exceeds_the_emergency_deceleration():
     env = safety.Surroundings(np.array([0.0]), np.array([0.0]), np.array([np.inf]))
     v, cause = safety.guard_speed(np.array([20.0]), np.array([20.0]), env, 0.1, **_limits(1))
