@@ -84,16 +84,10 @@ class Located:
     lane_count: np.ndarray
 
     @staticmethod
-    def of(present, lanes, pos, lat, route_index, route_len) -> Located:
-        """Derive the per-lane arrays once (the write path reads them several times a step)."""
-        n = len(lanes)
-        on_lane = np.fromiter((info is not None for info in lanes), bool, n)
-        internal = np.fromiter((info is not None and info.internal for info in lanes), bool, n)
-        lane_index = np.fromiter((info.index if info is not None else -1 for info in lanes), np.int64, n)
-        length = np.fromiter((info.length if info is not None and not info.internal else 0.0 for info in lanes),
-                             np.float64, n)  # fmt: skip
-        width = np.fromiter((info.width if info is not None else 3.2 for info in lanes), np.float64, n)
-        count = np.fromiter((info.lanes if info is not None else 1 for info in lanes), np.int64, n)
+    def of(present, lanes, rows, columns, pos, lat, route_index, route_len) -> Located:
+        """Derive the per-lane arrays once (the write path reads them several times a step): `rows` [n]
+        index `columns`, the per-lane arrays of `Actuator.lane_columns()`."""
+        on_lane, internal, lane_index, length, width, count = (c[rows] for c in columns)
         to_end = np.where(length > 0.0, length - pos, 0.0)
         return Located(present, lanes, pos, lat, route_index, route_len, lane_index, on_lane, internal, to_end,
                        width, count)  # fmt: skip
@@ -127,6 +121,9 @@ class Actuator:
         self.invalid_angle = float(tc.INVALID_DOUBLE_VALUE)
         self._routes: dict[str, tuple[str, ...]] = {}
         self._lane_info: dict[str, LaneInfo | None] = {}
+        self._lane_row: dict[str, int] = {"": 0}  # lane id -> row of lane_columns() (0: not on a lane)
+        self._row_info: list[LaneInfo | None] = [None]
+        self._columns: tuple[np.ndarray, ...] = ()
         self._lanes_to: dict[tuple[str, str], tuple[int, ...]] = {}
 
     # ---- ownership ---------------------------------------------------------------------------
@@ -201,13 +198,37 @@ class Actuator:
                     pos[j], lat[j], ri[j] = v.getLanePosition(vid), v.getLateralLanePosition(vid), v.getRouteIndex(vid)
                 except errors:
                     present[j] = False
-        info = self._lane_info
-        lanes = [info[lane] if lane in info else self.lane_info(lane) for lane in lane_ids]
-        for j in np.flatnonzero(~present):
-            lanes[j] = None
+        row_of = self._lane_row
+        rows = np.fromiter((row_of[lane] if lane in row_of else self._add_row(lane) for lane in lane_ids), np.int64, n)
+        rows[~present] = 0
+        lanes = [self._row_info[r] for r in rows.tolist()]
         routes = self._routes
         rl = np.fromiter((len(routes.get(vid, ())) for vid in vids), np.int64, n)
-        return Located.of(present, lanes, pos, lat, ri, rl)
+        return Located.of(present, lanes, rows, self.lane_columns(), pos, lat, ri, rl)
+
+    def _add_row(self, lane: str) -> int:
+        info = self.lane_info(lane)
+        row = self._lane_row[lane] = len(self._row_info) if info is not None else 0
+        if info is not None:
+            self._row_info.append(info)
+        return row
+
+    def lane_columns(self) -> tuple[np.ndarray, ...]:
+        """Per-lane arrays [rows] of every lane met so far (row 0: not on a lane): on a lane, internal,
+        lane index on the edge (-1), length of a normal lane (0 internal), width (3.2 m), the edge's
+        lane count (1). Rebuilt only when a new lane has been met."""
+        infos = self._row_info
+        if not self._columns or len(self._columns[0]) != len(infos):
+            real = infos[1:]
+            self._columns = (
+                np.array([False] + [True] * len(real)),
+                np.array([False] + [i.internal for i in real]),
+                np.array([-1] + [i.index for i in real], dtype=np.int64),
+                np.array([0.0] + [0.0 if i.internal else i.length for i in real]),
+                np.array([3.2] + [i.width for i in real]),
+                np.array([1] + [i.lanes for i in real], dtype=np.int64),
+            )
+        return self._columns
 
     def plan_lanes(self, vids: list[str], loc: Located, lateral: np.ndarray, lateral_ahead: np.ndarray,
                    speed: np.ndarray) -> LanePlan:  # fmt: skip
