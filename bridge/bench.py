@@ -43,11 +43,13 @@ class BenchCase:
         vehicles: vehicles inserted at t=0 (held at once during the measured steps).
         grid: junctions per side of the signalised grid.
         replan_every: model call every K steps.
+        safety: the safety layer on (the default of `tsdit-sumo run`); off, the bridge's own I/O alone.
     """
 
     vehicles: int
     grid: int = 10
     replan_every: int = 1
+    safety: bool = True
 
 
 def _run(cmd: list[str], cwd: Path) -> None:
@@ -96,14 +98,15 @@ def native_ms(cfg: Path, warmup: int, steps: int) -> tuple[float, float, int, in
     return float(q[1]), float(q[2] - q[0]), int(np.mean(counts)), int(lanes)
 
 
-def learned_ms(cfg: Path, policy, replan_every: int, warmup: int, steps: int, seed: int = 0) -> dict:
+def learned_ms(cfg: Path, policy, replan_every: int, warmup: int, steps: int, seed: int = 0,
+               safety: bool = True) -> dict:  # fmt: skip
     """Per-phase medians (ms per step) of the learned loop, measured after `warmup` steps."""
     from bridge.config import RunConfig
     from bridge.loop import PHASES, Loop
 
     run_cfg = RunConfig(scenario=str(cfg), policy=policy.name, learned="all", steps=warmup + steps,
                         replan_every=replan_every, out=str(cfg.parent / "out"), fcd=False, progress=False,
-                        seed=seed, monitor=False)  # fmt: skip
+                        seed=seed, monitor=False, safety=safety)  # fmt: skip
     loop = Loop(run_cfg, policy=policy)
     loop.run()
     ring = loop.stats.ring[warmup : warmup + steps] * 1e3  # [steps, phases + 1]
@@ -202,6 +205,7 @@ def run_bench(quick: bool = False, checkpoint: str | None = None, threads: int |
         cases = [BenchCase(v) for v in sizes] + [BenchCase(500, replan_every=5)]
         if not quick:
             cases.append(BenchCase(500, grid=32))  # about 10x the lanes, same vehicles
+        cases.append(BenchCase(500, safety=False))  # what the safety layer's queries cost
     result = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
               "torch_threads": torch.get_num_threads(), "quick": quick,
               "model": {"checkpoint": ck, "preset_params": model.num_parameters(),
@@ -210,13 +214,14 @@ def run_bench(quick: bool = False, checkpoint: str | None = None, threads: int |
     for case in cases:
         cfg = build_scenario(case)
         nat, nat_iqr, count, lanes = native_ms(cfg, warmup, steps)
-        lm = learned_ms(cfg, policy, case.replan_every, warmup, steps)
+        lm = learned_ms(cfg, policy, case.replan_every, warmup, steps, safety=case.safety)
         total = lm["median"]["total"]
+        overhead = lm["median"]["read"] + lm["median"]["tensorize"] + lm["median"]["write"]
         result["cases"].append({
             "vehicles": count, "inserted": case.vehicles, "grid": case.grid, "lanes": lanes,
-            "replan_every": case.replan_every, "native_ms": round(nat, 3), "native_iqr_ms": round(nat_iqr, 3),
+            "replan_every": case.replan_every, "safety": case.safety, "native_ms": round(nat, 3), "native_iqr_ms": round(nat_iqr, 3),
             "learned_ms": lm["median"], "spread_ms": lm["iqr"],
-            "bridge_overhead_ms": round(lm["median"]["read"] + lm["median"]["tensorize"] + lm["median"]["write"], 3),
+            "bridge_overhead_ms": round(overhead, 3), "overhead_vs_native": round(overhead / nat, 3) if nat else None,
             "realtime_factor": round(100.0 / total, 3) if total else None, "rss_mb": round(_rss_mb(), 1),
         })  # fmt: skip
         log.info("case %s: %s", case, result["cases"][-1])

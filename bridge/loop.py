@@ -372,7 +372,6 @@ class Loop:
         # put the front bumper metres behind the vehicle (measured: a stopped car jumped back into its
         # follower). Within one step the heading changes little, and SUMO aligns it with the lane.
         slot = frame.slot[fr]
-        skip = np.zeros(len(sel), dtype=bool)
         if self.cfg.safety:
             speed_of = dict(zip(frame.ids, frame.speed.tolist()))
             top = np.minimum(table.max_speed[slot], frame.speed[fr] + table.accel[slot] * self.dt)  # [n] m/s
@@ -393,25 +392,25 @@ class Loop:
             rest[fr] = False
             others = np.flatnonzero(rest)
             size = np.stack([table.length, table.width], axis=-1)
-            skip = safety.overlapping(target, yaw, size[slot], frame.xy[others], frame.yaw[others], size[frame.slot[others]])
-            ev.add("intervention", "box_overlap", t_s, _where(ids, skip), frame.xy[fr[skip]])
+            target, held = safety.keep_clear(frame.xy[fr], target, yaw, size[slot], frame.xy[others], frame.yaw[others],
+                                             size[frame.slot[others]])  # fmt: skip
+            speed = np.where(held, np.minimum(speed, np.linalg.norm(target - frame.xy[fr], axis=1) / self.dt), speed)
+            ev.add("intervention", "box_overlap", t_s, _where(ids, held), frame.xy[fr[held]])
         # a speed command advances the vehicle along its lane by the target's component along its heading
         advance = np.maximum(((target - frame.xy[fr]) * np.stack([np.cos(yaw), np.sin(yaw)], -1)).sum(1), 0.0) / self.dt
         front = centre_to_front(target, yaw, table.length[slot]).tolist()  # [n, 2]
-        for j in np.flatnonzero(skip).tolist():
-            self._hand_back(act, taken, ids[j])
-        along_sel = along[sel] & ~skip
+        along_sel = along[sel]
         rows = np.flatnonzero(along_sel).tolist()
         failed = act.advance_all([ids[j] for j in rows], advance[along_sel].tolist(), errors)
         failed = [rows[j] for j in failed]
-        for j in np.flatnonzero(~along_sel & ~skip).tolist():
+        for j in np.flatnonzero(~along_sel).tolist():
             try:
                 act.move(ids[j], lanes.hint_edge[sel[j]], int(hint_lane[sel[j]]), front[j], float(speed[j]))
             except errors:
                 failed.append(j)
         for j in failed:
             self._hand_back(act, taken, ids[j])
-        moved = ~skip
+        moved = np.ones(len(sel), dtype=bool)
         moved[failed] = False
         moved_ids = _where(ids, moved)
         st.learned.update(moved_ids)

@@ -18,8 +18,8 @@ Each learned vehicle's planned step is checked, vectorised over vehicles:
   (`getSpeedWithoutTraCI`, which weighs links, foes and right of way) by more than a margin while
   that driver drives on, nor at all where it brakes or waits;
 - lane changes: a lane change SUMO's own gap check refuses (`couldChangeLane`) is not made;
-- boxes: a step whose box would overlap another vehicle's box is not written; the vehicle is handed
-  to SUMO for that step.
+- boxes: a step whose box would come within `BOX_MARGIN_M` of another vehicle's box (or overlap it)
+  is shortened to half, else the vehicle waits where it is for the step.
 A violating step is corrected by clamping the longitudinal advance (or handing the vehicle to SUMO
 for the step), and every correction is counted by cause.
 """
@@ -45,6 +45,11 @@ JUNCTION_LOOKAHEAD_M = 60.0  # look for junction foes this far ahead
 YIELD_HORIZON_S = 6.0  # yield to a foe with right of way that reaches the conflict point within this
 FOE_MOVING_MPS = 1.0  # a foe slower than this is standing, not arriving
 LOOKAHEAD_S = 6.0  # leader search distance: this many seconds at the current speed (at least 30 m)
+# every box is grown by this on each side in the overlap check: where SUMO places a vehicle after a
+# speed command on a curved junction lane differs from the plan's point by ~0.1-0.2 m (measured: the
+# exact check let creeping junction collisions through)
+BOX_MARGIN_M = 0.3
+HOLD_FRACTIONS = (0.5, 0.0)  # a move that would come too close is shortened to these parts, in turn
 
 
 @dataclasses.dataclass(frozen=True)
@@ -192,3 +197,46 @@ def overlapping(xy_move: np.ndarray, yaw_move: np.ndarray, size_move: np.ndarray
         hit[pairs[pairs[:, 0] < n, 0]] = True
         hit[pairs[pairs[:, 1] < n, 1]] = True
     return hit
+
+
+def keep_clear(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, size: np.ndarray, xy_rest: np.ndarray,
+               yaw_rest: np.ndarray, size_rest: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Shorten the moves [n] (boxes at `xy_now` [n, 2] going to `target` [n, 2], heading `yaw` [n], size
+    [n, 2]) whose box at the target would overlap another box grown by BOX_MARGIN_M: to the parts of
+    HOLD_FRACTIONS in turn, ending with no move at all. The other boxes are the rest [m] where they are
+    and the moved ones where they end up; it repeats until no move conflicts (a vehicle held back can
+    block its follower's move).
+
+    Of two moved vehicles that come too close, the one the other is more in front of gives way (a
+    follower, not its leader; at a crossing, the one whose path the other is already in). Two vehicles
+    that are that close already where they stand are checked without the margin, so that they never
+    lock each other in place. Returns the targets [n, 2] and which moves were shortened [n]."""
+    n = len(xy_now)
+    yaw_all, size_all = np.concatenate([yaw, yaw_rest]), np.concatenate([size, size_rest])
+    grown_all = size_all + 2.0 * BOX_MARGIN_M
+    close_now = np.zeros(n + len(xy_rest), dtype=bool)
+    close_now[box_overlaps(np.concatenate([xy_now, xy_rest]), yaw_all, grown_all).ravel()] = True
+    heading = np.stack([np.cos(yaw), np.sin(yaw)], -1)  # [n, 2]
+    parts = np.array([1.0, *HOLD_FRACTIONS])  # [F] the part of its move each vehicle may make, in turn
+    level = np.zeros(n, dtype=np.int64)  # [n] index into parts
+    for _ in range(2 * len(parts)):
+        tgt = xy_now + parts[level][:, None] * (target - xy_now)
+        xy_all = np.concatenate([tgt, xy_rest])
+        pairs = box_overlaps(xy_all, yaw_all, grown_all)  # [N, 2] i < j
+        loose = close_now[pairs[:, 0]] | close_now[pairs[:, 1]]
+        exact = box_overlaps(xy_all, yaw_all, size_all)
+        pairs = np.concatenate([pairs[~loose], exact[close_now[exact[:, 0]] | close_now[exact[:, 1]]]])
+        i, j = pairs[:, 0], pairs[:, 1]  # i < j: i is always a moved vehicle when j is
+        hit = np.zeros(n, dtype=bool)
+        both = j < n
+        hit[i[~both]] = True  # a moved vehicle against one that is not moved: the moved one waits
+        ib, jb = i[both], j[both]
+        ahead_of_i = ((xy_all[jb] - xy_all[ib]) * heading[ib]).sum(1)  # [N'] m, j in front of i
+        ahead_of_j = ((xy_all[ib] - xy_all[jb]) * heading[jb]).sum(1)
+        hit[ib[ahead_of_i >= ahead_of_j]] = True
+        hit[jb[ahead_of_j >= ahead_of_i]] = True
+        hit &= level < len(parts) - 1
+        if not hit.any():
+            break
+        level[hit] += 1
+    return xy_now + parts[level][:, None] * (target - xy_now), level > 0

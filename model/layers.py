@@ -16,6 +16,7 @@ from scipy.spatial import cKDTree
 from torch import nn
 
 REL_DIM = 6  # relative features per (query, key) pair, see relative_features()
+ATTN_CHUNK_BYTES = 1 << 20  # gathered keys and values per chunk of queries in LocalAttention (bytes)
 
 
 def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
@@ -196,19 +197,31 @@ class LocalAttention(nn.Module):
     ) -> torch.Tensor:
         b, q, d = x.shape
         k, h = idx.shape[-1], self.heads
-        if k == 0:
+        if k == 0 or q == 0:
             return torch.zeros_like(x)
         rel_kv = self.rel_embed(rel) if rel_kv is None else rel_kv  # [B or 1, Q, k, 2D]
         kv_tok = self.kv(tokens) if kv_tok is None else kv_tok  # [B or 1, N, 2D]
-        kv = gather_tokens(kv_tok, idx)  # [B, Q, k, 2D] (a fresh tensor: safe to add in place)
-        kv = kv.add_(rel_kv) if rel_kv.shape[0] == kv.shape[0] else kv + rel_kv  # [B, Q, k, 2D]
-        key, val = kv.view(b, q, k, 2, h, d // h).unbind(3)  # [B, Q, k, H, Dh] x2
         qh = self.q(x).view(b, q, 1, h, d // h)  # [B, Q, 1, H, Dh]
-        logits = (key * qh).sum(-1) / math.sqrt(d // h)  # [B, Q, k, H]
-        logits = logits.masked_fill(~mask[..., None], torch.finfo(logits.dtype).min)  # [B, Q, k, H]
-        w = torch.softmax(logits, 2) * mask.any(-1)[:, :, None, None]  # [B, Q, k, H]
-        out = (w.to(val.dtype)[..., None] * val).sum(2).reshape(b, q, d)  # [B, Q, D]
-        return self.out(out)  # [B, Q, D]
+        # Queries in chunks whose gathered keys and values stay within a core's cache: the work is
+        # memory-bound (measured at 500 queries x 32 keys: 5.9 ms in one piece). Each query's
+        # arithmetic is the same in any chunking, so the result does not depend on it.
+        step = max(1, ATTN_CHUNK_BYTES // max(1, b * k * 2 * d * kv_tok.element_size()))
+        out = torch.cat([self._attend(qh[:, s : s + step], kv_tok, idx[:, s : s + step], mask[:, s : s + step],
+                                      rel_kv[:, s : s + step]) for s in range(0, q, step)], 1)  # fmt: skip
+        return self.out(out.reshape(b, q, d))  # [B, Q, D]
+
+    def _attend(self, qh: torch.Tensor, kv_tok: torch.Tensor, idx: torch.Tensor, mask: torch.Tensor,
+                rel_kv: torch.Tensor) -> torch.Tensor:  # fmt: skip
+        """Attention of the queries qh [B, q, 1, H, Dh] over their gathered keys -> [B, q, H, Dh]."""
+        b, q, _, h, dh = qh.shape
+        k = idx.shape[-1]
+        kv = gather_tokens(kv_tok, idx)  # [B, q, k, 2D] (a fresh tensor: safe to add in place)
+        kv = kv.add_(rel_kv) if rel_kv.shape[0] == kv.shape[0] else kv + rel_kv  # [B, q, k, 2D]
+        key, val = kv.view(kv.shape[0], q, k, 2, h, dh).unbind(3)  # [B, q, k, H, Dh] x2
+        logits = (key * qh).sum(-1) / math.sqrt(dh)  # [B, q, k, H]
+        logits = logits.masked_fill(~mask[..., None], torch.finfo(logits.dtype).min)  # [B, q, k, H]
+        w = torch.softmax(logits, 2) * mask.any(-1)[:, :, None, None]  # [B, q, k, H]
+        return (w.to(val.dtype)[..., None] * val).sum(2)  # [B, q, H, Dh]
 
 
 class AttentionBlock(nn.Module):

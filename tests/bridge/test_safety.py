@@ -71,6 +71,35 @@ def test_a_step_backwards_is_dropped():
     assert out[0, 0] == 0.0 and back.tolist() == [True]
 
 
+def _keep_clear(xy_now, target, xy_rest):
+    n, m = len(xy_now), len(xy_rest)
+    return safety.keep_clear(np.asarray(xy_now, float), np.asarray(target, float), np.zeros(n), np.array([[5.0, 2.0]] * n),
+                             np.asarray(xy_rest, float).reshape(m, 2), np.zeros(m), np.array([[5.0, 2.0]] * m))  # fmt: skip
+
+
+def test_a_move_that_would_come_within_the_margin_of_a_box_is_halved_then_held():
+    # a car 5 m long behind a standing one whose back is at x = 7.5: front at 2.5 now
+    out, held = _keep_clear([[0.0, 0.0]], [[1.0, 0.0]], [[10.0, 0.0]])
+    assert held.tolist() == [False] and out.tolist() == [[1.0, 0.0]]  # 4.0 m of clearance left
+    margin = 2 * safety.BOX_MARGIN_M
+    out, held = _keep_clear([[0.0, 0.0]], [[5.0 - margin + 0.2, 0.0]], [[10.0, 0.0]])  # too close: half is fine
+    np.testing.assert_allclose(out, [[(5.0 - margin + 0.2) / 2, 0.0]])
+    assert held.tolist() == [True]
+    out, held = _keep_clear([[4.2, 0.0]], [[4.8, 0.0]], [[10.0, 0.0]])  # even half comes too close: wait
+    assert out.tolist() == [[4.2, 0.0]] and held.tolist() == [True]
+
+
+def test_a_vehicle_held_back_holds_back_its_follower_and_close_neighbours_can_still_part():
+    # the leader is held to half its move by a standing car; its follower, which planned to close up on
+    # the leader's full move, gives way too (the leader is never held back by its follower)
+    out, held = _keep_clear([[4.0, 0.0], [-2.0, 0.0]], [[4.6, 0.0], [-1.0, 0.0]], [[10.0, 0.0]])
+    assert held.tolist() == [True, True]
+    np.testing.assert_allclose(out[:, 0], [4.3, -1.5])
+    # two cars 0.3 m apart side by side (within the margin already) may drive on if they do not touch
+    out, held = _keep_clear([[0.0, 0.0]], [[1.0, 0.0]], [[0.0, 2.3]])
+    assert held.tolist() == [False]
+
+
 def test_overlap_detects_a_move_into_another_box():
     hit = safety.overlapping(np.array([[0.0, 0.0], [50.0, 0.0]]), np.zeros(2), np.array([[5.0, 2.0]] * 2),
                              np.array([[3.0, 0.5]]), np.array([0.3]), np.array([[5.0, 2.0]]))  # fmt: skip
