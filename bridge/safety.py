@@ -146,23 +146,27 @@ def guard_speed(
     v = np.asarray(speed_plan, dtype=np.float64).copy()
     cause = np.zeros(len(v), dtype=np.int64)
 
-    def clamp(limit: np.ndarray, code: int, below: bool = True) -> None:
+    def clamp(limit: np.ndarray, code: int, below: bool = True, strict: bool = False) -> None:
+        """A plan beyond `limit` by more than the tolerance is corrected and counted; `strict`: one
+        within the tolerance is held to the limit too, uncounted (at a stop line, a creep of a few
+        mm a step adds up: measured, red-light crossings by 5 mm steps of standing cars)."""
         hit = (v > limit + TOLERANCE_MPS) if below else (v < limit - TOLERANCE_MPS)
-        v[hit] = limit[hit]
+        fix = (v > limit) if strict else hit
+        v[fix] = limit[fix]
         cause[hit & (cause == OK)] = code
 
     clamp(max_speed, SPEED)
     clamp(speed_now + accel * dt, ACCEL)
     # the leader and the stop line: both may only slow the vehicle
-    clamp(safe_speed(env.leader_gap, env.leader_speed, decel, tau), LEADER)
-    clamp(safe_speed(env.stop_dist, np.zeros_like(v), decel, tau), SIGNAL)
+    clamp(safe_speed(env.leader_gap, env.leader_speed, decel, tau), LEADER, strict=True)
+    clamp(safe_speed(env.stop_dist, np.zeros_like(v), decel, tau), SIGNAL, strict=True)
     if env.sumo_speed is not None:
         # Near a junction, never faster than SUMO's driver by more than the margin, and not at all where
         # that driver brakes or waits (a foe with priority, a blocked exit): with the margin there,
         # learned vehicles crept into junctions at 1 m/s. Measured over 1,500 steps of the four bundled
         # networks: SUMO collisions 17 -> 3, mean speeds lower (vehicles wait where SUMO's would).
         goes = env.sumo_speed >= np.maximum(speed_now - TOLERANCE_MPS, 0.1)
-        clamp(np.where(goes, env.sumo_speed + JUNCTION_MARGIN_MPS, env.sumo_speed), JUNCTION)
+        clamp(np.where(goes, env.sumo_speed + JUNCTION_MARGIN_MPS, env.sumo_speed), JUNCTION, strict=True)
     # the physical floor: never brake harder than the type's emergency deceleration
     clamp(np.maximum(speed_now - emergency_decel * dt, 0.0), DECEL, below=False)
     return np.maximum(v, 0.0), cause

@@ -22,6 +22,13 @@ def test_close_leader_and_red_light_clamp_the_speed():
     assert cause.tolist() == [safety.LEADER, safety.SIGNAL]
 
 
+def test_a_creep_within_the_tolerance_is_still_held_at_a_red_stop_line():
+    # standing at the stop line (stop distance 0): a 0.03 m/s plan would cross it by 3 mm a step
+    env = safety.Surroundings(np.array([np.inf]), np.array([0.0]), np.array([0.0]))
+    v, cause = safety.guard_speed(np.array([0.0]), np.array([0.03]), env, 0.1, **_limits(1))
+    assert v.tolist() == [0.0] and cause.tolist() == [safety.OK]  # held, but not counted
+
+
 def test_near_a_junction_the_margin_over_sumos_driver_applies_only_while_that_driver_goes():
     inf = np.full(3, np.inf)
     # SUMO's driver: speeding up from 3 m/s / waiting at standstill / braking from 5 m/s
