@@ -199,16 +199,17 @@ class LocalAttention(nn.Module):
         k, h = idx.shape[-1], self.heads
         if k == 0 or q == 0:
             return torch.zeros_like(x)
-        rel_kv = self.rel_embed(rel) if rel_kv is None else rel_kv  # [B or 1, Q, k, 2D]
         kv_tok = self.kv(tokens) if kv_tok is None else kv_tok  # [B or 1, N, 2D]
         qh = self.q(x).view(b, q, 1, h, d // h)  # [B, Q, 1, H, Dh]
-        # Queries in chunks whose gathered keys and values stay within a core's cache: the work is
-        # memory-bound (measured at 500 queries x 32 keys: 5.9 ms in one piece). Each query's
-        # arithmetic is the same in any chunking, so the result does not depend on it.
+        # Queries in chunks whose gathered keys and values (and their geometry embedding) stay within
+        # a core's cache: the work is memory-bound (measured at 500 queries x 32 keys: 5.9 ms in one
+        # piece). Each query's arithmetic is the same in every chunk.
         step = max(1, ATTN_CHUNK_BYTES // max(1, b * k * 2 * d * kv_tok.element_size()))
-        out = torch.cat([self._attend(qh[:, s : s + step], kv_tok, idx[:, s : s + step], mask[:, s : s + step],
-                                      rel_kv[:, s : s + step]) for s in range(0, q, step)], 1)  # fmt: skip
-        return self.out(out.reshape(b, q, d))  # [B, Q, D]
+        parts = []
+        for s in range(0, q, step):
+            part_kv = self.rel_embed(rel[:, s : s + step]) if rel_kv is None else rel_kv[:, s : s + step]
+            parts.append(self._attend(qh[:, s : s + step], kv_tok, idx[:, s : s + step], mask[:, s : s + step], part_kv))
+        return self.out(torch.cat(parts, 1).reshape(b, q, d))  # [B, Q, D]
 
     def _attend(self, qh: torch.Tensor, kv_tok: torch.Tensor, idx: torch.Tensor, mask: torch.Tensor,
                 rel_kv: torch.Tensor) -> torch.Tensor:  # fmt: skip
