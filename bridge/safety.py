@@ -30,8 +30,9 @@ import dataclasses
 from collections.abc import Callable
 
 import numpy as np
+from scipy.spatial import cKDTree
 
-from model.metrics import box_overlaps
+from model.metrics import box_corners, corners_overlap
 
 # cause codes of a guarded step
 OK, LEADER, SIGNAL, ACCEL, DECEL, SPEED, JUNCTION = 0, 1, 2, 3, 4, 5, 6
@@ -190,19 +191,6 @@ def clamp_advance(
     return xy_now + d * scale[:, None], reversed_
 
 
-def overlapping(xy_move: np.ndarray, yaw_move: np.ndarray, size_move: np.ndarray, xy_rest: np.ndarray,
-                yaw_rest: np.ndarray, size_rest: np.ndarray) -> np.ndarray:  # fmt: skip
-    """bool [n]: the moved box [n] at its target overlaps another box (moved, or the rest [m] where they are)."""
-    n = len(xy_move)
-    xy = np.concatenate([xy_move, xy_rest])
-    pairs = box_overlaps(xy, np.concatenate([yaw_move, yaw_rest]), np.concatenate([size_move, size_rest]))
-    hit = np.zeros(n, dtype=bool)
-    if len(pairs):
-        hit[pairs[pairs[:, 0] < n, 0]] = True
-        hit[pairs[pairs[:, 1] < n, 1]] = True
-    return hit
-
-
 def keep_clear(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, size: np.ndarray, xy_rest: np.ndarray,
                yaw_rest: np.ndarray, size_rest: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """Shorten the moves [n] (boxes at `xy_now` [n, 2] going to `target` [n, 2], heading `yaw` [n], size
@@ -216,25 +204,34 @@ def keep_clear(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, size: np
     that are that close already where they stand are checked without the margin, so that they never
     lock each other in place. Returns the targets [n, 2] and which moves were shortened [n]."""
     n = len(xy_now)
+    if n == 0:
+        return target.copy(), np.zeros(0, dtype=bool)
+    xy0 = np.concatenate([xy_now, xy_rest])  # [n + m, 2]
     yaw_all, size_all = np.concatenate([yaw, yaw_rest]), np.concatenate([size, size_rest])
     grown_all = size_all + 2.0 * BOX_MARGIN_M
-    close_now = np.zeros(n + len(xy_rest), dtype=bool)
-    close_now[box_overlaps(np.concatenate([xy_now, xy_rest]), yaw_all, grown_all).ravel()] = True
+    # candidate pairs, once: boxes that could touch after moves of at most the longest one
+    reach = float(np.hypot(grown_all[:, 0], grown_all[:, 1]).max()) + 2.0 * float(
+        np.linalg.norm(target - xy_now, axis=1).max())  # fmt: skip
+    pairs = cKDTree(xy0).query_pairs(reach, output_type="ndarray").reshape(-1, 2)
+    i, j = pairs[:, 0], pairs[:, 1]  # i < j: i is a moved vehicle whenever j is
+    keep = i < n
+    i, j = i[keep], j[keep]
+    corners_grown = box_corners(xy0, yaw_all, grown_all)
+    close = corners_overlap(corners_grown[i], corners_grown[j], yaw_all[i], yaw_all[j])  # [N] close already
     heading = np.stack([np.cos(yaw), np.sin(yaw)], -1)  # [n, 2]
+    both = j < n  # both vehicles of the pair are moved
     parts = np.array([1.0, *HOLD_FRACTIONS])  # [F] the part of its move each vehicle may make, in turn
     level = np.zeros(n, dtype=np.int64)  # [n] index into parts
     for _ in range(2 * len(parts)):
-        tgt = xy_now + parts[level][:, None] * (target - xy_now)
-        xy_all = np.concatenate([tgt, xy_rest])
-        pairs = box_overlaps(xy_all, yaw_all, grown_all)  # [N, 2] i < j
-        loose = close_now[pairs[:, 0]] | close_now[pairs[:, 1]]
-        exact = box_overlaps(xy_all, yaw_all, size_all)
-        pairs = np.concatenate([pairs[~loose], exact[close_now[exact[:, 0]] | close_now[exact[:, 1]]]])
-        i, j = pairs[:, 0], pairs[:, 1]  # i < j: i is always a moved vehicle when j is
+        xy_all = np.concatenate([xy_now + parts[level][:, None] * (target - xy_now), xy_rest])
+        grown_c = box_corners(xy_all, yaw_all, grown_all)
+        exact_c = box_corners(xy_all, yaw_all, size_all)
+        ci = np.where(close[:, None, None], exact_c[i], grown_c[i])
+        cj = np.where(close[:, None, None], exact_c[j], grown_c[j])
+        bad = corners_overlap(ci, cj, yaw_all[i], yaw_all[j])  # [N]
         hit = np.zeros(n, dtype=bool)
-        both = j < n
-        hit[i[~both]] = True  # a moved vehicle against one that is not moved: the moved one waits
-        ib, jb = i[both], j[both]
+        hit[i[bad & ~both]] = True  # a moved vehicle against one that is not moved: the moved one waits
+        ib, jb = i[bad & both], j[bad & both]
         ahead_of_i = ((xy_all[jb] - xy_all[ib]) * heading[ib]).sum(1)  # [N'] m, j in front of i
         ahead_of_j = ((xy_all[ib] - xy_all[jb]) * heading[jb]).sum(1)
         hit[ib[ahead_of_i >= ahead_of_j]] = True

@@ -326,6 +326,12 @@ def _box_separation(ci, cj) -> np.ndarray:
 OVERLAP_EPS_M = 1e-9  # boxes that merely touch (penetration <= this) do not overlap
 
 
+def corners_overlap(ci: np.ndarray, cj: np.ndarray, yi: np.ndarray, yj: np.ndarray) -> np.ndarray:
+    """[N] bool: the boxes of each pair (corners [N, 4, 2] and yaw [N] each, from `box_corners`)
+    overlap by more than OVERLAP_EPS_M (touching is not overlapping)."""
+    return _sat_penetration(ci, cj, yi, yj) > OVERLAP_EPS_M
+
+
 def box_overlaps(xy, yaw, size, radius: float | None = None) -> np.ndarray:
     """Pairs of oriented boxes that overlap (a collision), by the separating axis theorem.
 
@@ -353,7 +359,7 @@ def box_overlaps(xy, yaw, size, radius: float | None = None) -> np.ndarray:
     near = np.linalg.norm(xy[i] - xy[j], axis=1) <= half_diag[i] + half_diag[j]
     i, j = i[near], j[near]
     corners = box_corners(xy, yaw, size)  # [A, 4, 2]
-    hit = _sat_penetration(corners[i], corners[j], yaw[i], yaw[j]) > OVERLAP_EPS_M
+    hit = corners_overlap(corners[i], corners[j], yaw[i], yaw[j])
     out = np.stack([i[hit], j[hit]], 1).astype(np.int64)
     return out[np.lexsort((out[:, 1], out[:, 0]))]
 

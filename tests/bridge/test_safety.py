@@ -107,12 +107,6 @@ def test_a_vehicle_held_back_holds_back_its_follower_and_close_neighbours_can_st
     assert held.tolist() == [False]
 
 
-def test_overlap_detects_a_move_into_another_box():
-    hit = safety.overlapping(np.array([[0.0, 0.0], [50.0, 0.0]]), np.zeros(2), np.array([[5.0, 2.0]] * 2),
-                             np.array([[3.0, 0.5]]), np.array([0.3]), np.array([[5.0, 2.0]]))  # fmt: skip
-    assert hit.tolist() == [True, False]
-
-
 def test_signal_at_lane_end_from_the_frame_agrees_with_sumos_next_tls(grid_cfg, tmp_path):
     """The safety layer reads the signal at a lane's end from the frame's state strings instead of
     asking getNextTLS per vehicle; over 300 steps of the grid, both give the same state and distance."""
