@@ -20,8 +20,8 @@ Each learned vehicle's planned step is checked, vectorised over vehicles:
 - lane changes: a lane change SUMO's own gap check refuses (`couldChangeLane`) is not made;
 - boxes: a step whose box would come within `BOX_MARGIN_M` of another vehicle's box (or overlap it)
   is shortened to half, else the vehicle waits where it is for the step.
-A violating step is corrected by clamping the longitudinal advance (or handing the vehicle to SUMO
-for the step), and every correction is counted by cause.
+A violating step is corrected by clamping the longitudinal advance (a box conflict: by shortening
+or holding the move), and every correction is counted by cause.
 """
 
 from __future__ import annotations
