@@ -205,6 +205,7 @@ class Loop:
         plan_step = 0
         last_ids: list[str] = []  # the vehicles moved at the last step ...
         last_xy = np.zeros((0, 2))  # ... and the box centres they were moved to [n, 2] (net)
+        teleported: dict[str, int] = {}  # vehicle id -> step until which it is SUMO's (just teleported)
         show = sys.stderr.isatty() if cfg.progress is None else cfg.progress
         bar = tqdm(total=n_steps, disable=not show, unit="step", desc=self.scenario.config.stem)
         k = 0
@@ -227,10 +228,18 @@ class Loop:
                 if vid not in chosen:
                     chosen[vid] = self.selector.chooses(vid, table.vtype[s], table.vclass[s])
                     st.seen.add(vid)
+            # a vehicle SUMO has just teleported is SUMO's until its history is continuous again: the
+            # jump in it is no motion the model knows (measured over an hour of a jammed grid: SUMO
+            # collisions 28 -> 3; 24 of the 28 were our placements, mostly of just-teleported vehicles)
+            if teleported:
+                teleported = {v: until for v, until in teleported.items() if until > k and v in current}
+                back = np.fromiter((v in teleported and v in taken for v in ids), dtype=bool, count=len(ids))
+                self._hand_back_rows(act, taken, frame, np.flatnonzero(back), "teleported")
             # moves SUMO placed far from their target (silent snapping) are hand-backs
             if last_ids:
                 idx = {vid: i for i, vid in enumerate(ids)}
-                rows = np.fromiter((idx.get(v, -1) for v in last_ids), np.int64, len(last_ids))
+                rows = np.fromiter((-1 if v in teleported else idx.get(v, -1) for v in last_ids), np.int64,
+                                   len(last_ids))  # fmt: skip
                 here = rows >= 0
                 err = np.linalg.norm(frame.xy[rows[here]] - last_xy[here], axis=1)
                 self._hand_back_rows(act, taken, frame, rows[here][err > cfg.snap_tolerance_m], "snapped")
@@ -248,7 +257,7 @@ class Loop:
 
             # ---- plan ----
             learned_now = np.fromiter(
-                (chosen[v] and v not in finished for v in ids), dtype=bool, count=len(ids)
+                (chosen[v] and v not in finished and v not in teleported for v in ids), dtype=bool, count=len(ids)
             )
             if self.monitor is not None:
                 t_mon = time.perf_counter()
@@ -286,6 +295,8 @@ class Loop:
                 if vid in st.depart:
                     st.travel_times.append(api.simulation.getTime() - st.depart.pop(vid))
             st.teleports += int(api.simulation.getStartingTeleportNumber())
+            for vid in api.simulation.getEndingTeleportIDList():
+                teleported[vid] = k + 1 + T_HISTORY
             pairs = {(c.collider, c.victim) for c in api.simulation.getCollisions()}
             st.collisions += len(pairs - active_collisions)  # a pair counts once while in contact
             active_collisions = pairs
