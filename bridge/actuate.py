@@ -120,7 +120,6 @@ class Actuator:
         self.euler = euler
         self.invalid_angle = float(tc.INVALID_DOUBLE_VALUE)
         self._routes: dict[str, tuple[str, ...]] = {}
-        self._lane_info: dict[str, LaneInfo | None] = {}
         self._lane_row: dict[str, int] = {"": 0}  # lane id -> row of lane_columns() (0: not on a lane)
         self._row_info: list[LaneInfo | None] = [None]
         self._columns: tuple[np.ndarray, ...] = ()
@@ -148,8 +147,11 @@ class Actuator:
     # ---- topology caches ---------------------------------------------------------------------
     def lane_info(self, lane: str) -> LaneInfo | None:
         """LaneInfo of a lane id (None for "": not on a lane)."""
-        if lane in self._lane_info:
-            return self._lane_info[lane]
+        row = self._lane_row.get(lane)
+        return self._row_info[row if row is not None else self._add_row(lane)]
+
+    def _add_row(self, lane: str) -> int:
+        """Read a lane met for the first time (once) and give it a row of lane_columns() (0: no lane)."""
         info = None
         edge, _, idx = lane.rpartition("_")
         if edge and idx.isdigit():
@@ -157,8 +159,10 @@ class Actuator:
             lanes = 1 if internal else int(self.api.edge.getLaneNumber(edge))
             info = LaneInfo(edge, int(idx), float(self.api.lane.getLength(lane)),
                             float(self.api.lane.getWidth(lane)), lanes, internal)  # fmt: skip
-        self._lane_info[lane] = info
-        return info
+        row = self._lane_row[lane] = len(self._row_info) if info is not None else 0
+        if info is not None:
+            self._row_info.append(info)
+        return row
 
     def lanes_to(self, edge: str, next_edge: str) -> tuple[int, ...]:
         """Indices of `edge`'s lanes with a connection to `next_edge` (sorted)."""
@@ -205,13 +209,6 @@ class Actuator:
         routes = self._routes
         rl = np.fromiter((len(routes.get(vid, ())) for vid in vids), np.int64, n)
         return Located.of(present, lanes, rows, self.lane_columns(), pos, lat, ri, rl)
-
-    def _add_row(self, lane: str) -> int:
-        info = self.lane_info(lane)
-        row = self._lane_row[lane] = len(self._row_info) if info is not None else 0
-        if info is not None:
-            self._row_info.append(info)
-        return row
 
     def lane_columns(self) -> tuple[np.ndarray, ...]:
         """Per-lane arrays [rows] of every lane met so far (row 0: not on a lane): on a lane, internal,

@@ -71,15 +71,14 @@ class Surroundings:
 
 
 def read_surroundings(api, ids: list[str], speed_of: dict[str, float], speed: np.ndarray,
-                      decel: np.ndarray, to_lane_end: np.ndarray, top_speed: np.ndarray | None = None,
-                      tau: np.ndarray | None = None,
+                      decel: np.ndarray, to_lane_end: np.ndarray, top_speed: np.ndarray, tau: np.ndarray,
                       signal_at_end: Callable[[np.ndarray], list[str]] | None = None) -> Surroundings:  # fmt: skip
     """One getLeader per vehicle; SUMO's junction speed for those near the end of their lane; the
     junction's foes and signal for those that could reach its stop line too fast to stop.
 
     `to_lane_end` [n] (m) is the distance to the end of the current lane; a junction can only be
-    reached within the look-ahead when that is short. `top_speed` [n] (m/s), when given with the
-    Krauss `tau` [n] (s), is the fastest speed the guard lets each vehicle drive this step: a stop
+    reached within the look-ahead when that is short. `top_speed` [n] (m/s), with the Krauss `tau`
+    [n] (s), is the fastest speed the guard lets each vehicle drive this step: a stop
     line beyond `stopping_gap(top_speed)` cannot slow it (every conflict point and stop line lies at
     or beyond the lane's end), so its foes and signal are not asked. `signal_at_end(rows)`
     gives, for the vehicles at `rows` [k], the state character of the signal link at the end of each
@@ -103,9 +102,7 @@ def read_surroundings(api, ids: list[str], speed_of: dict[str, float], speed: np
     # near a junction, also SUMO's own driver's speed for this vehicle (right of way, foes, links)
     sumo_speed[near] = np.fromiter(map(v.getSpeedWithoutTraCI, [ids[i] for i in np.flatnonzero(near).tolist()]),
                                    np.float64, int(near.sum()))  # fmt: skip
-    binding = near.copy()
-    if top_speed is not None and tau is not None:
-        binding &= to_lane_end - STOP_MARGIN_M <= stopping_gap(top_speed + TOLERANCE_MPS, decel, tau) + 1.0
+    binding = near & (to_lane_end - STOP_MARGIN_M <= stopping_gap(top_speed + TOLERANCE_MPS, decel, tau) + 1.0)
     rows = np.flatnonzero(binding)  # [k]
     known = signal_at_end(rows) if signal_at_end is not None else [""] * len(rows)
     for i, state_at_end in zip(rows.tolist(), known):
