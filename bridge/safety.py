@@ -188,6 +188,22 @@ def clamp_advance(
     return xy_now + d * scale[:, None], reversed_
 
 
+def placed_by_sumo(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, lane_shift: np.ndarray) -> np.ndarray:
+    """Where SUMO puts a box [n, 2] that `moveToXY` sends to `target` with a lane hint: SUMO's lane model
+    (no sublane) sets the vehicle on the hint lane's centre line, so the box lands `lane_shift` [n] m
+    left of its position now (the hint lane's centre; a lane width for a whole change, however little
+    of it the plan's step makes), at the target's advance along the heading `yaw` [n]. A straight lane
+    over the one step is assumed (lane changes happen on normal edges).
+
+    Measured: the boxes checked at the plan's partly shifted point came clear, while SUMO placed the
+    changing vehicle a lane width over, into its new neighbour (the three SUMO collisions of the
+    one-hour grid soak)."""
+    heading = np.stack([np.cos(yaw), np.sin(yaw)], -1)  # [n, 2]
+    left = np.stack([-np.sin(yaw), np.cos(yaw)], -1)  # [n, 2]
+    lon = ((target - xy_now) * heading).sum(1)  # [n] m
+    return xy_now + lon[:, None] * heading + lane_shift[:, None] * left
+
+
 def keep_clear(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, size: np.ndarray, xy_rest: np.ndarray,
                yaw_rest: np.ndarray, size_rest: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """Shorten the moves [n] (boxes at `xy_now` [n, 2] going to `target` [n, 2], heading `yaw` [n], size

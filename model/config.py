@@ -62,6 +62,10 @@ class ModelConfig:
     w_near: float = 2.0  # weight of the ADE over the first `near_steps` steps (m)
     near_steps: int = 10  # steps of the near-term ADE (1 s at 0.1 s)
     huber_delta: float = 1.0  # Huber transition point of the virtual-trajectory loss (m)
+    w_standing: float = 1.0  # weight, in the trajectory losses, of agents standing now (speed < standing_mps)
+    w_start: float = 1.0  # further weight of standing agents whose ground truth moves off (> start_m)
+    standing_mps: float = 0.5  # speed below which an agent counts as standing (m/s)
+    start_m: float = 2.0  # ground-truth displacement over the horizon that counts as moving off (m)
     # ---- time --------------------------------------------------------------------------------
     t_history: int = T_HISTORY  # history steps including the current one
     t_future: int = T_FUTURE  # future steps predicted

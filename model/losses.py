@@ -23,9 +23,18 @@ def time_weights(t_future: int, device: torch.device | str = "cpu") -> torch.Ten
     return 2.0 - torch.arange(t_future, device=device, dtype=torch.float32) / max(t_future - 1, 1)
 
 
-def weighted_ade(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """Time-weighted mean displacement (m): pred/gt [B, A, T_f, 2], valid [B, A, T_f] (step and agent)."""
-    w = time_weights(pred.shape[-2], pred.device) * valid.to(pred.dtype)  # [B, A, T_f]
+def _agent_weight(valid: torch.Tensor, weight: torch.Tensor | None) -> torch.Tensor:
+    """valid [B, A, T_f] as floats, times the optional per-agent weight [B, A]."""
+    v = valid.to(torch.float32)
+    return v if weight is None else v * weight[..., None].to(v.dtype)
+
+
+def weighted_ade(
+    pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, weight: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Time-weighted mean displacement (m): pred/gt [B, A, T_f, 2], valid [B, A, T_f] (step and agent),
+    optional per-agent weight [B, A] (the mean is over the weights, so the scale stays metres)."""
+    w = time_weights(pred.shape[-2], pred.device) * _agent_weight(valid, weight)  # [B, A, T_f]
     dist = torch.sqrt(((pred - gt) ** 2).sum(-1) + 1e-12)  # [B, A, T_f]
     return _safe_div((dist * w).sum(), w.sum())
 
@@ -37,11 +46,16 @@ def final_index(valid: torch.Tensor) -> torch.Tensor:
     return torch.where(valid, steps, torch.zeros_like(steps)).amax(-1)  # [B, A]
 
 
-def fde(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """Displacement (m) at each agent's last valid future step, mean over agents with any valid step."""
+def fde(
+    pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, weight: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Displacement (m) at each agent's last valid future step, mean over agents with any valid step
+    (weighted by the optional per-agent weight [B, A])."""
     last = final_index(valid)[..., None, None].expand(*valid.shape[:2], 1, 2)  # [B, A, 1, 2]
     d = torch.sqrt(((pred.gather(2, last) - gt.gather(2, last)) ** 2).sum(-1)[..., 0] + 1e-12)  # [B, A]
     m = valid.any(-1).to(pred.dtype)  # [B, A]
+    if weight is not None:
+        m = m * weight.to(m.dtype)
     return _safe_div((d * m).sum(), m.sum())
 
 
@@ -63,10 +77,35 @@ def virtual_trajectory(gt: torch.Tensor, valid: torch.Tensor, ridge: float = 1e-
     return torch.where(enough, fit, gt)
 
 
-def virtual_huber(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, delta: float) -> torch.Tensor:
-    """Huber loss (m) between the prediction and the virtual trajectory of the ground truth."""
+def virtual_huber(
+    pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, delta: float, weight: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Huber loss (m) between the prediction and the virtual trajectory of the ground truth (optional
+    per-agent weight [B, A])."""
     virt = virtual_trajectory(gt, valid).detach()  # [B, A, T_f, 2]
     dist = torch.sqrt(((pred - virt) ** 2).sum(-1) + 1e-12)  # [B, A, T_f]
     hub = torch.where(dist < delta, 0.5 * dist**2 / delta, dist - 0.5 * delta)  # [B, A, T_f]
-    m = valid.to(pred.dtype)  # [B, A, T_f]
+    m = _agent_weight(valid, weight)  # [B, A, T_f]
     return _safe_div((hub * m).sum(), m.sum())
+
+
+def start_weights(
+    speed: torch.Tensor, cur: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor,
+    w_standing: float, w_start: float, standing_mps: float, start_m: float,
+) -> torch.Tensor | None:
+    """Per-agent loss weights [B, A] that make standing agents (speed [B, A] < standing_mps) count
+    `w_standing` times, and those of them whose ground truth (gt [B, A, T_f, 2], valid [B, A, T_f])
+    ends more than `start_m` from the current position cur [B, A, 2] a further `w_start` times.
+    None when both weights are 1 (the plain losses).
+
+    Why: in recorded traffic few standing vehicles move off within a window, and a model trained on the
+    plain mean under-predicts the start (measured on the held-out windows: 2.6 m at 3 s against 6.6 m);
+    in closed loop, where every replan starts from the model's own hesitant history, that compounds
+    into standing queues."""
+    if w_standing == 1.0 and w_start == 1.0:
+        return None
+    standing = speed < standing_mps  # [B, A]
+    last = final_index(valid)[..., None, None].expand(*valid.shape[:2], 1, 2)  # [B, A, 1, 2]
+    moved = torch.linalg.norm(gt.gather(2, last)[:, :, 0] - cur, dim=-1) > start_m  # [B, A]
+    w = torch.where(standing, torch.full_like(speed, w_standing), torch.ones_like(speed))  # [B, A]
+    return torch.where(standing & moved & valid.any(-1), w * w_start, w)

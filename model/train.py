@@ -72,6 +72,9 @@ class TrainConfig:
         max_agents: crop windows to this many agents around a random predicted agent (0: never).
         cache_shards: decompressed shards each loader process keeps.
         device: "cpu" or "cuda" (under DDP each rank takes cuda:LOCAL_RANK).
+        init_from: a checkpoint whose weights and normalisation start the run (fine-tuning); its
+            architecture is kept, and `model` may change only what does not touch the weights (loss
+            weights, sampling steps). "" trains from scratch.
     """
 
     data: tuple[str, ...] = ()  # shard folders to train on
@@ -99,6 +102,7 @@ class TrainConfig:
     max_agents: int = 256  # crop windows to this many agents (0: never)
     cache_shards: int = 2  # decompressed shards kept per loader process
     device: str = "cpu"  # cpu or cuda
+    init_from: str = ""  # checkpoint to fine-tune from ("": from scratch)
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -132,6 +136,11 @@ def _coerce(source: str, key: str, value: Any) -> Any:
             raise bad("an integer")
         return value
     if want is float:
+        if isinstance(value, str):  # YAML 1.1 reads "2e-4" (no dot) as a string
+            try:
+                value = float(value)
+            except ValueError:
+                raise bad("a number") from None
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise bad("a number")
         return float(value)
@@ -174,6 +183,8 @@ def _check(source: str, cfg: TrainConfig) -> TrainConfig:
         raise TrainConfigError(f"{source}: 'device' must be cpu or cuda, got {cfg.device!r}")
     if cfg.device == "cuda" and not torch.cuda.is_available():
         raise TrainConfigError(f"{source}: device cuda asked for, but no CUDA device is available")
+    if cfg.init_from and not Path(cfg.init_from).is_file():
+        raise TrainConfigError(f"{source}: 'init_from' {cfg.init_from}: no such checkpoint file")
     if cfg.cache_shards < 1:
         raise TrainConfigError(f"{source}: 'cache_shards' must be >= 1, got {cfg.cache_shards}")
     return cfg
@@ -379,7 +390,18 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = None) 
             speed_scale_mps=float(stats["speed_mps"]) if stats["speed_mps"] > 0.5 else 10.0,
         )  # fmt: skip
 
-        model = TSDiT(mcfg, norm).to(device)
+        if cfg.init_from:
+            start, _ = load_checkpoint(cfg.init_from, map_location=device)
+            try:
+                mcfg = start.cfg.replace(**cfg.model, device=device.type)
+                model = TSDiT(mcfg, start.norm).to(device)
+                model.load_state_dict(start.state_dict())
+            except (ValueError, RuntimeError) as e:
+                raise TrainConfigError(f"{cfg.init_from}: cannot start from it with model={cfg.model} ({e})") from e
+            model.train()
+            del start
+        else:
+            model = TSDiT(mcfg, norm).to(device)
         ema = copy.deepcopy(model).eval()
         for p in ema.parameters():
             p.requires_grad_(False)

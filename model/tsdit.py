@@ -237,12 +237,14 @@ class TSDiT(nn.Module):
             l_diff = enc.h.new_zeros(())
         pred_n = self.decoder(enc.h, z_dec, enc.nb)  # [B, A, T_f, 2]
         xy, _, _ = self._integrate(pred_n, enc, scene.dt)  # [B, A, T_f, 2]
-        l_ade = losses.weighted_ade(xy, gt, step_valid)
-        l_fde = losses.fde(xy, gt, step_valid)
-        l_virt = losses.virtual_huber(xy, gt, step_valid, cfg.huber_delta)
+        wa = losses.start_weights(enc.speed, enc.nb.xy, gt, step_valid, cfg.w_standing, cfg.w_start,
+                                  cfg.standing_mps, cfg.start_m)  # [B, A] or None  # fmt: skip
+        l_ade = losses.weighted_ade(xy, gt, step_valid, wa)
+        l_fde = losses.fde(xy, gt, step_valid, wa)
+        l_virt = losses.virtual_huber(xy, gt, step_valid, cfg.huber_delta, wa)
         # the first second decides closed-loop driving (a plan is followed for one to a few steps)
         near = slice(0, min(cfg.near_steps, cfg.t_future))
-        l_near = losses.weighted_ade(xy[:, :, near], gt[:, :, near], step_valid[:, :, near])
+        l_near = losses.weighted_ade(xy[:, :, near], gt[:, :, near], step_valid[:, :, near], wa)
         total = (cfg.w_diffusion * l_diff + cfg.w_ade * l_ade + cfg.w_fde * l_fde + cfg.w_virtual * l_virt
                  + cfg.w_near * l_near)  # fmt: skip
         l_prior = enc.h.new_zeros(())
@@ -257,8 +259,8 @@ class TSDiT(nn.Module):
                 z0_hat = z0_hat.clamp(-cfg.latent_clip, cfg.latent_clip)
             z_prior = z0_hat.detach() * enc.nb.predicted[..., None]  # [B, A, Dz]
             xy_p, _, _ = self._integrate(self.decoder(enc.h, z_prior, enc.nb), enc, scene.dt)
-            l_prior = (losses.weighted_ade(xy_p, gt, step_valid) + cfg.w_fde * losses.fde(xy_p, gt, step_valid)
-                       + cfg.w_near * losses.weighted_ade(xy_p[:, :, near], gt[:, :, near], step_valid[:, :, near]))
+            l_prior = (losses.weighted_ade(xy_p, gt, step_valid, wa) + cfg.w_fde * losses.fde(xy_p, gt, step_valid, wa)
+                       + cfg.w_near * losses.weighted_ade(xy_p[:, :, near], gt[:, :, near], step_valid[:, :, near], wa))
             total = total + cfg.w_prior * l_prior
         with torch.no_grad():
             m = step_valid.to(xy.dtype)  # [B, A, T_f]

@@ -107,6 +107,21 @@ def test_a_vehicle_held_back_holds_back_its_follower_and_close_neighbours_can_st
     assert held.tolist() == [False]
 
 
+def test_a_lane_change_is_checked_where_sumo_puts_the_car_on_the_new_lane_not_at_the_plans_point():
+    # heading north (yaw 90 deg): left is -x. The route needs the lane to the left (3.2 m wide) before
+    # the edge ends, so the lane hint is that lane although the plan's step drifts only 0.2 m; a car
+    # stands in that lane level with the target, well clear of the plan's own point.
+    now, plan, yaw = np.array([[0.0, 0.0]]), np.array([[-0.2, 1.0]]), np.array([np.pi / 2])
+    placed = safety.placed_by_sumo(now, plan, yaw, np.array([3.2]))
+    np.testing.assert_allclose(placed, [[-3.2, 1.0]], atol=1e-12)  # the new lane's centre, same advance
+    size = np.array([[5.0, 1.8]])
+    kw = dict(yaw=yaw, size=size, xy_rest=np.array([[-3.2, -3.0]]), yaw_rest=yaw, size_rest=size)
+    _, held_plan = safety.keep_clear(now, plan, **kw)
+    assert held_plan.tolist() == [False]  # 3.0 m apart side to side at the plan's point
+    out, held_placed = safety.keep_clear(now, placed, **kw)
+    assert held_placed.tolist() == [True]  # on the new lane its back would overlap the neighbour's front
+
+
 def test_signal_at_lane_end_from_the_frame_agrees_with_sumos_next_tls(grid_cfg, tmp_path):
     """The safety layer reads the signal at a lane's end from the frame's state strings instead of
     asking getNextTLS per vehicle; over 300 steps of the grid, both give the same state and distance."""

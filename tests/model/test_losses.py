@@ -53,3 +53,25 @@ def test_fde_uses_each_agents_last_valid_step():
     valid = torch.zeros(1, 1, 10, dtype=torch.bool)
     valid[0, 0, :7] = True
     torch.testing.assert_close(losses.fde(pred, gt, valid), torch.tensor(5.0))
+
+
+def test_start_weights_count_standing_agents_that_move_off_more_and_keep_the_loss_in_metres():
+    gt = torch.zeros(1, 3, 10, 2)
+    gt[0, 0, :, 0] = torch.linspace(0.5, 5.0, 10)  # standing now, moves off 5 m
+    gt[0, 1] = 0.0  # standing, stays
+    gt[0, 2, :, 0] = torch.linspace(1.0, 10.0, 10)  # moving
+    speed = torch.tensor([[0.0, 0.0, 10.0]])
+    valid = torch.ones(1, 3, 10, dtype=torch.bool)
+    cur = torch.zeros(1, 3, 2)
+    assert losses.start_weights(speed, cur, gt, valid, 1.0, 1.0, 0.5, 2.0) is None  # the plain losses
+    w = losses.start_weights(speed, cur, gt, valid, 2.0, 3.0, 0.5, 2.0)
+    assert w.tolist() == [[6.0, 2.0, 1.0]]
+    valid[0, 0] = False  # an agent without a valid future is no starter
+    assert losses.start_weights(speed, cur, gt, valid, 2.0, 3.0, 0.5, 2.0).tolist() == [[2.0, 2.0, 1.0]]
+    valid[0, 0] = True
+    pred = gt + 1.0  # every agent 1.41 m off at every step: the weighted mean is the same
+    for fn in (losses.weighted_ade, losses.fde):
+        torch.testing.assert_close(fn(pred, gt, valid, w), fn(pred, gt, valid))
+    pred[0, 0] += 10.0  # the starter's error counts 6 times that of the moving agent
+    err = torch.tensor([torch.hypot(torch.tensor(11.0), torch.tensor(11.0)), 2**0.5, 2**0.5])
+    torch.testing.assert_close(losses.fde(pred, gt, valid, w), (err * w[0]).sum() / w.sum())

@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 import yaml
 
 from model.checkpoint import load_checkpoint
@@ -77,6 +78,23 @@ def test_resume_continues_from_the_saved_step(shards, tmp_path):
     assert steps == [5, 10, 15, 20]
     _, extra = load_checkpoint(tmp_path / "run" / "last.pt")
     assert extra["step"] == 20
+
+
+def test_init_from_starts_from_a_checkpoints_weights_with_new_loss_weights(shards, tmp_path):
+    cfg = _config(tmp_path, shards, total_steps=5, eval_every=0)
+    assert _cli(["train", str(cfg), "--no-progress"]) == 0
+    start, _ = load_checkpoint(tmp_path / "run" / "last.pt")
+    out = tmp_path / "tuned"
+    sets = ["--set", f"init_from={tmp_path / 'run' / 'last.pt'}", "--set", f"out={out}", "--set", "total_steps=1",
+            "--set", "lr=1e-9", "--set", "warmup_steps=0", "--set", "model.w_start=4", "--no-progress"]  # fmt: skip
+    assert _cli(["train", str(cfg), *sets]) == 0
+    tuned, extra = load_checkpoint(out / "last.pt")
+    assert tuned.cfg.w_start == 4.0 and extra["train_config"]["lr"] == 1e-9  # "1e-9" read as a number
+    assert tuned.norm == start.norm
+    for (name, a), b in zip(start.state_dict().items(), tuned.state_dict().values()):
+        torch.testing.assert_close(a, b, atol=1e-6, rtol=0, msg=name)  # one step at lr 1e-9
+    with pytest.raises(TrainConfigError, match="init_from"):
+        load_train_config(cfg, parse_set(["init_from=/no/such.pt"]))
 
 
 def test_resume_without_a_checkpoint_is_an_error(shards, tmp_path):
