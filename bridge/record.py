@@ -22,7 +22,9 @@ import logging
 import math
 import shlex
 import sys
+import tempfile
 import time
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +60,11 @@ class RecordOptions:
         every: steps between windows (10 = 1 s).
         windows_per_shard: at most this many windows per shard file.
         speeddev: base speed deviation; seed s uses speeddev * (1 + 0.5 * (s % 3 - 1)).
+        startup_delay: the drivers' start-up delay (s, SUMO's vType `startupDelay`: how long a driver
+            who had to stop waits before moving off), set on every vType of the route files that sets
+            none; 0 leaves them as they are. SUMO's default drivers move off at the first step a
+            light turns green or a gap opens, so without it the data hold almost no vehicle standing
+            free at a green light (measured on the held-out windows: 2 of 954 free-standing vehicles).
         progress: show a progress bar (None: when stderr is a terminal).
         command: the command line, stored in the manifest.
     """
@@ -71,6 +78,7 @@ class RecordOptions:
     every: int = 10
     windows_per_shard: int = 100
     speeddev: float = 0.1
+    startup_delay: float = 0.0
     progress: bool | None = None
     command: str = ""
 
@@ -168,6 +176,23 @@ def _pad(arrays: list[np.ndarray], a_max: int) -> np.ndarray:
     return out
 
 
+def with_startup_delay(route_files, delay_s: float, folder: Path) -> list[Path]:
+    """Copies of the route files in `folder` where every vType without a `startupDelay` gets `delay_s`
+    (SUMO reads the attribute only from the vType definition; TraCI cannot set it)."""
+    out = []
+    for i, path in enumerate(route_files):
+        try:
+            tree = ET.parse(path)
+        except (OSError, ET.ParseError) as e:
+            raise InputError(str(path), f"cannot read the route file ({e})") from None
+        for vt in tree.getroot().iter("vType"):
+            vt.attrib.setdefault("startupDelay", f"{delay_s:g}")
+        dst = folder / f"{i:02d}-{Path(path).name}"
+        tree.write(dst, encoding="utf-8", xml_declaration=True)
+        out.append(dst)
+    return out
+
+
 class Recorder:
     """Records every variant of `opts` into `opts.out`; `run()` returns the manifest dict."""
 
@@ -187,6 +212,8 @@ class Recorder:
                 raise InputError(
                     "--car-following", f"unknown model '{cf}'; known: {', '.join(CAR_FOLLOWING)}"
                 )
+        if not (opts.startup_delay >= 0 and math.isfinite(opts.startup_delay)):
+            raise InputError("--startup-delay", f"{opts.startup_delay}: expected a number >= 0")
         for s in opts.demand_scale:
             if not (s > 0 and math.isfinite(s)):
                 raise InputError("--demand-scale", f"{s}: expected a positive number")
@@ -240,6 +267,7 @@ class Recorder:
             "t_history": T_HISTORY,
             "t_future": T_FUTURE,
             "speeddev": opts.speeddev,
+            "startup_delay": opts.startup_delay,
             "shards": entries,
             "counts": counts,
             "stats": stats.summary(),
@@ -258,6 +286,20 @@ class Recorder:
         dev = opts.speeddev * (1.0 + 0.5 * (v.seed % 3 - 1))
         extra = ("--default.carfollowmodel", v.car_following, "--scale", f"{v.demand_scale:g}",
                  "--default.speeddev", f"{dev:g}", "--no-warnings", "true")  # fmt: skip
+        tmp = None
+        if opts.startup_delay > 0 and sc.route_files:
+            tmp = tempfile.TemporaryDirectory(prefix="tsdit-record-")
+            routes = with_startup_delay(sc.route_files, opts.startup_delay, Path(tmp.name))
+            extra += ("--route-files", ",".join(str(r) for r in routes))
+        try:
+            return self._record_run(v, sc, out, stats, counts, bar, map_, n_steps, extra)
+        finally:
+            if tmp is not None:
+                tmp.cleanup()
+
+    def _record_run(self, v: Variant, sc, out: Path, stats: _Stats, counts: dict, bar, map_, n_steps: int,
+                    extra: tuple[str, ...]) -> list[dict]:  # fmt: skip
+        opts = self.opts
         sopts = SessionOptions(config=sc.config, step_length_s=STEP_S, seed=v.seed,
                                end_s=sc.begin_s + (n_steps + 1) * STEP_S, out_dir=None, fcd=False,
                                extra_args=extra)  # fmt: skip
@@ -367,6 +409,8 @@ def register(subparsers) -> None:
     p.add_argument(
         "--speeddev", type=float, default=0.1, help="base speed deviation of the drivers (default 0.1)"
     )
+    p.add_argument("--startup-delay", type=float, default=0.0, dest="startup_delay",
+                   help="drivers' start-up delay after a stop (s, SUMO vType startupDelay; default 0: as the routes say)")  # fmt: skip
     p.add_argument(
         "--no-progress", dest="progress", action="store_false", default=None, help="no progress bar"
     )
@@ -378,7 +422,7 @@ def _cmd_record(args) -> int:
         scenarios=tuple(Path(s) for s in args.scenarios), out=Path(args.out), seeds=tuple(args.seeds),
         car_following=tuple(args.car_following), demand_scale=tuple(args.demand_scale), steps=args.steps,
         every=args.every, windows_per_shard=args.windows_per_shard, speeddev=args.speeddev,
-        progress=args.progress, command=shlex.join(["tsdit-sumo", *sys.argv[1:]]),
+        startup_delay=args.startup_delay, progress=args.progress, command=shlex.join(["tsdit-sumo", *sys.argv[1:]]),
     )  # fmt: skip
     record(opts)
     return 0

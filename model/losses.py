@@ -11,9 +11,14 @@ def _safe_div(num: torch.Tensor, den: torch.Tensor) -> torch.Tensor:
     return num / den.clamp(min=1e-9)  # den = 0 only where num = 0: gives 0
 
 
-def diffusion_mse(pred_noise: torch.Tensor, noise: torch.Tensor, agent_mask: torch.Tensor) -> torch.Tensor:
-    """Mean squared error of the predicted noise over masked agents (pred/noise [B, A, Dz], mask [B, A])."""
+def diffusion_mse(
+    pred_noise: torch.Tensor, noise: torch.Tensor, agent_mask: torch.Tensor, weight: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Mean squared error of the predicted noise over masked agents (pred/noise [B, A, Dz], mask [B, A]),
+    optionally weighted per agent [B, A] (a weighted score match: the prior learns the reweighted data)."""
     m = agent_mask.to(pred_noise.dtype)  # [B, A]
+    if weight is not None:
+        m = m * weight.to(m.dtype)
     se = ((pred_noise - noise) ** 2).mean(-1)  # [B, A]
     return _safe_div((se * m).sum(), m.sum())
 

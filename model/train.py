@@ -72,6 +72,9 @@ class TrainConfig:
         max_agents: crop windows to this many agents around a random predicted agent (0: never).
         cache_shards: decompressed shards each loader process keeps.
         device: "cpu" or "cuda" (under DDP each rank takes cuda:LOCAL_RANK).
+        history_dropout: probability that a predicted agent's past (every history step but the current
+            one) is hidden in a training window, so that the model learns to read the scene rather
+            than copy its own past motion (ChauffeurNet's past-motion dropout).
         init_from: a checkpoint whose weights and normalisation start the run (fine-tuning); its
             architecture is kept, and `model` may change only what does not touch the weights (loss
             weights, sampling steps). "" trains from scratch.
@@ -102,6 +105,7 @@ class TrainConfig:
     max_agents: int = 256  # crop windows to this many agents (0: never)
     cache_shards: int = 2  # decompressed shards kept per loader process
     device: str = "cpu"  # cpu or cuda
+    history_dropout: float = 0.0  # probability of hiding a predicted agent's past in a training window
     init_from: str = ""  # checkpoint to fine-tune from ("": from scratch)
 
     def to_dict(self) -> dict[str, Any]:
@@ -183,6 +187,8 @@ def _check(source: str, cfg: TrainConfig) -> TrainConfig:
         raise TrainConfigError(f"{source}: 'device' must be cpu or cuda, got {cfg.device!r}")
     if cfg.device == "cuda" and not torch.cuda.is_available():
         raise TrainConfigError(f"{source}: device cuda asked for, but no CUDA device is available")
+    if not 0.0 <= cfg.history_dropout < 1.0:
+        raise TrainConfigError(f"{source}: 'history_dropout' must be in [0, 1), got {cfg.history_dropout}")
     if cfg.init_from and not Path(cfg.init_from).is_file():
         raise TrainConfigError(f"{source}: 'init_from' {cfg.init_from}: no such checkpoint file")
     if cfg.cache_shards < 1:
@@ -262,6 +268,15 @@ def param_hash(model: torch.nn.Module) -> str:
         h.update(name.encode())
         h.update(t.detach().cpu().contiguous().numpy().tobytes())
     return h.hexdigest()[:16]
+
+
+def drop_history(scene, p: float):
+    """The batched scene with the past (all history steps but the current one) of each predicted
+    agent hidden with probability `p` (torch's global generator, so seeded and resumable)."""
+    hide = scene.predicted & (torch.rand(scene.predicted.shape, device=scene.predicted.device) < p)  # [B, A]
+    valid = scene.agent_valid.clone()  # [B, A, T_h]
+    valid[..., :-1] &= ~hide[..., None]
+    return dataclasses.replace(scene, agent_valid=valid)
 
 
 # ---- validation ----------------------------------------------------------------------------------
@@ -490,6 +505,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = None) 
             sampler.set_epoch(epoch, offset * cfg.batch_size)
             for scene, future in loader:
                 scene, future = scene.to(device), future.to(device)
+                if cfg.history_dropout > 0:
+                    scene = drop_history(scene, cfg.history_dropout)
                 losses = net(scene, future)
                 opt.zero_grad(set_to_none=True)
                 losses["total"].backward()

@@ -223,6 +223,8 @@ class TSDiT(nn.Module):
         agents = enc.nb.predicted & valid.any(-1)  # [B, A] agents that count
         step_valid = valid & agents[..., None]  # [B, A, T_f]
         b, a = agents.shape
+        wa = losses.start_weights(enc.speed, enc.nb.xy, gt, step_valid, cfg.w_standing, cfg.w_start,
+                                  cfg.standing_mps, cfg.start_m)  # [B, A] or None  # fmt: skip
         if cfg.use_diffusion:
             z0 = self.future_encoder(dn, d_valid)  # [B, A, Dz]
             z_dec = z0 + cfg.latent_noise_std * torch.randn_like(z0)  # [B, A, Dz] teacher forcing
@@ -231,14 +233,12 @@ class TSDiT(nn.Module):
             noise = torch.randn_like(z0)  # [B, A, Dz]
             z_t = self.schedule.add_noise(z0.detach(), noise, t)  # [B, A, Dz]
             eps = self.denoiser(z_t, t, enc.h, enc.nb)  # [B, A, Dz]
-            l_diff = losses.diffusion_mse(eps, noise, agents)
+            l_diff = losses.diffusion_mse(eps, noise, agents, wa)
         else:
             z_dec = enc.h.new_zeros(b, a, cfg.latent_dim)  # [B, A, Dz]
             l_diff = enc.h.new_zeros(())
         pred_n = self.decoder(enc.h, z_dec, enc.nb)  # [B, A, T_f, 2]
         xy, _, _ = self._integrate(pred_n, enc, scene.dt)  # [B, A, T_f, 2]
-        wa = losses.start_weights(enc.speed, enc.nb.xy, gt, step_valid, cfg.w_standing, cfg.w_start,
-                                  cfg.standing_mps, cfg.start_m)  # [B, A] or None  # fmt: skip
         l_ade = losses.weighted_ade(xy, gt, step_valid, wa)
         l_fde = losses.fde(xy, gt, step_valid, wa)
         l_virt = losses.virtual_huber(xy, gt, step_valid, cfg.huber_delta, wa)

@@ -1,8 +1,9 @@
 #!/usr/bin/env python3
 """Soak: a bundled network with continuous demand, learned agents, for an hour of simulated time.
 
-Reports memory (RSS) and step time at the start and at the end (no growth beyond noise expected),
-collisions and interventions, as JSON (and a PNG of RSS and step time over the run):
+Reports memory (RSS) and step time at the start and at the end, and over the part of the run whose
+load (vehicles in the network) is steady (no growth beyond noise expected there), collisions and
+interventions, as JSON (and a PNG of RSS and step time over the run):
 
     python tools/soak.py [--network grid] [--sim-hours 1.0] [--policy tsdit] [--no-safety] [--out runs/soak]
 """
@@ -97,15 +98,40 @@ def main(argv: list[str] | None = None) -> int:
                                                    ("vehicles", "vehicles_present"))},
         "end": {k: mean(end, f) for k, f in (("rss_mb", "rss_mb"), ("step_ms", "step_ms_median"),
                                                ("vehicles", "vehicles_present"))},
+        "steady": steady_load(samples, n),
         "collisions": summary["events"]["collisions"], "teleports": summary["events"]["teleports"],
         "interventions": summary["events"]["interventions"], "handbacks": summary["events"]["handbacks"],
         "learned_vehicle_steps": summary["learned_vehicle_steps"], "samples": samples,
     }  # fmt: skip
     out = Path(args.out)
+    monitor = out / "monitor.json"
+    if monitor.is_file():
+        # the monitor keeps its feature samples (features.npz) up to a fixed cap of rows: a bounded
+        # part of the memory growth, which stops when the cap is reached
+        report["monitor_features"] = json.loads(monitor.read_text()).get("features")
     (out / "soak.json").write_text(json.dumps(report, indent=2) + "\n")
     _plot(samples, out / "soak.png")
     sys.stdout.write(json.dumps({k: v for k, v in report.items() if k != "samples"}, indent=2) + "\n")
     return 0
+
+
+def steady_load(samples: list[dict], n: int, within: float = 0.1) -> dict | None:
+    """Memory and step time over the part of the run whose load is steady: from the first sample with
+    at least (1 - within) of the final vehicle count (the mean of the last `n` samples) to the end.
+    Step time and memory follow the number of vehicles, so a leak shows as growth at a steady load;
+    start-to-end figures of a run whose traffic builds up show the load instead."""
+    if len(samples) < 2 * n:
+        return None
+    final = float(np.mean([x["vehicles_present"] for x in samples[-n:]]))
+    first = next(i for i, x in enumerate(samples) if x["vehicles_present"] >= (1.0 - within) * final)
+    if first >= len(samples) - n:
+        return None  # the load was still growing at the end
+    a, b = samples[first : first + n], samples[-n:]
+    mean = lambda xs, k: round(float(np.mean([x[k] for x in xs])), 3)  # noqa: E731
+    return {"from_min": samples[first]["sim_min"], "minutes": samples[-1]["sim_min"] - samples[first]["sim_min"],
+            "vehicles": [mean(a, "vehicles_present"), mean(b, "vehicles_present")],
+            "rss_mb": [mean(a, "rss_mb"), mean(b, "rss_mb")], "step_ms": [mean(a, "step_ms_median"), mean(b, "step_ms_median")],
+            "rss_growth_mb": round(mean(b, "rss_mb") - mean(a, "rss_mb"), 1)}  # fmt: skip
 
 
 def _plot(samples: list[dict], path: Path) -> None:

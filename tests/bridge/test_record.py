@@ -106,3 +106,33 @@ def test_record_rejects_bad_input(tmp_path):
         record(RecordOptions(scenarios=(GRID,), out=tmp_path, car_following=("NoSuchModel",)))
     with pytest.raises(InputError, match="no such file"):
         record(RecordOptions(scenarios=(tmp_path / "missing.sumocfg",), out=tmp_path))
+
+
+def test_startup_delay_makes_drivers_stand_longer_after_a_stop(recorded, tmp_path):
+    from bridge.record import with_startup_delay
+
+    routes = with_startup_delay([GRID.with_name("grid.rou.xml")], 3.0, tmp_path)
+    text = routes[0].read_text()
+    assert text.count("startupDelay=\"3\"") == text.count("<vType ") > 0
+    out = tmp_path / "delayed"
+    assert _cli(["record", str(GRID), "--out", str(out), "--steps", "600", "--every", "10", "--seeds", "0",
+                 "--startup-delay", "3", "--no-progress"]) == 0  # fmt: skip
+    plain = tmp_path / "plain"
+    assert _cli(["record", str(GRID), "--out", str(plain), "--steps", "600", "--every", "10", "--seeds", "0",
+                 "--no-progress"]) == 0  # fmt: skip
+    assert read_manifest(out)["startup_delay"] == 3.0 and read_manifest(plain)["startup_delay"] == 0.0
+
+    def standing_share(folder: Path) -> float:
+        ds = WindowDataset(list_shards([folder])[0], random_crop=False)
+        stand = total = 0
+        for i in range(len(ds)):
+            scene, _ = ds[i]
+            now = scene.agent_valid[:, -1]
+            stand += int((scene.agent_state[:, -1, 3][now] < 0.1).sum())
+            total += int(now.sum())
+        return stand / total
+
+    delayed, undelayed = standing_share(out), standing_share(plain)
+    assert delayed > undelayed + 0.03  # measured: 0.45 against 0.37
+    with pytest.raises(InputError, match="startup-delay"):
+        record(RecordOptions(scenarios=(GRID,), out=tmp_path / "bad", startup_delay=-1.0))

@@ -146,3 +146,22 @@ def test_windows_without_signals_get_one_masked_signal_and_train(make_scene, tin
     scene, future = collate_windows(padded)
     losses = TSDiT(tiny_cfg).loss(scene.validate(), future)
     assert bool(losses["total"].isfinite())
+
+
+def test_history_dropout_hides_only_the_past_of_predicted_agents(make_scene):
+    import dataclasses
+
+    from model.scene import collate
+    from model.train import drop_history
+
+    scene = collate([make_scene(num_agents=40, seed=s)[0] for s in range(4)])
+    predicted = scene.predicted.clone()
+    predicted[:, ::3] = False  # a third of the agents are context only
+    scene = dataclasses.replace(scene, predicted=predicted)
+    torch.manual_seed(0)
+    dropped = drop_history(scene, 0.5)
+    hidden = scene.agent_valid[..., :-1].any(-1) & ~dropped.agent_valid[..., :-1].any(-1)  # [B, A]
+    assert hidden.any() and not (hidden & ~scene.predicted).any()  # some predicted, never the others
+    assert torch.equal(dropped.agent_valid[..., -1], scene.agent_valid[..., -1])  # now stays
+    assert torch.equal(dropped.agent_state, scene.agent_state)
+    assert 0.3 < hidden.sum() / (scene.predicted & scene.agent_valid[..., :-1].any(-1)).sum() < 0.7
