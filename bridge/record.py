@@ -64,7 +64,8 @@ class RecordOptions:
             who had to stop waits before moving off), set on every vType of the route files that sets
             none; 0 leaves them as they are. SUMO's default drivers move off at the first step a
             light turns green or a gap opens, so without it the data hold almost no vehicle standing
-            free at a green light (measured on the held-out windows: 2 of 954 free-standing vehicles).
+            free at a green light (measured on the held-out windows: 2 of 1,138 free-standing
+            vehicles; 952 stood at red).
         progress: show a progress bar (None: when stderr is a terminal).
         command: the command line, stored in the manifest.
     """

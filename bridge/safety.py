@@ -235,13 +235,16 @@ def keep_clear(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, size: np
     both = j < n  # both vehicles of the pair are moved
     parts = np.array([1.0, *HOLD_FRACTIONS])  # [F] the part of its move each vehicle may make, in turn
     level = np.zeros(n, dtype=np.int64)  # [n] index into parts
+    xy_all = np.concatenate([xy_now + parts[0] * (target - xy_now), xy_rest])  # [n + m, 2] where each box ends up
+    grown_c = box_corners(xy_all, yaw_all, grown_all)  # [n + m, 4, 2]
+    exact_c = box_corners(xy_all, yaw_all, size_all)
+    bad = np.zeros(len(i), dtype=bool)  # [N]
+    dirty = np.ones(len(i), dtype=bool)  # [N] pairs to test again: a box of theirs moved since
     for _ in range(2 * len(parts)):
-        xy_all = np.concatenate([xy_now + parts[level][:, None] * (target - xy_now), xy_rest])
-        grown_c = box_corners(xy_all, yaw_all, grown_all)
-        exact_c = box_corners(xy_all, yaw_all, size_all)
-        ci = np.where(close[:, None, None], exact_c[i], grown_c[i])
-        cj = np.where(close[:, None, None], exact_c[j], grown_c[j])
-        bad = corners_overlap(ci, cj, yaw_all[i], yaw_all[j])  # [N]
+        k = np.flatnonzero(dirty)
+        ik, jk, ck = i[k], j[k], close[k, None, None]
+        bad[k] = corners_overlap(np.where(ck, exact_c[ik], grown_c[ik]), np.where(ck, exact_c[jk], grown_c[jk]),
+                                 yaw_all[ik], yaw_all[jk])  # fmt: skip
         hit = np.zeros(n, dtype=bool)
         hit[i[bad & ~both]] = True  # a moved vehicle against one that is not moved: the moved one waits
         ib, jb = i[bad & both], j[bad & both]
@@ -253,4 +256,10 @@ def keep_clear(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, size: np
         if not hit.any():
             break
         level[hit] += 1
-    return xy_now + parts[level][:, None] * (target - xy_now), level > 0
+        xy_all[:n][hit] = xy_now[hit] + parts[level[hit]][:, None] * (target[hit] - xy_now[hit])
+        grown_c[:n][hit] = box_corners(xy_all[:n][hit], yaw[hit], grown_all[:n][hit])
+        exact_c[:n][hit] = box_corners(xy_all[:n][hit], yaw[hit], size[hit])
+        moved = np.zeros(len(xy0), dtype=bool)
+        moved[:n] = hit
+        dirty = moved[i] | moved[j]
+    return xy_all[:n].copy(), level > 0

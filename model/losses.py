@@ -103,10 +103,11 @@ def start_weights(
     ends more than `start_m` from the current position cur [B, A, 2] a further `w_start` times.
     None when both weights are 1 (the plain losses).
 
-    Why: in recorded traffic few standing vehicles move off within a window, and a model trained on the
-    plain mean under-predicts the start (measured on the held-out windows: 2.6 m at 3 s against 6.6 m);
-    in closed loop, where every replan starts from the model's own hesitant history, that compounds
-    into standing queues."""
+    Why: in recorded traffic few standing vehicles move off within a window, and the model
+    under-predicts the start (held-out windows: 2.6 m at 3 s against 6.6 m), which in closed loop
+    leaves stopped vehicles standing. Measured: fine-tuning the bundled checkpoint 1,000 steps with
+    w_start = 4 (or w_standing = 4) changed neither that figure nor the closed-loop grid speed; the
+    weights stay as an option for experiments, off by default."""
     if w_standing == 1.0 and w_start == 1.0:
         return None
     standing = speed < standing_mps  # [B, A]
