@@ -215,7 +215,9 @@ def keep_clear(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, size: np
     Of two moved vehicles that come too close, the one the other is more in front of gives way (a
     follower, not its leader; at a crossing, the one whose path the other is already in). Two vehicles
     that are that close already where they stand are checked without the margin, so that they never
-    lock each other in place. Returns the targets [n, 2] and which moves were shortened [n]."""
+    lock each other in place. Each try tests again only the pairs one of whose boxes moved since the
+    last (the others' results cannot change). Returns the targets [n, 2] and which moves were
+    shortened [n]."""
     n = len(xy_now)
     if n == 0:
         return target.copy(), np.zeros(0, dtype=bool)

@@ -90,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     summary = Loop(cfg, on_step=on_step).run()
     n = max(1, len(samples) // 6)
     start, end = samples[1 : 1 + n], samples[-n:]  # skip the first (warm-up) minute
-    mean = lambda xs, k: round(float(np.mean([x[k] for x in xs])), 3)  # noqa: E731
+    mean = _mean
     report = {
         "network": args.network, "policy": args.policy, "safety": args.safety, "sim_hours": args.sim_hours,
         "replan_every": args.replan_every, "steps": summary["steps"], "wall_s": summary["wall_s"],
@@ -115,6 +115,10 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def _mean(samples: list[dict], key: str) -> float:
+    return round(float(np.mean([x[key] for x in samples])), 3)
+
+
 def steady_load(samples: list[dict], n: int, within: float = 0.1) -> dict | None:
     """Memory and step time over the part of the run whose load is steady: from the first sample with
     at least (1 - within) of the final vehicle count (the mean of the last `n` samples) to the end.
@@ -127,7 +131,7 @@ def steady_load(samples: list[dict], n: int, within: float = 0.1) -> dict | None
     if first >= len(samples) - n:
         return None  # the load was still growing at the end
     a, b = samples[first : first + n], samples[-n:]
-    mean = lambda xs, k: round(float(np.mean([x[k] for x in xs])), 3)  # noqa: E731
+    mean = _mean
     return {"from_min": samples[first]["sim_min"], "minutes": samples[-1]["sim_min"] - samples[first]["sim_min"],
             "vehicles": [mean(a, "vehicles_present"), mean(b, "vehicles_present")],
             "rss_mb": [mean(a, "rss_mb"), mean(b, "rss_mb")], "step_ms": [mean(a, "step_ms_median"), mean(b, "step_ms_median")],
