@@ -404,24 +404,15 @@ class Loop:
             others = np.flatnonzero(rest)
             size = np.stack([table.length, table.width], axis=-1)
             # the boxes are checked where SUMO will put them: a `moveToXY` lands on the hint lane's centre
-            xy_move = ~along[sel] & (hint_lane[sel] >= 0)  # (no hint, on a junction: the route decides)
-            shift = (hint_lane[sel] - cur_lane[sel]) * loc.width[sel] - loc.lat[sel]  # [n] m, left positive
-
-            def check(shift: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-                placed = np.where(xy_move[:, None], safety.placed_by_sumo(frame.xy[fr], target, yaw, shift), target)
-                return safety.keep_clear(frame.xy[fr], placed, yaw, size[slot], frame.xy[others], frame.yaw[others],
-                                         size[frame.slot[others]])  # fmt: skip
-
-            cleared, held = check(shift)
-            # SUMO makes a lane change whole or not at all, so a shortened one would still jump the full
-            # width: a change that conflicts is called off for the step and the move checked on its lane
-            off = xy_move & held & (hint_lane[sel] != cur_lane[sel])
-            if off.any():
-                hint_lane[sel[off]] = cur_lane[sel[off]]
-                shift = np.where(off, -loc.lat[sel], shift)
-                ev.add("intervention", "lane_change_blocked", t_s, _where(ids, off), frame.xy[fr[off]])
-                cleared, held = check(shift)
-            target = cleared
+            # (no hint, on a junction: the route decides)
+            placed = ~along[sel] & (hint_lane[sel] >= 0)
+            target, held, off = safety.keep_clear_placed(
+                frame.xy[fr], target, yaw, size[slot], frame.xy[others], frame.yaw[others], size[frame.slot[others]],
+                placed, (hint_lane[sel] - cur_lane[sel]) * loc.width[sel] - loc.lat[sel], -loc.lat[sel],
+                hint_lane[sel] != cur_lane[sel],
+            )  # fmt: skip
+            hint_lane[sel[off]] = cur_lane[sel[off]]
+            ev.add("intervention", "lane_change_blocked", t_s, _where(ids, off), frame.xy[fr[off]])
             speed = np.where(held, np.minimum(speed, np.linalg.norm(target - frame.xy[fr], axis=1) / self.dt), speed)
             ev.add("intervention", "box_overlap", t_s, _where(ids, held), frame.xy[fr[held]])
         # a speed command advances the vehicle along its lane by the target's component along its heading

@@ -204,6 +204,28 @@ def placed_by_sumo(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, lane
     return xy_now + lon[:, None] * heading + lane_shift[:, None] * left
 
 
+def keep_clear_placed(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, size: np.ndarray,
+                      xy_rest: np.ndarray, yaw_rest: np.ndarray, size_rest: np.ndarray, placed: np.ndarray,
+                      lane_shift: np.ndarray, own_shift: np.ndarray,
+                      changing: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """`keep_clear` for moves checked where SUMO will put them: the moves `placed` [n] (bool) land
+    `lane_shift` [n] m left of where they are now (`placed_by_sumo`), the others at their target. SUMO
+    makes a lane change (`changing` [n]) whole or not at all, so a shortened one would still jump the
+    full width: a change that conflicts is called off and every move checked again, the called-off
+    ones on their own lane (`own_shift` [n] m). Returns the targets [n, 2], which moves were shortened
+    [n] and which lane changes were called off [n]."""
+
+    def check(shift: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        at = np.where(placed[:, None], placed_by_sumo(xy_now, target, yaw, shift), target)  # [n, 2]
+        return keep_clear(xy_now, at, yaw, size, xy_rest, yaw_rest, size_rest)
+
+    cleared, held = check(lane_shift)
+    off = placed & changing & held
+    if off.any():
+        cleared, held = check(np.where(off, own_shift, lane_shift))
+    return cleared, held, off
+
+
 def keep_clear(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, size: np.ndarray, xy_rest: np.ndarray,
                yaw_rest: np.ndarray, size_rest: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """Shorten the moves [n] (boxes at `xy_now` [n, 2] going to `target` [n, 2], heading `yaw` [n], size

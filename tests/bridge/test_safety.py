@@ -118,8 +118,17 @@ def test_a_lane_change_is_checked_where_sumo_puts_the_car_on_the_new_lane_not_at
     kw = dict(yaw=yaw, size=size, xy_rest=np.array([[-3.2, -3.0]]), yaw_rest=yaw, size_rest=size)
     _, held_plan = safety.keep_clear(now, plan, **kw)
     assert held_plan.tolist() == [False]  # 3.0 m apart side to side at the plan's point
-    out, held_placed = safety.keep_clear(now, placed, **kw)
+    _, held_placed = safety.keep_clear(now, placed, **kw)
     assert held_placed.tolist() == [True]  # on the new lane its back would overlap the neighbour's front
+    # the change is called off and the move made in full on the car's own lane (its centre: 0.0 m over)
+    out, held, off = safety.keep_clear_placed(now, plan, placed=np.array([True]), lane_shift=np.array([3.2]),
+                                              own_shift=np.array([0.0]), changing=np.array([True]), **kw)  # fmt: skip
+    assert off.tolist() == [True] and held.tolist() == [False]
+    np.testing.assert_allclose(out, [[0.0, 1.0]], atol=1e-12)
+    # a move that is not a lane change is never called off, only shortened
+    out, held, off = safety.keep_clear_placed(now, placed, placed=np.array([False]), lane_shift=np.array([0.0]),
+                                              own_shift=np.array([0.0]), changing=np.array([False]), **kw)  # fmt: skip
+    assert off.tolist() == [False] and held.tolist() == [True]
 
 
 def test_signal_at_lane_end_from_the_frame_agrees_with_sumos_next_tls(grid_cfg, tmp_path):
