@@ -118,10 +118,16 @@ def _step_count(cfg: RunConfig, begin: float, end_cfg: float | None, dt: float) 
 class Loop:
     """One run of one scenario with one policy. `run()` returns the summary dict."""
 
-    def __init__(self, cfg: RunConfig, policy: Policy | None = None, on_step=None):
-        """`on_step(k, stats)`, when given, is called after every step (tools/soak.py samples memory)."""
+    def __init__(self, cfg: RunConfig, policy: Policy | None = None, on_step=None, tap=None,
+                 sumo_args: tuple[str, ...] = ()):  # fmt: skip
+        """`on_step(k, stats)`, when given, is called after every step (tools/soak.py samples memory).
+        `tap(k, observer, frame, learned) -> mask`, when given, sees every step's frame and the vehicles
+        the policy would drive ([A] bool), and returns those SUMO's driver drives at this step instead
+        (`bridge.record.ExpertTap` records them). `sumo_args`: further SUMO options."""
         self.cfg = cfg
         self.on_step = on_step
+        self.tap = tap
+        self.sumo_args = tuple(sumo_args)
         self.scenario = load_scenario(cfg.scenario)
         self.policy = policy or make_policy(cfg.policy, cfg.checkpoint, cfg.device, cfg.threads)
         self.selector = LearnedSelector.parse(cfg.learned if self.policy.drives else "none", cfg.seed)
@@ -151,7 +157,7 @@ class Loop:
         opts = SessionOptions(
             config=self.scenario.config, step_length_s=self.dt, seed=cfg.seed,
             end_s=None if n_steps is None else self.scenario.begin_s + (n_steps + 1) * self.dt,
-            out_dir=self.out, fcd=cfg.fcd, gui=cfg.gui, port=cfg.port,
+            out_dir=self.out, fcd=cfg.fcd, gui=cfg.gui, port=cfg.port, extra_args=self.sumo_args,
         )  # fmt: skip
         stop = _Stop()
         old_term = signal.signal(signal.SIGTERM, stop)
@@ -259,6 +265,11 @@ class Loop:
             learned_now = np.fromiter(
                 (chosen[v] and v not in finished and v not in teleported for v in ids), dtype=bool, count=len(ids)
             )
+            if self.tap is not None:
+                sumo_drives = self.tap(k, obs, frame, learned_now)  # [A] bool
+                in_hand = np.fromiter((v in taken for v in ids), dtype=bool, count=len(ids))
+                self._hand_back_rows(act, taken, frame, np.flatnonzero(sumo_drives & in_hand), "recorded")
+                learned_now &= ~sumo_drives
             if self.monitor is not None:
                 t_mon = time.perf_counter()
                 self.monitor.update(frame, table.length[frame.slot], table.width[frame.slot], learned_now)

@@ -66,6 +66,15 @@ class RecordOptions:
             light turns green or a gap opens, so without it the data hold almost no vehicle standing
             free at a green light (measured on the held-out windows: 2 of 1,138 free-standing
             vehicles; 952 stood at red).
+        closed_loop: record from the learned loop instead of a native run (DAgger's data): the
+            checkpoint drives every vehicle (safety layer on) and at every window step a share of them
+            is handed to SUMO's driver for the window's future, which labels only them (`ExpertTap`).
+            A model trained on native runs only never sees the states it drives itself into (standing
+            where SUMO's drivers would have moved off); these windows show it SUMO's answer there.
+        checkpoint: the model of the closed loop (None: the bundled one).
+        expert_share: share of the learned vehicles handed to SUMO's driver at each window step.
+        replan_every: the closed loop's model call every K steps.
+        threads: torch threads of the closed loop's model (None: torch's default).
         progress: show a progress bar (None: when stderr is a terminal).
         command: the command line, stored in the manifest.
     """
@@ -80,6 +89,11 @@ class RecordOptions:
     windows_per_shard: int = 100
     speeddev: float = 0.1
     startup_delay: float = 0.0
+    closed_loop: bool = False
+    checkpoint: str | None = None
+    expert_share: float = 0.08
+    replan_every: int = 1
+    threads: int | None = None
     progress: bool | None = None
     command: str = ""
 
@@ -142,6 +156,7 @@ class _Window:
     size: np.ndarray  # [A, 2] f32
     agent_type: np.ndarray  # [A] i64
     signal_state: np.ndarray  # [S, T_h] i64
+    labelled: np.ndarray | None = None  # [A] bool, the vehicles it predicts (None: all with a future)
 
 
 class _Frames:
@@ -215,6 +230,10 @@ class Recorder:
                 )
         if not (opts.startup_delay >= 0 and math.isfinite(opts.startup_delay)):
             raise InputError("--startup-delay", f"{opts.startup_delay}: expected a number >= 0")
+        if not 0 < opts.expert_share <= 1:
+            raise InputError("--expert-share", f"{opts.expert_share}: expected a share in (0, 1]")
+        if opts.replan_every < 1:
+            raise InputError("--replan-every", f"{opts.replan_every}: expected >= 1")
         for s in opts.demand_scale:
             if not (s > 0 and math.isfinite(s)):
                 raise InputError("--demand-scale", f"{s}: expected a positive number")
@@ -269,6 +288,9 @@ class Recorder:
             "t_future": T_FUTURE,
             "speeddev": opts.speeddev,
             "startup_delay": opts.startup_delay,
+            "closed_loop": None if not opts.closed_loop else {
+                "checkpoint": opts.checkpoint, "expert_share": opts.expert_share, "replan_every": opts.replan_every,
+            },  # fmt: skip
             "shards": entries,
             "counts": counts,
             "stats": stats.summary(),
@@ -301,90 +323,175 @@ class Recorder:
     def _record_run(self, v: Variant, sc, out: Path, stats: _Stats, counts: dict, bar, map_, n_steps: int,
                     extra: tuple[str, ...]) -> list[dict]:  # fmt: skip
         opts = self.opts
+        cut = _Cutter(v, sc, out, map_, stats, counts, opts.windows_per_shard)
+        if opts.closed_loop:
+            return self._record_closed_loop(v, sc, out, cut, bar, n_steps, extra)
         sopts = SessionOptions(config=sc.config, step_length_s=STEP_S, seed=v.seed,
                                end_s=sc.begin_s + (n_steps + 1) * STEP_S, out_dir=None, fcd=False,
                                extra_args=extra)  # fmt: skip
-        frames = _Frames(T_FUTURE)
-        pending: collections.deque[_Window] = collections.deque()
-        done: list[dict] = []
-        entries: list[dict] = []
-        uid_of: dict[str, int] = {}
-
-        part = 0
-        signal_xy = None
-
-        def flush() -> None:
-            nonlocal part, done
-            if not done:
-                return
-            a_max = max(1, max(len(w["uid"]) for w in done))
-            arrays = {
-                "origin": map_.origin.astype(np.float64), "lane_xy": map_.lane_xy, "lane_valid": map_.lane_valid,
-                "lane_attr": map_.lane_attr, "signal_xy": signal_xy,
-                "signal_valid": np.ones(len(signal_xy), bool),
-                "num_agents": np.array([len(w["uid"]) for w in done], np.int64),
-            }  # fmt: skip
-            for key in ("agent_state", "agent_valid", "agent_size", "agent_type", "predicted", "future_state",
-                        "future_valid"):  # fmt: skip
-                arrays[key] = _pad([w[key] for w in done], a_max)
-            arrays["signal_state"] = np.stack([w["signal_state"] for w in done])
-            path = out / f"{v.tag}-{part:03d}.npz"
-            entry = write_shard(path, STEP_S, **arrays)
-            entry.update({"scenario": str(sc.config), "seed": v.seed, "car_following": v.car_following,
-                          "demand_scale": v.demand_scale, "network": sc.net_file.name,
-                          "steps": [done[0]["step"], done[-1]["step"]]})  # fmt: skip
-            entries.append(entry)
-            part += 1
-            done = []
-
         with SumoSession(sopts) as sim:
             obs = Observer(sim.api, map_, T_HISTORY, STEP_S)
-            signal_xy = to_scene(obs.signals.stop_xy, map_.origin).astype(np.float32).reshape(-1, 2)
             for k in range(n_steps):
                 frame = obs.read()
-                for vid in frame.ids:
-                    if vid not in uid_of:
-                        uid_of[vid] = len(uid_of)
-                uid = np.fromiter((uid_of[i] for i in frame.ids), np.int64, count=frame.num_vehicles)  # [A]
-                head = obs.table.head
-                state_now = obs.table.hist[frame.slot, head]  # [A, 4] scene frame
-                frames.push(k, uid, state_now.copy())
-                # statistics: speed of every vehicle-step, displacement where the previous step exists
-                prev_valid = obs.table.hist_valid[frame.slot, (head - 1) % T_HISTORY]  # [A]
-                prev_xy = obs.table.hist[frame.slot, (head - 1) % T_HISTORY, :2]  # [A, 2]
-                disp = np.linalg.norm(state_now[:, :2] - prev_xy, axis=-1)[prev_valid]
-                stats.add(frame.speed, disp)
-                counts["vehicle_steps"] += frame.num_vehicles
+                uid = cut.read(k, obs, frame)
                 if k % opts.every == 0 and frame.num_vehicles:
-                    hist, hval = obs.table.history(frame.slot)  # [A, T_h, 4], [A, T_h]
-                    t = obs.table
-                    order = np.argsort(uid, kind="stable")
-                    s = frame.slot[order]
-                    pending.append(_Window(
-                        step=k, uid=uid[order], state=hist[order], valid=hval[order],
-                        size=np.stack([t.length[s], t.width[s]], -1).astype(np.float32),
-                        agent_type=t.agent_type[s].copy(), signal_state=obs.signal_hist.copy(),
-                    ))  # fmt: skip
-                while pending and k - pending[0].step >= T_FUTURE:
-                    w = pending.popleft()
-                    fut, fval = frames.future(w.uid, T_FUTURE)
-                    pred = fval.any(-1) & w.valid[:, -1]
-                    if not pred.any():
-                        continue
-                    done.append({"step": w.step, "uid": w.uid, "agent_state": w.state, "agent_valid": w.valid,
-                                 "agent_size": w.size, "agent_type": w.agent_type, "predicted": pred,
-                                 "future_state": fut, "future_valid": fval, "signal_state": w.signal_state})  # fmt: skip
-                    counts["windows"] += 1
-                    counts["agent_windows"] += len(w.uid)
-                    counts["predicted"] += int(pred.sum())
-                    if len(done) >= opts.windows_per_shard:
-                        flush()
+                    cut.open(k, obs, frame, uid)
+                cut.close_ready(k)
                 sim.step()
                 bar.update(1)
+        cut.flush()
+        log.debug("%s: %d shards", v.tag, len(cut.entries))
+        return cut.entries
 
-        flush()
-        log.debug("%s: %d shards", v.tag, len(entries))
-        return entries
+    def _record_closed_loop(self, v: Variant, sc, out: Path, cut: _Cutter, bar, n_steps: int,
+                            extra: tuple[str, ...]) -> list[dict]:  # fmt: skip
+        """Run the learned loop (`--learned all`, safety on) and record SUMO's driver from the states it
+        makes: see `ExpertTap`. The loop's own summary and events go to `out/closed-loop/<tag>/`."""
+        from bridge.config import RunConfig
+        from bridge.loop import Loop
+
+        opts = self.opts
+        cfg = RunConfig(scenario=str(sc.config), policy="tsdit", checkpoint=opts.checkpoint, learned="all",
+                        steps=n_steps, seed=v.seed, replan_every=opts.replan_every,
+                        out=str(out / "closed-loop" / v.tag), fcd=False, threads=opts.threads, progress=False,
+                        monitor=False).validate("record")  # fmt: skip
+        tap = ExpertTap(cut, opts.every, opts.expert_share, v.seed)
+        Loop(cfg, on_step=lambda k, st: bar.update(1), tap=tap, sumo_args=extra).run()
+        cut.flush()
+        log.debug("%s: %d shards, %d vehicles handed to SUMO's driver", v.tag, len(cut.entries), tap.handed)
+        return cut.entries
+
+
+class _Cutter:
+    """Cuts the windows of one run step by step and writes them to shards.
+
+    `read()` every step (keeps the last T_f frames), `open()` at a window's step (snapshots the
+    history), `close_ready()` every step (a window is complete once its T_f future steps are read),
+    `flush()` at the end. Shard files are named `<variant tag>-<part>.npz`.
+    """
+
+    def __init__(self, v: Variant, sc, out: Path, map_, stats: _Stats, counts: dict, windows_per_shard: int):
+        self.v, self.sc, self.out, self.map = v, sc, out, map_
+        self.stats, self.counts, self.windows_per_shard = stats, counts, windows_per_shard
+        self.frames = _Frames(T_FUTURE)
+        self.pending: collections.deque[_Window] = collections.deque()
+        self.done: list[dict] = []
+        self.entries: list[dict] = []
+        self.uid_of: dict[str, int] = {}
+        self.part = 0
+        self.signal_xy: np.ndarray | None = None  # [S, 2] f32, scene frame, once SUMO runs
+
+    def read(self, k: int, obs: Observer, frame) -> np.ndarray:
+        """Keep step `k`'s frame; returns the recorder-wide uid [A] i64 of each vehicle of `frame`."""
+        if self.signal_xy is None:
+            self.signal_xy = to_scene(obs.signals.stop_xy, self.map.origin).astype(np.float32).reshape(-1, 2)
+        for vid in frame.ids:
+            if vid not in self.uid_of:
+                self.uid_of[vid] = len(self.uid_of)
+        uid = np.fromiter((self.uid_of[i] for i in frame.ids), np.int64, count=frame.num_vehicles)  # [A]
+        head = obs.table.head
+        state_now = obs.table.hist[frame.slot, head]  # [A, 4] scene frame
+        self.frames.push(k, uid, state_now.copy())
+        # statistics: speed of every vehicle-step, displacement where the previous step exists
+        prev_valid = obs.table.hist_valid[frame.slot, (head - 1) % T_HISTORY]  # [A]
+        prev_xy = obs.table.hist[frame.slot, (head - 1) % T_HISTORY, :2]  # [A, 2]
+        disp = np.linalg.norm(state_now[:, :2] - prev_xy, axis=-1)[prev_valid]
+        self.stats.add(frame.speed, disp)
+        self.counts["vehicle_steps"] += frame.num_vehicles
+        return uid
+
+    def open(self, k: int, obs: Observer, frame, uid: np.ndarray, labelled: np.ndarray | None = None) -> None:
+        """A window at step `k` of every vehicle of `frame`; `labelled` [A] bool: the vehicles whose future
+        it predicts (None: every vehicle with a future)."""
+        hist, hval = obs.table.history(frame.slot)  # [A, T_h, 4], [A, T_h]
+        t = obs.table
+        order = np.argsort(uid, kind="stable")
+        s = frame.slot[order]
+        self.pending.append(_Window(
+            step=k, uid=uid[order], state=hist[order], valid=hval[order],
+            size=np.stack([t.length[s], t.width[s]], -1).astype(np.float32),
+            agent_type=t.agent_type[s].copy(), signal_state=obs.signal_hist.copy(),
+            labelled=None if labelled is None else labelled[order],
+        ))  # fmt: skip
+
+    def close_ready(self, k: int) -> None:
+        """Complete every window whose future is read by step `k`."""
+        while self.pending and k - self.pending[0].step >= T_FUTURE:
+            w = self.pending.popleft()
+            fut, fval = self.frames.future(w.uid, T_FUTURE)
+            pred = fval.any(-1) & w.valid[:, -1]
+            if w.labelled is not None:
+                pred &= w.labelled
+            if not pred.any():
+                continue
+            self.done.append({"step": w.step, "uid": w.uid, "agent_state": w.state, "agent_valid": w.valid,
+                              "agent_size": w.size, "agent_type": w.agent_type, "predicted": pred,
+                              "future_state": fut, "future_valid": fval, "signal_state": w.signal_state})  # fmt: skip
+            self.counts["windows"] += 1
+            self.counts["agent_windows"] += len(w.uid)
+            self.counts["predicted"] += int(pred.sum())
+            if len(self.done) >= self.windows_per_shard:
+                self.flush()
+
+    def flush(self) -> None:
+        """Write the completed windows to the next shard."""
+        done, map_, v, sc = self.done, self.map, self.v, self.sc
+        if not done:
+            return
+        a_max = max(1, max(len(w["uid"]) for w in done))
+        arrays = {
+            "origin": map_.origin.astype(np.float64), "lane_xy": map_.lane_xy, "lane_valid": map_.lane_valid,
+            "lane_attr": map_.lane_attr, "signal_xy": self.signal_xy,
+            "signal_valid": np.ones(len(self.signal_xy), bool),
+            "num_agents": np.array([len(w["uid"]) for w in done], np.int64),
+        }  # fmt: skip
+        for key in ("agent_state", "agent_valid", "agent_size", "agent_type", "predicted", "future_state",
+                    "future_valid"):  # fmt: skip
+            arrays[key] = _pad([w[key] for w in done], a_max)
+        arrays["signal_state"] = np.stack([w["signal_state"] for w in done])
+        path = self.out / f"{v.tag}-{self.part:03d}.npz"
+        entry = write_shard(path, STEP_S, **arrays)
+        entry.update({"scenario": str(sc.config), "seed": v.seed, "car_following": v.car_following,
+                      "demand_scale": v.demand_scale, "network": sc.net_file.name,
+                      "steps": [done[0]["step"], done[-1]["step"]]})  # fmt: skip
+        self.entries.append(entry)
+        self.part += 1
+        self.done = []
+
+
+class ExpertTap:
+    """The learned loop's hook for a closed-loop recording (DAgger's data: SUMO labels the states the
+    model drives itself into).
+
+    Called at every step with the vehicles the loop would drive; returns those SUMO's driver drives
+    instead. Every `every` steps a random `share` of the learned vehicles is handed to SUMO's driver
+    for the T_f steps of a window's future, and that window predicts only them: its history is the
+    loop's (what the model and the safety layer did), its future SUMO's answer. Every other vehicle is
+    context. The choice is seeded, so a recording is reproducible.
+    """
+
+    def __init__(self, cut: _Cutter, every: int, share: float, seed: int):
+        self.cut, self.every, self.share = cut, every, share
+        self.rng = np.random.default_rng([seed, 0x7A9])
+        self.until: dict[str, int] = {}  # vehicle id -> step until which SUMO's driver has it
+        self.handed = 0
+
+    def __call__(self, k: int, obs: Observer, frame, learned: np.ndarray) -> np.ndarray:
+        """`learned` [A] bool: the vehicles the loop would drive at step `k`; returns [A] bool, SUMO's."""
+        uid = self.cut.read(k, obs, frame)
+        self.until = {vid: end for vid, end in self.until.items() if end > k}
+        expert = np.fromiter((vid in self.until for vid in frame.ids), bool, count=frame.num_vehicles)  # [A]
+        if k % self.every == 0 and frame.num_vehicles:
+            cand = np.flatnonzero(learned & ~expert)
+            new = np.zeros(frame.num_vehicles, bool)
+            new[cand[self.rng.random(len(cand)) < self.share]] = True
+            for j in np.flatnonzero(new).tolist():
+                self.until[frame.ids[j]] = k + T_FUTURE
+            self.handed += int(new.sum())
+            self.cut.open(k, obs, frame, uid, labelled=new)
+            expert |= new
+        self.cut.close_ready(k)
+        return expert
 
 
 def record(opts: RecordOptions) -> dict:
@@ -412,6 +519,15 @@ def register(subparsers) -> None:
     )
     p.add_argument("--startup-delay", type=float, default=0.0, dest="startup_delay",
                    help="drivers' start-up delay after a stop (s, SUMO vType startupDelay; default 0: as the routes say)")  # fmt: skip
+    p.add_argument("--closed-loop", action="store_true", dest="closed_loop",
+                   help="record from the learned loop: SUMO's driver takes a share of the learned vehicles "
+                        "at each window step and labels their future (DAgger data)")  # fmt: skip
+    p.add_argument("--checkpoint", help="the closed loop's model (default: the bundled checkpoint)")
+    p.add_argument("--expert-share", type=float, default=0.08, dest="expert_share",
+                   help="share of the learned vehicles SUMO's driver takes at each window step (default 0.08)")  # fmt: skip
+    p.add_argument("--replan-every", type=int, default=1, dest="replan_every",
+                   help="the closed loop's model call every K steps (default 1)")  # fmt: skip
+    p.add_argument("--threads", type=int, help="torch threads of the closed loop's model")
     p.add_argument(
         "--no-progress", dest="progress", action="store_false", default=None, help="no progress bar"
     )
@@ -423,7 +539,8 @@ def _cmd_record(args) -> int:
         scenarios=tuple(Path(s) for s in args.scenarios), out=Path(args.out), seeds=tuple(args.seeds),
         car_following=tuple(args.car_following), demand_scale=tuple(args.demand_scale), steps=args.steps,
         every=args.every, windows_per_shard=args.windows_per_shard, speeddev=args.speeddev,
-        startup_delay=args.startup_delay, progress=args.progress, command=shlex.join(["tsdit-sumo", *sys.argv[1:]]),
+        startup_delay=args.startup_delay, closed_loop=args.closed_loop, checkpoint=args.checkpoint,
+        expert_share=args.expert_share, replan_every=args.replan_every, threads=args.threads, progress=args.progress, command=shlex.join(["tsdit-sumo", *sys.argv[1:]]),
     )  # fmt: skip
     record(opts)
     return 0

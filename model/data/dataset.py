@@ -45,7 +45,8 @@ def list_shards(folders: Sequence[str | Path], exclude: Sequence[str] = (), incl
             raise ShardError(f"{folder}: no such shard folder")
         m = read_manifest(folder)
         summaries.append({"folder": str(folder), **{k: m.get(k) for k in ("source", "licence", "seeds",
-                          "car_following", "demand_scale", "counts", "stats", "command")}})  # fmt: skip
+                          "car_following", "demand_scale", "startup_delay", "closed_loop", "counts", "stats",
+                          "command")}})  # fmt: skip
         for entry in m["shards"]:
             name = entry.get("file", "")
             if include is not None and not any(fnmatch.fnmatch(name, p) for p in include):

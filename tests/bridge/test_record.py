@@ -136,3 +136,28 @@ def test_startup_delay_makes_drivers_stand_longer_after_a_stop(recorded, tmp_pat
     assert delayed > undelayed + 0.03  # measured: 0.45 against 0.37
     with pytest.raises(InputError, match="startup-delay"):
         record(RecordOptions(scenarios=(GRID,), out=tmp_path / "bad", startup_delay=-1.0))
+
+
+def test_a_closed_loop_recording_labels_only_the_vehicles_sumo_drives_through_their_whole_future(tmp_path):
+    import csv
+
+    steps, every = 300, 20
+    out = tmp_path / "dagger"
+    assert _cli(["record", str(GRID), "--out", str(out), "--steps", str(steps), "--every", str(every),
+                 "--closed-loop", "--expert-share", "0.2", "--threads", "1", "--no-progress"]) == 0  # fmt: skip
+    m = read_manifest(out)
+    assert m["closed_loop"] == {"checkpoint": None, "expert_share": 0.2, "replan_every": 1}
+    with open(out / "closed-loop" / "grid-s0-Krauss-x1" / "interventions.csv") as f:
+        rows = [(round(float(r["time_s"]) / 0.1), r["vehicle"], r["cause"]) for r in csv.DictReader(f)]
+    handed = [(k, v) for k, v, cause in rows if cause == "recorded"]
+    assert handed and all(k % every == 0 for k, _ in handed)
+    # while SUMO's driver has a vehicle for a window's future, the loop neither moves nor guards it
+    for k0, vid in handed:
+        touched = [k for k, v, cause in rows if v == vid and k0 <= k < k0 + T_FUTURE and cause != "recorded"]
+        assert not touched, (vid, k0, touched)
+    # a window predicts exactly the vehicles handed over at its step (those whose future fits in the run)
+    complete = [k for k, _ in handed if k + T_FUTURE <= steps - 1]
+    assert m["counts"]["predicted"] == len(complete) > 0
+    assert m["counts"]["agent_windows"] > 2 * m["counts"]["predicted"]  # everyone else is context
+    with pytest.raises(InputError, match="expert-share"):
+        record(RecordOptions(scenarios=(GRID,), out=tmp_path / "bad", closed_loop=True, expert_share=0.0))
