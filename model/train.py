@@ -19,6 +19,7 @@ import argparse
 import copy
 import dataclasses
 import datetime
+import fnmatch
 import hashlib
 import json
 import logging
@@ -48,6 +49,9 @@ class TrainConfig:
 
     Attributes:
         data: shard folders to train on.
+        data_repeat: fnmatch pattern of a `data` folder -> how many times its windows count per epoch
+            (an integer >= 1; the first matching pattern wins, unmatched folders count once). Used to
+            give a small closed-loop (DAgger) recording its weight beside the native data.
         val: shard folders held out for validation (e.g. other networks).
         val_shards: fnmatch patterns of shard file names moved from `data` to validation.
         preset: the ModelConfig preset (model.config.PRESETS).
@@ -81,6 +85,7 @@ class TrainConfig:
     """
 
     data: tuple[str, ...] = ()  # shard folders to train on
+    data_repeat: dict = dataclasses.field(default_factory=dict)  # folder pattern -> repeats per epoch
     val: tuple[str, ...] = ()  # held-out shard folders for validation
     val_shards: tuple[str, ...] = ()  # fnmatch patterns of shard files of `data` used for validation
     preset: str = "tsdit-s"  # model preset
@@ -163,6 +168,11 @@ def _check(source: str, cfg: TrainConfig) -> TrainConfig:
     for folder in (*cfg.data, *cfg.val):
         if not (Path(folder) / "manifest.json").is_file():
             raise TrainConfigError(f"{source}: data folder '{folder}' has no manifest.json (record it first)")
+    for pattern, times in cfg.data_repeat.items():
+        if isinstance(times, bool) or not isinstance(times, int) or times < 1:
+            raise TrainConfigError(f"{source}: 'data_repeat' {pattern}: expects an integer >= 1, got {times!r}")
+        if not any(fnmatch.fnmatch(str(f), str(pattern)) for f in cfg.data):
+            raise TrainConfigError(f"{source}: 'data_repeat' {pattern}: matches no folder of 'data'")
     if cfg.preset not in PRESETS:
         raise TrainConfigError(
             f"{source}: unknown preset '{cfg.preset}'; known: {', '.join(sorted(PRESETS))}"
@@ -194,6 +204,14 @@ def _check(source: str, cfg: TrainConfig) -> TrainConfig:
     if cfg.cache_shards < 1:
         raise TrainConfigError(f"{source}: 'cache_shards' must be >= 1, got {cfg.cache_shards}")
     return cfg
+
+
+def repeats(cfg: TrainConfig, folder: str) -> int:
+    """How many times the windows of the `data` folder count per epoch (`data_repeat`)."""
+    for pattern, times in cfg.data_repeat.items():
+        if fnmatch.fnmatch(str(folder), str(pattern)):
+            return int(times)
+    return 1
 
 
 def parse_set(items: Sequence[str]) -> dict[str, Any]:
@@ -389,7 +407,11 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = None) 
             out.mkdir(parents=True, exist_ok=True)
         mcfg = preset(cfg.preset, **{**cfg.model, "device": device.type})
 
-        shards, summaries = list_shards(cfg.data, exclude=cfg.val_shards)
+        shards, summaries = [], []
+        for folder in cfg.data:
+            folder_shards, folder_summary = list_shards([folder], exclude=cfg.val_shards)
+            shards += folder_shards * repeats(cfg, folder)
+            summaries += folder_summary
         val_list = list_shards(cfg.val)[0] if cfg.val else []
         if cfg.val_shards:
             val_list += list_shards(cfg.data, include=cfg.val_shards)[0]

@@ -97,6 +97,21 @@ def test_init_from_starts_from_a_checkpoints_weights_with_new_loss_weights(shard
         load_train_config(cfg, parse_set(["init_from=/no/such.pt"]))
 
 
+def test_data_repeat_counts_a_folders_windows_that_many_times_per_epoch(shards, tmp_path, caplog):
+    import logging
+
+    counts = {}
+    for times in (1, 3):
+        (tmp_path / str(times)).mkdir()
+        cfg = _config(tmp_path / str(times), shards, total_steps=1, eval_every=0, data_repeat={"*/grid": times})
+        with caplog.at_level(logging.INFO, logger="model.train"):
+            caplog.clear()
+            assert _cli(["train", str(cfg), "--no-progress"]) == 0
+        line = next(r.getMessage() for r in caplog.records if " windows from " in r.getMessage())
+        counts[times] = int(line.split(" on ")[1].split(" windows")[0])
+    assert counts[3] == 3 * counts[1] > 0
+
+
 def test_resume_without_a_checkpoint_is_an_error(shards, tmp_path):
     with pytest.raises(TrainConfigError, match="nothing to resume"):
         _cli(["train", str(_config(tmp_path, shards)), "--resume", "--no-progress"])
@@ -111,6 +126,8 @@ def test_resume_without_a_checkpoint_is_an_error(shards, tmp_path):
         ({}, ["model.no_such_field=1"], "unknown ModelConfig keys"),
         ({"data": ["/no/such/shards"]}, [], "has no manifest.json"),
         ({"preset": "tsdit-xxl"}, [], "unknown preset"),
+        ({"data_repeat": {"*/no-such-folder": 2}}, [], "matches no folder"),
+        ({"data_repeat": {"*": 0}}, [], "expects an integer >= 1"),
     ],
 )
 def test_bad_train_config_raises_one_line_naming_the_file(shards, tmp_path, edit, overrides, message):
