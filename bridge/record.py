@@ -12,6 +12,11 @@ future step (everyone is context). Each variant's windows go to shards of at mos
 `windows_per_shard` windows (each shard carries the whole network's map, so memory stays bounded on
 networks with thousands of vehicles), and one `manifest.json` describes the folder. The same
 arguments give byte-identical shards.
+
+`--closed-loop` records DAgger's data instead: the learned loop drives every vehicle, and at each
+window step `ExpertTap` hands a seeded share of them to SUMO's driver for the window's future; the
+window predicts only those (everyone else is context). The loop's own summary and events of each
+variant go to `out/closed-loop/<variant tag>/`.
 """
 
 from __future__ import annotations
