@@ -38,6 +38,7 @@ from bridge.convert import to_scene
 from bridge.errors import InputError
 from bridge.network import load_map
 from bridge.observe import Observer
+from bridge.policies import default_checkpoint
 from bridge.scenario import load_scenario
 from bridge.session import SessionOptions, SumoSession
 from model.data.shards import read_manifest, write_manifest, write_shard
@@ -294,7 +295,8 @@ class Recorder:
             "speeddev": opts.speeddev,
             "startup_delay": opts.startup_delay,
             "closed_loop": None if not opts.closed_loop else {
-                "checkpoint": opts.checkpoint, "expert_share": opts.expert_share, "replan_every": opts.replan_every,
+                "checkpoint": str(Path(opts.checkpoint).resolve() if opts.checkpoint else default_checkpoint()),
+                "expert_share": opts.expert_share, "replan_every": opts.replan_every,
             },  # fmt: skip
             "shards": entries,
             "counts": counts,

@@ -146,7 +146,9 @@ def test_a_closed_loop_recording_labels_only_the_vehicles_sumo_drives_through_th
     assert _cli(["record", str(GRID), "--out", str(out), "--steps", str(steps), "--every", str(every),
                  "--closed-loop", "--expert-share", "0.2", "--threads", "1", "--no-progress"]) == 0  # fmt: skip
     m = read_manifest(out)
-    assert m["closed_loop"] == {"checkpoint": None, "expert_share": 0.2, "replan_every": 1}
+    from bridge.policies import default_checkpoint
+
+    assert m["closed_loop"] == {"checkpoint": str(default_checkpoint()), "expert_share": 0.2, "replan_every": 1}
     with open(out / "closed-loop" / "grid-s0-Krauss-x1" / "interventions.csv") as f:
         rows = [(round(float(r["time_s"]) / 0.1), r["vehicle"], r["cause"]) for r in csv.DictReader(f)]
     handed = [(k, v) for k, v, cause in rows if cause == "recorded"]
