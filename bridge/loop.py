@@ -267,8 +267,8 @@ class Loop:
             )
             if self.tap is not None:
                 sumo_drives = self.tap(k, obs, frame, learned_now)  # [A] bool
-                in_hand = np.fromiter((v in taken for v in ids), dtype=bool, count=len(ids))
-                self._hand_back_rows(act, taken, frame, np.flatnonzero(sumo_drives & in_hand), "recorded")
+                handed = [j for j in np.flatnonzero(sumo_drives).tolist() if ids[j] in taken]  # logged once
+                self._hand_back_rows(act, taken, frame, handed, "recorded")
                 learned_now &= ~sumo_drives
             if self.monitor is not None:
                 t_mon = time.perf_counter()

@@ -90,13 +90,12 @@ def main(argv: list[str] | None = None) -> int:
     summary = Loop(cfg, on_step=on_step).run()
     n = max(1, len(samples) // 6)
     start, end = samples[1 : 1 + n], samples[-n:]  # skip the first (warm-up) minute
-    mean = _mean
     report = {
         "network": args.network, "policy": args.policy, "safety": args.safety, "sim_hours": args.sim_hours,
         "replan_every": args.replan_every, "steps": summary["steps"], "wall_s": summary["wall_s"],
-        "start": {k: mean(start, f) for k, f in (("rss_mb", "rss_mb"), ("step_ms", "step_ms_median"),
+        "start": {k: _mean(start, f) for k, f in (("rss_mb", "rss_mb"), ("step_ms", "step_ms_median"),
                                                    ("vehicles", "vehicles_present"))},
-        "end": {k: mean(end, f) for k, f in (("rss_mb", "rss_mb"), ("step_ms", "step_ms_median"),
+        "end": {k: _mean(end, f) for k, f in (("rss_mb", "rss_mb"), ("step_ms", "step_ms_median"),
                                                ("vehicles", "vehicles_present"))},
         "steady": steady_load(samples, n),
         "collisions": summary["events"]["collisions"], "teleports": summary["events"]["teleports"],
@@ -131,11 +130,10 @@ def steady_load(samples: list[dict], n: int, within: float = 0.1) -> dict | None
     if first >= len(samples) - n:
         return None  # the load was still growing at the end
     a, b = samples[first : first + n], samples[-n:]
-    mean = _mean
     return {"from_min": samples[first]["sim_min"], "minutes": samples[-1]["sim_min"] - samples[first]["sim_min"],
-            "vehicles": [mean(a, "vehicles_present"), mean(b, "vehicles_present")],
-            "rss_mb": [mean(a, "rss_mb"), mean(b, "rss_mb")], "step_ms": [mean(a, "step_ms_median"), mean(b, "step_ms_median")],
-            "rss_growth_mb": round(mean(b, "rss_mb") - mean(a, "rss_mb"), 1)}  # fmt: skip
+            "vehicles": [_mean(a, "vehicles_present"), _mean(b, "vehicles_present")],
+            "rss_mb": [_mean(a, "rss_mb"), _mean(b, "rss_mb")], "step_ms": [_mean(a, "step_ms_median"), _mean(b, "step_ms_median")],
+            "rss_growth_mb": round(_mean(b, "rss_mb") - _mean(a, "rss_mb"), 1)}  # fmt: skip
 
 
 def _plot(samples: list[dict], path: Path) -> None:

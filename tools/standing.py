@@ -48,11 +48,12 @@ class _Keeper(TSDiTPolicy):
         return super().plan(scene, seed)
 
 
-def _moved(model, scene: SceneTensors, rows: np.ndarray, step: int) -> np.ndarray:
-    """Displacement (m) of the agents at `rows` [n] after `step` + 1 plan steps (one seeded sample)."""
+def _moved(model, scene: SceneTensors, rows: np.ndarray, steps: list[int]) -> np.ndarray:
+    """Displacement (m) [n, len(steps)] of the agents at `rows` [n] after each of `steps` + 1 plan steps
+    (one seeded sample)."""
     traj = model.generate(scene, 1, torch.Generator().manual_seed(0))
     now = scene.agent_state[rows, -1, :2]
-    return torch.linalg.norm(traj.xy[0, rows, step] - now, dim=-1).numpy()
+    return torch.linalg.norm(traj.xy[0, rows][:, steps] - now[:, None], dim=-1).numpy()
 
 
 def _situation(scene: SceneTensors, i: int) -> str:
@@ -122,14 +123,14 @@ def main(argv: list[str] | None = None) -> int:
         rows = np.flatnonzero(scene.predicted.numpy() & scene.agent_valid[:, -1].numpy() & (speed < STANDING_MPS))
         if not len(rows):
             continue
-        d1, d3 = _moved(model, scene, rows, 9), _moved(model, scene, rows, 29)
-        for i, a, b in zip(rows.tolist(), d1.tolist(), d3.tolist()):
+        moved = _moved(model, scene, rows, [9, 29])  # [n, 2] after 1 s and 3 s
+        for i, (a, b) in zip(rows.tolist(), moved.tolist()):
             kind = _situation(scene, i)
             by_situation.setdefault(kind, []).append((a, b))
             if kind.startswith("free"):
                 changed["as driven"].append(a)
                 for name, variant in _variants(scene, i).items():
-                    changed.setdefault(name, []).append(float(_moved(model, variant, np.array([i]), 9)[0]))
+                    changed.setdefault(name, []).append(float(_moved(model, variant, np.array([i]), [9])[0, 0]))
     report = {
         "network": args.network, "checkpoint": str(args.checkpoint), "replans": args.at,
         "standing_by_situation": {k: {"vehicles": len(v), "plan_1s_m": round(float(np.mean([x[0] for x in v])), 3),

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from bridge.errors import InputError
+from bridge.policies import default_checkpoint
 from bridge.record import RecordOptions, record, register
 from model.data.dataset import WindowDataset, collate_windows, list_shards
 from model.data.shards import read_manifest, read_shard
@@ -146,8 +147,6 @@ def test_a_closed_loop_recording_labels_only_the_vehicles_sumo_drives_through_th
     assert _cli(["record", str(GRID), "--out", str(out), "--steps", str(steps), "--every", str(every),
                  "--closed-loop", "--expert-share", "0.2", "--threads", "1", "--no-progress"]) == 0  # fmt: skip
     m = read_manifest(out)
-    from bridge.policies import default_checkpoint
-
     assert m["closed_loop"] == {"checkpoint": str(default_checkpoint()), "expert_share": 0.2, "replan_every": 1}
     with open(out / "closed-loop" / "grid-s0-Krauss-x1" / "interventions.csv") as f:
         rows = [(round(float(r["time_s"]) / 0.1), r["vehicle"], r["cause"]) for r in csv.DictReader(f)]
