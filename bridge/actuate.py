@@ -23,6 +23,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import logging
 
 import numpy as np
@@ -114,12 +115,16 @@ class LanePlan:
 class Actuator:
     """Takes, moves and releases vehicles; caches the lane topology it needs as it goes."""
 
-    def __init__(self, api, euler: bool = True):
-        """`euler`: SUMO uses its default Euler position update (False: ballistic; every move is `xy`)."""
+    def __init__(self, api, euler: bool = True, lateral: bool = True):
+        """`euler`: SUMO uses its default Euler position update (False: ballistic; every move is `xy`).
+        `lateral`: vehicles can stand off their lane's centre line (SUMO's sublane model or continuous
+        lane changes); without, SUMO keeps every vehicle on it and the offset is not read (0)."""
         self.api = api
         self.euler = euler
+        self.lateral = lateral
         self.invalid_angle = float(tc.INVALID_DOUBLE_VALUE)
         self._routes: dict[str, tuple[str, ...]] = {}
+        self._route_len: dict[str, int] = {}  # edges in each route of `_routes`
         self._lane_row: dict[str, int] = {"": 0}  # lane id -> row of lane_columns() (0: not on a lane)
         self._row_info: list[LaneInfo | None] = [None]
         self._columns: tuple[np.ndarray, ...] = ()
@@ -131,11 +136,13 @@ class Actuator:
         v.setSpeedMode(vid, 0)
         v.setLaneChangeMode(vid, 0)
         self._routes[vid] = tuple(v.getRoute(vid))
+        self._route_len[vid] = len(self._routes[vid])
 
     def release(self, vid: str) -> None:
         """Hand the vehicle back to SUMO's car-following and lane changing."""
         v = self.api.vehicle
         self._routes.pop(vid, None)
+        self._route_len.pop(vid, None)
         v.setSpeed(vid, -1)
         v.setSpeedMode(vid, SPEED_MODE_DEFAULT)
         v.setLaneChangeMode(vid, LANE_CHANGE_MODE_DEFAULT)
@@ -143,6 +150,7 @@ class Actuator:
     def forget(self, vid: str) -> None:
         """The vehicle left the simulation."""
         self._routes.pop(vid, None)
+        self._route_len.pop(vid, None)
 
     # ---- topology caches ---------------------------------------------------------------------
     def lane_info(self, lane: str) -> LaneInfo | None:
@@ -190,7 +198,7 @@ class Actuator:
         try:  # the common case, no vehicle gone: one bound getter per column
             lane_ids = [v.getLaneID(i) for i in vids]
             pos = np.fromiter(map(v.getLanePosition, vids), np.float64, n)
-            lat = np.fromiter(map(v.getLateralLanePosition, vids), np.float64, n)
+            lat = np.fromiter(map(v.getLateralLanePosition, vids), np.float64, n) if self.lateral else np.zeros(n)
             ri = np.fromiter(map(v.getRouteIndex, vids), np.int64, n)
             present = np.ones(n, dtype=bool)
         except errors:  # some vehicle left since the read: find which, one by one
@@ -203,11 +211,12 @@ class Actuator:
                 except errors:
                     present[j] = False
         row_of = self._lane_row
-        rows = np.fromiter((row_of[lane] if lane in row_of else self._add_row(lane) for lane in lane_ids), np.int64, n)
+        for lane in {lane for lane in lane_ids if lane not in row_of}:  # lanes met for the first time
+            self._add_row(lane)
+        rows = np.fromiter(map(row_of.__getitem__, lane_ids), np.int64, n)
         rows[~present] = 0
-        lanes = [self._row_info[r] for r in rows.tolist()]
-        routes = self._routes
-        rl = np.fromiter((len(routes.get(vid, ())) for vid in vids), np.int64, n)
+        lanes = list(map(self._row_info.__getitem__, rows.tolist()))
+        rl = np.fromiter(map(self._route_len.get, vids, itertools.repeat(0)), np.int64, n)
         return Located.of(present, lanes, rows, self.lane_columns(), pos, lat, ri, rl)
 
     def lane_columns(self) -> tuple[np.ndarray, ...]:
@@ -243,14 +252,16 @@ class Actuator:
         required = np.zeros(n, dtype=bool)
         # a decision to make: near a lane's end, or leaving the lane (staying far from its end needs none)
         decide = normal & (loc.route_index + 1 < loc.route_len) & (near_end | (want != lane))
-        for j in np.flatnonzero(decide):
-            info = loc.lanes[j]
-            ok = self.lanes_to(info.edge, self._routes[vids[j]][loc.route_index[j] + 1])
+        rows = np.flatnonzero(decide).tolist()
+        lanes_to, routes, lane_l, want_l = self._lanes_to, self._routes, lane.tolist(), want.tolist()
+        for j, ri, end in zip(rows, loc.route_index[rows].tolist(), near_end[rows].tolist()):
+            key = (loc.lanes[j].edge, routes[vids[j]][ri + 1])
+            ok = lanes_to[key] if key in lanes_to else self.lanes_to(*key)
             if not ok:
                 continue
-            required[j] = lane[j] not in ok
-            if near_end[j] and want[j] not in ok:
-                want[j] = min(ok, key=lambda i, w=want[j]: abs(i - w))
+            required[j] = lane_l[j] not in ok
+            if end and want_l[j] not in ok:
+                want[j] = min(ok, key=lambda i, w=want_l[j]: abs(i - w))
         hint_edge = [info.edge if is_normal else "" for info, is_normal in zip(loc.lanes, normal.tolist())]
         # the plan a second ahead shows a lane change in progress, as long as that second is spent on
         # this lane (further on, the lateral offset is the turn at the junction, which SUMO's internal

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import itertools
 import json
 import logging
 import os
@@ -201,7 +202,9 @@ class Loop:
         self.signals = obs.signals
         self.table = obs.table
         self.monitor = ClosedLoopMonitor(self.map, obs.signals, dt=self.dt) if cfg.monitor else None
-        act = Actuator(api, euler=str(api.simulation.getOption("step-method.ballistic")).lower() != "true")
+        option = api.simulation.getOption
+        act = Actuator(api, euler=str(option("step-method.ballistic")).lower() != "true",
+                       lateral=float(option("lateral-resolution")) > 0 or float(option("lanechange.duration")) > 0)
         active_collisions: set[tuple[str, str]] = set()  # pairs in contact at the last step
         chosen: dict[str, bool] = {}
         taken: set[str] = set()  # under our control right now
@@ -230,10 +233,10 @@ class Loop:
                 chosen.pop(vid)
                 finished.discard(vid)
             table = obs.table
-            for vid, s in zip(ids, frame.slot):
-                if vid not in chosen:
-                    chosen[vid] = self.selector.chooses(vid, table.vtype[s], table.vclass[s])
-                    st.seen.add(vid)
+            for j in [j for j, vid in enumerate(ids) if vid not in chosen]:  # first seen
+                s = frame.slot[j]
+                chosen[ids[j]] = self.selector.chooses(ids[j], table.vtype[s], table.vclass[s])
+                st.seen.add(ids[j])
             # a vehicle SUMO has just teleported is SUMO's until its history is continuous again: the
             # jump in it is no motion the model knows (measured over an hour of a jammed grid: SUMO
             # collisions 28 -> 3; 24 of the 28 were our placements, mostly of just-teleported vehicles)
@@ -243,9 +246,11 @@ class Loop:
                 self._hand_back_rows(act, taken, frame, np.flatnonzero(back), "teleported")
             # moves SUMO placed far from their target (silent snapping) are hand-backs
             if last_ids:
-                idx = {vid: i for i, vid in enumerate(ids)}
-                rows = np.fromiter((-1 if v in teleported else idx.get(v, -1) for v in last_ids), np.int64,
-                                   len(last_ids))  # fmt: skip
+                idx = dict(zip(ids, range(len(ids))))
+                gone = teleported.keys()
+                rows = np.fromiter(map(idx.get, last_ids, itertools.repeat(-1)), np.int64, len(last_ids))
+                if gone:
+                    rows[[j for j, v in enumerate(last_ids) if v in gone]] = -1
                 here = rows >= 0
                 err = np.linalg.norm(frame.xy[rows[here]] - last_xy[here], axis=1)
                 self._hand_back_rows(act, taken, frame, rows[here][err > cfg.snap_tolerance_m], "snapped")
@@ -262,9 +267,9 @@ class Loop:
             st.phase_s["read"] += now - t_read
 
             # ---- plan ----
-            learned_now = np.fromiter(
-                (chosen[v] and v not in finished and v not in teleported for v in ids), dtype=bool, count=len(ids)
-            )
+            learned_now = np.fromiter(map(chosen.__getitem__, ids), dtype=bool, count=len(ids))
+            if finished or teleported:
+                learned_now &= np.fromiter((v not in finished and v not in teleported for v in ids), bool, len(ids))
             if self.tap is not None:
                 sumo_drives = self.tap(k, obs, frame, learned_now)  # [A] bool
                 handed = [j for j in np.flatnonzero(sumo_drives).tolist() if ids[j] in taken]  # logged once
@@ -334,11 +339,11 @@ class Loop:
             self._hand_back_rows(act, taken, frame, rows, "plan_exhausted")
             return nothing
         # frame rows and plan rows of the learned vehicles that have a plan
-        pairs = [(i, plan_of[v]) for i, (v, on) in enumerate(zip(frame.ids, learned_now.tolist())) if on and v in plan_of]
-        if not pairs:
+        plan_row = np.fromiter(map(plan_of.get, frame.ids, itertools.repeat(-1)), np.int64, frame.num_vehicles)  # [A]
+        fr = np.flatnonzero(learned_now & (plan_row >= 0))  # [n] frame rows
+        if not len(fr):
             return nothing
-        fr = np.array([p[0] for p in pairs], dtype=np.int64)  # [n] frame rows
-        pr = np.array([p[1] for p in pairs], dtype=np.int64)  # [n] plan rows
+        pr = plan_row[fr]  # [n] plan rows
         ok = plan.valid[pr, age]
         self._hand_back_rows(act, taken, frame, fr[~ok], "non_finite")
         fr, pr = fr[ok], pr[ok]
@@ -400,6 +405,7 @@ class Loop:
             env = safety.read_surroundings(
                 api, ids, speed_of, frame.speed[fr], table.decel[slot], loc.to_end[sel], top, table.tau[slot],
                 lambda rows: self._signals_at_end(act, frame, [ids[r] for r in rows.tolist()], loc, sel[rows]),
+                table.min_gap[slot], float(table.length[frame.slot].max()),
             )  # fmt: skip
             speed, cause = safety.guard_speed(
                 frame.speed[fr], speed, env, self.dt, accel=table.accel[slot], decel=table.decel[slot],

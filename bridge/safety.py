@@ -32,7 +32,7 @@ from collections.abc import Callable
 import numpy as np
 from scipy.spatial import cKDTree
 
-from model.metrics import box_corners, corners_overlap
+from model.metrics import box_offsets, corners_overlap
 
 # cause codes of a guarded step
 OK, LEADER, SIGNAL, ACCEL, DECEL, SPEED, JUNCTION = 0, 1, 2, 3, 4, 5, 6
@@ -45,7 +45,8 @@ REVERSE_TOLERANCE_M = 0.01  # a backward component above this (per step) counts 
 JUNCTION_LOOKAHEAD_M = 60.0  # look for junction foes this far ahead
 YIELD_HORIZON_S = 6.0  # yield to a foe with right of way that reaches the conflict point within this
 FOE_MOVING_MPS = 1.0  # a foe slower than this is standing, not arriving
-LOOKAHEAD_S = 6.0  # leader search distance: this many seconds at the current speed (at least 30 m)
+LOOKAHEAD_S = 6.0  # junction look-ahead: this many seconds at the current speed (at least 30 m)
+LEADER_SLACK_M = 1.0  # the leader search reaches this far beyond the longest gap that can still bind
 # every box is grown by this on each side in the overlap check: where SUMO places a vehicle after a
 # speed command on a curved junction lane differs from the plan's point by ~0.1-0.2 m (measured: the
 # exact check let creeping junction collisions through)
@@ -72,9 +73,11 @@ class Surroundings:
 
 def read_surroundings(api, ids: list[str], speed_of: dict[str, float], speed: np.ndarray,
                       decel: np.ndarray, to_lane_end: np.ndarray, top_speed: np.ndarray, tau: np.ndarray,
-                      signal_at_end: Callable[[np.ndarray], list[str]] | None = None) -> Surroundings:  # fmt: skip
-    """One getLeader per vehicle; SUMO's junction speed for those near the end of their lane; the
-    junction's foes and signal for those that could reach its stop line too fast to stop.
+                      signal_at_end: Callable[[np.ndarray], list[str]] | None = None,
+                      min_gap: np.ndarray | float = 0.0, longest: float = 0.0) -> Surroundings:  # fmt: skip
+    """One getLeader per vehicle, looking as far as a leader could slow it; SUMO's junction speed for
+    those near the end of their lane; the junction's foes and signal for those that could reach its
+    stop line too fast to stop.
 
     `to_lane_end` [n] (m) is the distance to the end of the current lane; a junction can only be
     reached within the look-ahead when that is short. `top_speed` [n] (m/s), with the Krauss `tau`
@@ -83,7 +86,8 @@ def read_surroundings(api, ids: list[str], speed_of: dict[str, float], speed: np
     or beyond the lane's end), so its foes and signal are not asked. `signal_at_end(rows)`
     gives, for the vehicles at `rows` [k], the state character of the signal link at the end of each
     one's lane on its route, known from the frame ("" where there is none: SUMO's `getNextTLS` is
-    asked, ~9 us a call).
+    asked, ~9 us a call). `min_gap` [n] (m): the vehicle types' minGap (SUMO's leader gaps exclude it,
+    its look-ahead does not); `longest` (m): the longest vehicle in the simulation.
     """
     v = api.vehicle
     n = len(ids)
@@ -92,12 +96,19 @@ def read_surroundings(api, ids: list[str], speed_of: dict[str, float], speed: np
     stop = np.full(n, np.inf)
     sumo_speed = np.full(n, np.inf)
     reach = np.maximum(30.0, LOOKAHEAD_S * np.asarray(speed, dtype=np.float64))  # [n] m
-    get_leader = v.getLeader
-    for i, (vid, r) in enumerate(zip(ids, reach.tolist())):
-        leader = get_leader(vid, r)
-        if leader and leader[0]:
-            gap[i] = leader[1]
-            lspeed[i] = speed_of.get(leader[0], 0.0)
+    # SUMO's leader search costs more the further it looks (across junctions, into the next lanes): it
+    # looks only as far as a leader could still slow the vehicle below `top_speed` (every leader
+    # nearer than that is found; the search may report one further, which cannot bind)
+    look = stopping_gap(top_speed + TOLERANCE_MPS, decel, tau) + min_gap + LEADER_SLACK_M  # [n] m
+    # a leader whose front has left the lane while its back is still on it is found only by a search
+    # past the lane's end (measured: missed otherwise); on a junction (to_lane_end 0) as far as before
+    past_end = to_lane_end - longest < look
+    look = np.where(to_lane_end > 0.0, np.where(past_end, np.maximum(look, to_lane_end + LEADER_SLACK_M), look), reach)
+    found = list(map(v.getLeader, ids, look.tolist()))  # (leader id, gap) or None / ("", -1)
+    has = np.fromiter((bool(f and f[0]) for f in found), dtype=bool, count=n)
+    hit = np.flatnonzero(has)
+    gap[hit] = [f[1] for f, h in zip(found, has.tolist()) if h]
+    lspeed[hit] = [speed_of.get(f[0], 0.0) for f, h in zip(found, has.tolist()) if h]
     near = to_lane_end <= np.maximum(reach, JUNCTION_LOOKAHEAD_M)  # [n] near a junction
     # near a junction, also SUMO's own driver's speed for this vehicle (right of way, foes, links)
     sumo_speed[near] = np.fromiter(map(v.getSpeedWithoutTraCI, [ids[i] for i in np.flatnonzero(near).tolist()]),
@@ -241,49 +252,63 @@ def keep_clear(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, size: np
     last (the others' results cannot change). Returns the targets [n, 2] and which moves were
     shortened [n]."""
     n = len(xy_now)
+    parts = np.array([1.0, *HOLD_FRACTIONS])  # [F] the part of its move each vehicle may make, in turn
+    first = xy_now + parts[0] * (target - xy_now)  # [n, 2] where the moved boxes end up at the first try
     if n == 0:
-        return target.copy(), np.zeros(0, dtype=bool)
+        return first, np.zeros(0, dtype=bool)
     xy0 = np.concatenate([xy_now, xy_rest])  # [n + m, 2]
     yaw_all, size_all = np.concatenate([yaw, yaw_rest]), np.concatenate([size, size_rest])
     grown_all = size_all + 2.0 * BOX_MARGIN_M
-    # candidate pairs, once: boxes that could touch after moves of at most the longest one
-    reach = float(np.hypot(grown_all[:, 0], grown_all[:, 1]).max()) + 2.0 * float(
-        np.linalg.norm(target - xy_now, axis=1).max())  # fmt: skip
+    # candidate pairs, once: boxes that could touch after moves of at most the longest one ...
+    move = np.zeros(len(xy0))  # [n + m] m, how far each box may move (the rest stand)
+    move[:n] = np.linalg.norm(target - xy_now, axis=1)
+    half_diag = 0.5 * np.hypot(grown_all[:, 0], grown_all[:, 1])  # [n + m] m, radius of the grown box
+    reach = 2.0 * float(half_diag.max() + move.max())
     pairs = cKDTree(xy0).query_pairs(reach, output_type="ndarray").reshape(-1, 2)
     i, j = pairs[:, 0], pairs[:, 1]  # i < j: i is a moved vehicle whenever j is
-    keep = i < n
+    # ... and of those, the pairs whose circles round the grown boxes can meet somewhere on the moves
+    # (the others can neither be close now nor come close: a shortcut, not a change of the result)
+    keep = (i < n) & (np.linalg.norm(xy0[i] - xy0[j], axis=1) <= half_diag[i] + half_diag[j] + move[i] + move[j] + 1e-6)
     i, j = i[keep], j[keep]
-    corners_grown = box_corners(xy0, yaw_all, grown_all)
-    close = corners_overlap(corners_grown[i], corners_grown[j], yaw_all[i], yaw_all[j])  # [N] close already
-    heading = np.stack([np.cos(yaw), np.sin(yaw)], -1)  # [n, 2]
+    if len(i) == 0:
+        return first, np.zeros(n, dtype=bool)
+    # from here on only the boxes of those pairs: u [U] their rows, the pairs (a, b) index u
+    u, inv = np.unique(np.concatenate([i, j]), return_inverse=True)
+    a, b = inv[: len(i)], inv[len(i) :]
+    mu = u[u < n]  # [U'] the moved ones among them (u is sorted, so they come first)
+    yaw_u = yaw_all[u]
+    grown_off, exact_off = box_offsets(yaw_u, grown_all[u]), box_offsets(yaw_u, size_all[u])  # [U, 4, 2]
+    close = corners_overlap(grown_off[a] + xy0[i, None, :], grown_off[b] + xy0[j, None, :], yaw_u[a], yaw_u[b])
+    heading = np.stack([np.cos(yaw_u), np.sin(yaw_u)], -1)  # [U, 2]
     both = j < n  # both vehicles of the pair are moved
-    parts = np.array([1.0, *HOLD_FRACTIONS])  # [F] the part of its move each vehicle may make, in turn
     level = np.zeros(n, dtype=np.int64)  # [n] index into parts
-    xy_all = np.concatenate([xy_now + parts[0] * (target - xy_now), xy_rest])  # [n + m, 2] where each box ends up
-    grown_c = box_corners(xy_all, yaw_all, grown_all)  # [n + m, 4, 2]
-    exact_c = box_corners(xy_all, yaw_all, size_all)
+    xy_all = np.concatenate([first, xy_rest])  # [n + m, 2] where each box ends up
+    xy_u = xy_all[u]  # [U, 2]
+    grown_c = grown_off + xy_u[:, None, :]  # [U, 4, 2]
+    exact_c = exact_off + xy_u[:, None, :]
     bad = np.zeros(len(i), dtype=bool)  # [N]
     dirty = np.ones(len(i), dtype=bool)  # [N] pairs to test again: a box of theirs moved since
     for _ in range(2 * len(parts)):
         k = np.flatnonzero(dirty)
-        ik, jk, ck = i[k], j[k], close[k, None, None]
-        bad[k] = corners_overlap(np.where(ck, exact_c[ik], grown_c[ik]), np.where(ck, exact_c[jk], grown_c[jk]),
-                                 yaw_all[ik], yaw_all[jk])  # fmt: skip
-        hit = np.zeros(n, dtype=bool)
-        hit[i[bad & ~both]] = True  # a moved vehicle against one that is not moved: the moved one waits
-        ib, jb = i[bad & both], j[bad & both]
-        ahead_of_i = ((xy_all[jb] - xy_all[ib]) * heading[ib]).sum(1)  # [N'] m, j in front of i
-        ahead_of_j = ((xy_all[ib] - xy_all[jb]) * heading[jb]).sum(1)
-        hit[ib[ahead_of_i >= ahead_of_j]] = True
-        hit[jb[ahead_of_j >= ahead_of_i]] = True
-        hit &= level < len(parts) - 1
+        ak, bk, ck = a[k], b[k], close[k, None, None]
+        bad[k] = corners_overlap(np.where(ck, exact_c[ak], grown_c[ak]), np.where(ck, exact_c[bk], grown_c[bk]),
+                                 yaw_u[ak], yaw_u[bk])  # fmt: skip
+        hit = np.zeros(len(u), dtype=bool)  # [U]
+        hit[a[bad & ~both]] = True  # a moved vehicle against one that is not moved: the moved one waits
+        ab, bb = a[bad & both], b[bad & both]
+        ahead_of_a = ((xy_u[bb] - xy_u[ab]) * heading[ab]).sum(1)  # [N'] m, b in front of a
+        ahead_of_b = ((xy_u[ab] - xy_u[bb]) * heading[bb]).sum(1)
+        hit[ab[ahead_of_a >= ahead_of_b]] = True
+        hit[bb[ahead_of_b >= ahead_of_a]] = True
+        hit[len(mu) :] = False
+        hit[: len(mu)] &= level[mu] < len(parts) - 1
         if not hit.any():
             break
-        level[hit] += 1
-        xy_all[:n][hit] = xy_now[hit] + parts[level[hit]][:, None] * (target[hit] - xy_now[hit])
-        grown_c[:n][hit] = box_corners(xy_all[:n][hit], yaw[hit], grown_all[:n][hit])
-        exact_c[:n][hit] = box_corners(xy_all[:n][hit], yaw[hit], size[hit])
-        moved = np.zeros(len(xy0), dtype=bool)
-        moved[:n] = hit
-        dirty = moved[i] | moved[j]
+        rows = mu[hit[: len(mu)]]  # rows of xy_now that wait a little more
+        level[rows] += 1
+        xy_u[hit] = xy_now[rows] + parts[level[rows]][:, None] * (target[rows] - xy_now[rows])
+        grown_c[hit] = grown_off[hit] + xy_u[hit][:, None, :]
+        exact_c[hit] = exact_off[hit] + xy_u[hit][:, None, :]
+        dirty = hit[a] | hit[b]
+    xy_all[mu] = xy_u[: len(mu)]
     return xy_all[:n].copy(), level > 0

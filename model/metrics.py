@@ -39,6 +39,7 @@ __all__ = [
     "heading_mmd",
     "position_mmd",
     "box_corners",
+    "box_offsets",
     "box_overlaps",
     "collided_agents",
     "DrivableArea",
@@ -282,20 +283,19 @@ def box_corners(xy, yaw, size) -> np.ndarray:
     Returns:
         [A, 4, 2] m, counter-clockwise: front-right, front-left, rear-left, rear-right.
     """
-    xy = _np(xy, np.float64).reshape(-1, 2)
+    return box_offsets(yaw, size) + _np(xy, np.float64).reshape(-1, 2)[:, None, :]
+
+
+def box_offsets(yaw, size) -> np.ndarray:
+    """Corners of oriented boxes relative to their centres: yaw [A] rad, size [A, 2] (length, width) m
+    -> [A, 4, 2] m, in `box_corners`' order (a box moved without turning: offsets + new centre)."""
     yaw = _np(yaw, np.float64).reshape(-1)
     half = 0.5 * _np(size, np.float64).reshape(-1, 2)
     c, s = np.cos(yaw), np.sin(yaw)
     local = _CORNER_SIGNS[None] * half[:, None, :]  # [A, 4, 2] box frame
     x = local[..., 0] * c[:, None] - local[..., 1] * s[:, None]
     y = local[..., 0] * s[:, None] + local[..., 1] * c[:, None]
-    return np.stack([x, y], -1) + xy[:, None, :]
-
-
-def _box_axes(yaw: np.ndarray) -> np.ndarray:
-    """[N] yaw -> [N, 2, 2] unit axes (heading, left normal)."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.stack([np.stack([c, s], -1), np.stack([-s, c], -1)], 1)
+    return np.stack([x, y], -1)
 
 
 def _sat_penetration(ci, cj, yi, yj) -> np.ndarray:
@@ -305,9 +305,13 @@ def _sat_penetration(ci, cj, yi, yj) -> np.ndarray:
         [N] the smallest interval overlap over the 4 edge normals (m): > 0 the boxes overlap and this
         is the penetration depth (minimum translation distance); <= 0 they are separated.
     """
-    axes = np.concatenate([_box_axes(yi), _box_axes(yj)], 1)  # [N, 4, 2]
-    pi = np.einsum("nkd,ncd->nkc", axes, ci)  # [N, 4 axes, 4 corners]
-    pj = np.einsum("nkd,ncd->nkc", axes, cj)
+    c, s = np.cos(yi), np.sin(yi)
+    cj_, sj = np.cos(yj), np.sin(yj)
+    # the 4 axes (heading and left normal of each box), x and y components [N, 4]
+    ax = np.stack([c, -s, cj_, -sj], 1)
+    ay = np.stack([s, c, sj, cj_], 1)
+    pi = ax[:, :, None] * ci[:, None, :, 0] + ay[:, :, None] * ci[:, None, :, 1]  # [N, 4 axes, 4 corners]
+    pj = ax[:, :, None] * cj[:, None, :, 0] + ay[:, :, None] * cj[:, None, :, 1]
     overlap = np.minimum(pi.max(-1), pj.max(-1)) - np.maximum(pi.min(-1), pj.min(-1))  # [N, 4]
     return overlap.min(-1)
 

@@ -164,3 +164,51 @@ def test_signal_at_lane_end_from_the_frame_agrees_with_sumos_next_tls(grid_cfg, 
                 assert tls[0][2] == pytest.approx(info.length - api.vehicle.getLanePosition(vid), abs=1e-6)
                 checked += 1
     assert checked > 1000
+
+
+def test_the_short_leader_search_finds_every_binding_leader_or_leaves_it_to_sumos_junction_speed(tmp_path):
+    """`read_surroundings` asks SUMO for a leader only as far as one could slow the vehicle (a shorter
+    search is cheaper). Over 200 steps of a busy grid driven by the model, wherever SUMO's search over
+    max(30 m, 6 s) finds a leader near enough to bind, the short search reports the same leader at the
+    same gap (including leaders whose back is still on the vehicle's lane while their front is on the
+    junction), or the leader is a vehicle wholly on the junction, which SUMO's search reports as a
+    foe with a gap shorter than its distance: then SUMO's own driver's speed, which weighs it, was
+    read for the vehicle (the junction clamp of `guard_speed`)."""
+    from bridge.actuate import Actuator
+    from bridge.bench import BenchCase, build_scenario
+    from bridge.config import RunConfig
+    from bridge.loop import Loop
+
+    scenario = build_scenario(BenchCase(300, grid=6), cache=tmp_path)  # 300 vehicles inserted at once
+    seen = {"binding": 0, "same": 0, "beyond_lane": 0, "junction_foe": 0}
+
+    def check(k, obs, frame, learned):
+        api, t, slot, ids = obs.api, obs.table, frame.slot, list(frame.ids)
+        if not ids:
+            return np.zeros(0, dtype=bool)
+        loc = Actuator(api).locate(ids, Loop._traci_errors())
+        top = np.minimum(t.max_speed[slot], frame.speed + t.accel[slot] * 0.1)
+        env = safety.read_surroundings(api, ids, dict(zip(ids, frame.speed.tolist())), frame.speed, t.decel[slot],
+                                       loc.to_end, top, t.tau[slot], min_gap=t.min_gap[slot],
+                                       longest=float(t.length[slot].max()))  # fmt: skip
+        bind = safety.stopping_gap(top + safety.TOLERANCE_MPS, t.decel[slot], t.tau[slot])
+        for i, vid in enumerate(ids):
+            far = api.vehicle.getLeader(vid, max(30.0, 6.0 * float(frame.speed[i])))
+            if not (far and far[0] and far[1] < bind[i]):
+                continue
+            seen["binding"] += 1
+            leader_lane = api.vehicle.getLaneID(far[0])
+            if env.leader_gap[i] == far[1]:
+                assert env.leader_speed[i] == api.vehicle.getSpeed(far[0])
+                seen["same"] += 1
+                seen["beyond_lane"] += leader_lane != api.vehicle.getLaneID(vid)
+            else:  # missed: only a foe wholly on the junction (no part of it left on a lane behind)
+                whole = api.vehicle.getLanePosition(far[0]) >= api.vehicle.getLength(far[0])
+                assert leader_lane.startswith(":") and whole and np.isfinite(env.sumo_speed[i]), (k, vid, far, leader_lane)
+                seen["junction_foe"] += 1
+        return np.zeros(frame.num_vehicles, dtype=bool)
+
+    cfg = RunConfig(scenario=str(scenario), steps=200, replan_every=5, out=str(tmp_path / "run"), fcd=False,
+                    progress=False, monitor=False, threads=1)  # fmt: skip
+    Loop(cfg, tap=check).run()
+    assert seen["binding"] > 1000 and seen["beyond_lane"] > 10 and seen["same"] > 0.95 * seen["binding"], seen
