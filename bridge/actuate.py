@@ -99,17 +99,24 @@ class LanePlan:
     """The lane decision of every located vehicle (arrays [n]).
 
     Attributes:
-        hint_edge / hint_lane: the lane hint for `moveToXY` ("" / -1 on a junction: the route decides).
+        hint_edge(j) / hint_lane: the lane hint for `moveToXY` ("" / -1 on a junction: the route decides).
+        normal: on a normal lane (not a junction's internal lane, not off lane).
+        lanes: each vehicle's LaneInfo (as `Located.lanes`).
         required: the current lane does not continue the route, so a change is needed.
         release: near the end of its route: hand it to SUMO for good, so it can arrive.
         along: the move can be written as a speed command (see the module docstring).
     """
 
-    hint_edge: list[str]
     hint_lane: np.ndarray
     required: np.ndarray
     release: np.ndarray
     along: np.ndarray
+    normal: np.ndarray
+    lanes: list[LaneInfo | None]
+
+    def hint_edge(self, j: int) -> str:
+        """The edge of vehicle j's lane hint ("" on a junction)."""
+        return self.lanes[j].edge if self.normal[j] else ""
 
 
 class Actuator:
@@ -262,14 +269,13 @@ class Actuator:
             required[j] = lane_l[j] not in ok
             if end and want_l[j] not in ok:
                 want[j] = min(ok, key=lambda i, w=want_l[j]: abs(i - w))
-        hint_edge = [info.edge if is_normal else "" for info, is_normal in zip(loc.lanes, normal.tolist())]
         # the plan a second ahead shows a lane change in progress, as long as that second is spent on
         # this lane (further on, the lateral offset is the turn at the junction, which SUMO's internal
         # lane already drives)
         stays = to_end > speed * AHEAD_S + AHEAD_MARGIN_M
         drift = np.maximum(np.abs(offset), np.where(stays, np.abs(loc.lat + lateral_ahead), 0.0))  # [n] m
         along = on_lane & (internal | ((want == lane) & (drift < ALONG_LAT_M))) & self.euler
-        return LanePlan(hint_edge, want, required, release, along)
+        return LanePlan(want, required, release, along, normal, loc.lanes)
 
     def lane_change_safe(self, vid: str, direction: int) -> bool:
         """SUMO's own safety check of a change by one lane to the left (+) or right (-)."""

@@ -362,12 +362,13 @@ class Loop:
         no_lane = loc.present & ~loc.on_lane
         self._hand_back_rows(act, taken, frame, fr[no_lane], "no_lane")
         target = to_net(plan.xy[pr, age], self.map.origin)  # [n, 2] box centre, net coordinates
-        d = target - frame.xy[fr]  # [n, 2]
+        xy = frame.xy[fr]  # [n, 2] box centre now
+        d = target - xy  # [n, 2]
         yaw = frame.yaw[fr]  # [n] current heading
         lateral = -np.sin(yaw) * d[:, 0] + np.cos(yaw) * d[:, 1]  # [n] m, left positive
         # the plan LOOKAHEAD_STEPS ahead decides whether the vehicle is leaving its lane's centre line
         # (a lane change in progress is placed step by step; a single step's drift is too small to see)
-        ahead = to_net(plan.xy[pr, min(age + LOOKAHEAD_STEPS, plan.xy.shape[1] - 1)], self.map.origin) - frame.xy[fr]
+        ahead = to_net(plan.xy[pr, min(age + LOOKAHEAD_STEPS, plan.xy.shape[1] - 1)], self.map.origin) - xy
         lateral_ahead = -np.sin(yaw) * ahead[:, 0] + np.cos(yaw) * ahead[:, 1]  # [n] m, left positive
         lanes = act.plan_lanes(vids, loc, lateral, lateral_ahead, frame.speed[fr])
         for j in np.flatnonzero(lanes.release & loc.present):
@@ -391,7 +392,7 @@ class Loop:
         sel = np.flatnonzero(keep)
         if not len(sel):
             return nothing
-        fr, pr, target, yaw = fr[sel], pr[sel], target[sel], yaw[sel]
+        fr, pr, target, yaw, xy = fr[sel], pr[sel], target[sel], yaw[sel], xy[sel]
         ids = [vids[j] for j in sel.tolist()]
         speed = plan.speed[pr, age].astype(np.float64)  # [n]
         # The box is turned by the vehicle's current heading, not the plan's: the plan's heading of a
@@ -401,17 +402,18 @@ class Loop:
         slot = frame.slot[fr]
         if self.cfg.safety:
             speed_of = dict(zip(frame.ids, frame.speed.tolist()))
-            top = np.minimum(table.max_speed[slot], frame.speed[fr] + table.accel[slot] * self.dt)  # [n] m/s
+            speed_now = frame.speed[fr]  # [n] m/s
+            top = np.minimum(table.max_speed[slot], speed_now + table.accel[slot] * self.dt)  # [n] m/s
             env = safety.read_surroundings(
-                api, ids, speed_of, frame.speed[fr], table.decel[slot], loc.to_end[sel], top, table.tau[slot],
+                api, ids, speed_of, speed_now, table.decel[slot], loc.to_end[sel], top, table.tau[slot],
                 lambda rows: self._signals_at_end(act, frame, [ids[r] for r in rows.tolist()], loc, sel[rows]),
                 table.min_gap[slot], float(table.length[frame.slot].max()),
             )  # fmt: skip
             speed, cause = safety.guard_speed(
-                frame.speed[fr], speed, env, self.dt, accel=table.accel[slot], decel=table.decel[slot],
+                speed_now, speed, env, self.dt, accel=table.accel[slot], decel=table.decel[slot],
                 emergency_decel=table.emergency_decel[slot], max_speed=table.max_speed[slot], tau=table.tau[slot],
             )  # fmt: skip
-            target, backwards = safety.clamp_advance(frame.xy[fr], target, speed, self.dt, yaw)
+            target, backwards = safety.clamp_advance(xy, target, speed, self.dt, yaw)
             ev.add("intervention", "reverse", t_s, _where(ids, backwards), frame.xy[fr[backwards]])
             for code in np.unique(cause[cause != safety.OK]):
                 hit = cause == code
@@ -424,31 +426,32 @@ class Loop:
             # (no hint, on a junction: the route decides)
             placed = ~along[sel] & (hint_lane[sel] >= 0)
             target, held, off = safety.keep_clear_placed(
-                frame.xy[fr], target, yaw, size[slot], frame.xy[others], frame.yaw[others], size[frame.slot[others]],
+                xy, target, yaw, size[slot], frame.xy[others], frame.yaw[others], size[frame.slot[others]],
                 placed, (hint_lane[sel] - cur_lane[sel]) * loc.width[sel] - loc.lat[sel], -loc.lat[sel],
                 hint_lane[sel] != cur_lane[sel],
             )  # fmt: skip
             hint_lane[sel[off]] = cur_lane[sel[off]]
             ev.add("intervention", "lane_change_blocked", t_s, _where(ids, off), frame.xy[fr[off]])
-            speed = np.where(held, np.minimum(speed, np.linalg.norm(target - frame.xy[fr], axis=1) / self.dt), speed)
+            speed = np.where(held, np.minimum(speed, np.linalg.norm(target - xy, axis=1) / self.dt), speed)
             ev.add("intervention", "box_overlap", t_s, _where(ids, held), frame.xy[fr[held]])
         # a speed command advances the vehicle along its lane by the target's component along its heading
-        advance = np.maximum(((target - frame.xy[fr]) * np.stack([np.cos(yaw), np.sin(yaw)], -1)).sum(1), 0.0) / self.dt
-        front = centre_to_front(target, yaw, table.length[slot]).tolist()  # [n, 2]
+        advance = np.maximum(((target - xy) * np.stack([np.cos(yaw), np.sin(yaw)], -1)).sum(1), 0.0) / self.dt
         along_sel = along[sel]
         rows = np.flatnonzero(along_sel).tolist()
         failed = act.advance_all([ids[j] for j in rows], advance[along_sel].tolist(), errors)
         failed = [rows[j] for j in failed]
-        for j in np.flatnonzero(~along_sel).tolist():
+        xy_moves = np.flatnonzero(~along_sel)  # [n_xy] the moves written with moveToXY
+        front = centre_to_front(target[xy_moves], yaw[xy_moves], table.length[slot[xy_moves]]).tolist()  # [n_xy, 2]
+        for j, front_xy in zip(xy_moves.tolist(), front):
             try:
-                act.move(ids[j], lanes.hint_edge[sel[j]], int(hint_lane[sel[j]]), front[j], float(speed[j]))
+                act.move(ids[j], lanes.hint_edge(sel[j]), int(hint_lane[sel[j]]), front_xy, float(speed[j]))
             except errors:
                 failed.append(j)
         for j in failed:
             self._hand_back(act, taken, ids[j])
         moved = np.ones(len(sel), dtype=bool)
         moved[failed] = False
-        moved_ids = _where(ids, moved)
+        moved_ids = _where(ids, moved) if failed else ids
         st.learned.update(moved_ids)
         ev.add("handback", "move_failed", t_s, [ids[j] for j in failed], frame.xy[fr[failed]])
         st.learned_vehicle_steps += int(moved.sum())
