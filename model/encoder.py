@@ -104,6 +104,16 @@ def lane_geometry(lane_xy: torch.Tensor, lane_valid: torch.Tensor) -> tuple[torc
     return centroid, direction, piece_valid
 
 
+def _union(idx: torch.Tensor, mask: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The keys some query names, over a batch: idx [B, Q, k] into n keys per scene, mask [B, Q, k] ->
+    their flat indices (scene * n + key) [U], sorted, and idx into that list [B, Q, k] (masked: 0)."""
+    flat = idx + torch.arange(idx.shape[0], device=idx.device)[:, None, None] * n  # [B, Q, k]
+    uniq, inv = torch.unique(flat[mask], return_inverse=True)  # [U], [M]
+    where = torch.zeros_like(flat)  # [B, Q, k]
+    where[mask] = inv
+    return uniq, where
+
+
 def build_neighbours(
     cfg: ModelConfig,
     agent_state: torch.Tensor,  # [B, A, T, 4] re-centred
@@ -114,9 +124,14 @@ def build_neighbours(
     lane_piece_valid: torch.Tensor | None,  # [B, L]
     signal_xy: torch.Tensor | None,  # [B, S, 2]
     signal_valid: torch.Tensor | None,  # [B, S]
-    lane_knn: tuple[torch.Tensor, torch.Tensor] | None = None,  # [B, A, Kl] x2, precomputed nearest lanes
+    lane_knn: tuple[torch.Tensor, ...] | None = None,  # precomputed nearest lanes, see below
+    signal_knn: tuple[torch.Tensor, torch.Tensor] | None = None,  # [B, A, Ks] x2, precomputed nearest signals
 ) -> Neighbours:
-    """Nearest agents, lanes and signals of every agent at the current step, with their geometry."""
+    """Nearest agents, lanes and signals of every agent at the current step, with their geometry.
+
+    `lane_knn`: the nearest lane pieces found already, (idx, mask) [B, A, Kl] x2, or with their
+    centroids and directions gathered too, (idx, mask, xy [B, A, Kl, 2], dir [B, A, Kl, 2]) (then
+    `lane_centroid` and `lane_dir` are not read: a cached map gathers only what the agents need)."""
     xy = agent_state[:, :, -1, :2]  # [B, A, 2]
     yaw = agent_state[:, :, -1, 2]  # [B, A]
     valid = agent_valid[:, :, -1]  # [B, A]
@@ -132,7 +147,10 @@ def build_neighbours(
         z = torch.zeros(*xy.shape[:2], 0, dtype=torch.long, device=xy.device)  # [B, A, 0]
         return z, z.bool(), torch.zeros(*z.shape, a_rel.shape[-1], device=xy.device)
 
-    if lane_centroid is not None:
+    if lane_knn is not None and len(lane_knn) == 4:
+        l_idx, l_mask, near_xy, near_dir = lane_knn
+        l_rel = relative_features(xy, yaw, near_xy, near_dir, s)  # [B, A, Kl, R]
+    elif lane_centroid is not None:
         if lane_knn is None:
             lane_knn = knn_indices(xy, valid, lane_centroid, lane_piece_valid, cfg.k_lanes, cfg.knn_chunk)
         l_idx, l_mask = lane_knn
@@ -140,7 +158,9 @@ def build_neighbours(
     else:
         l_idx, l_mask, l_rel = empty()
     if signal_xy is not None:
-        s_idx, s_mask = knn_indices(xy, valid, signal_xy, signal_valid, cfg.k_signals, cfg.knn_chunk)
+        if signal_knn is None:
+            signal_knn = knn_indices(xy, valid, signal_xy, signal_valid, cfg.k_signals, cfg.knn_chunk)
+        s_idx, s_mask = signal_knn
         s_rel = relative_features(xy, yaw, gather_rows(signal_xy, s_idx), None, s)  # [B, A, Ks, R]
     else:
         s_idx, s_mask, s_rel = empty()
@@ -305,21 +325,25 @@ class MapFormer(nn.Module):
         """Encode only the lane pieces some agent attends to (their union) -> tokens [1, U, D] and
         indices [B, A, Kl] into them (masked slots point at token 0)."""
         b, lanes, p, _ = lane_xy.shape
-        d = self.out.in_features
-        flat = nb.lane_idx + torch.arange(b, device=lane_xy.device)[:, None, None] * lanes  # [B, A, Kl]
-        used = flat[nb.lane_mask]  # [M]
-        if used.numel() == 0:
-            return lane_xy.new_zeros(1, 1, d), torch.zeros_like(flat)
-        uniq, inv = torch.unique(used, return_inverse=True)  # [U], [M]
+        uniq, where = _union(nb.lane_idx, nb.lane_mask, lanes)  # [U], [B, A, Kl]
+        if uniq.numel() == 0:
+            return lane_xy.new_zeros(1, 1, self.out.in_features), where
         tok = self.lanes(
             lane_xy.reshape(b * lanes, p, 2)[uniq],
             lane_valid.reshape(b * lanes, p)[uniq],
             lane_attr.reshape(b * lanes, lane_attr.shape[-1])[uniq],
             centroid.reshape(b * lanes, 2)[uniq],
         )  # [U, D]
-        where = torch.zeros_like(flat)  # [B, A, Kl]
-        where[nb.lane_mask] = inv
         return tok[None], where  # [1, U, D], [B, A, Kl]
+
+    def signal_tokens(self, signal_state: torch.Tensor, nb: Neighbours) -> tuple[torch.Tensor, torch.Tensor]:
+        """Encode only the signals some agent attends to (their union; a network has thousands) ->
+        tokens [1, U, D] and indices [B, A, Ks] into them (masked slots point at token 0)."""
+        b, n, t = signal_state.shape  # [B, S, T]
+        uniq, where = _union(nb.signal_idx, nb.signal_mask, n)  # [U], [B, A, Ks]
+        if uniq.numel() == 0:
+            return torch.zeros(1, 1, self.out.in_features, device=signal_state.device), where
+        return self.signals(signal_state.reshape(1, b * n, t)[:, uniq]), where  # [1, U, D], [B, A, Ks]
 
     def encode_map(self, lane_xy: torch.Tensor, lane_valid: torch.Tensor, lane_attr: torch.Tensor) -> MapEncoding:
         """MapEncoding of one scene's lanes (lane_xy [L, P, 2] scene frame, lane_valid [L, P],
@@ -337,7 +361,8 @@ class MapFormer(nn.Module):
         x: torch.Tensor,  # [B, A, D]
         lane_tok: torch.Tensor | None,  # [1, U, D] (None with lane_kv)
         lane_where: torch.Tensor,  # [B, A, Kl] indices into lane_tok (into the map's lanes with lane_kv)
-        signal_tok: torch.Tensor,  # [B, S, D]
+        signal_tok: torch.Tensor,  # [1, U, D] (`signal_tokens`)
+        signal_where: torch.Tensor,  # [B, A, Ks] indices into signal_tok
         nb: Neighbours,
         lane_kv: tuple[torch.Tensor, ...] | None = None,  # MapEncoding.lane_kv
     ) -> torch.Tensor:
@@ -345,7 +370,7 @@ class MapFormer(nn.Module):
             x = sa(x, x, nb.agent_idx, nb.agent_mask, nb.agent_rel)  # [B, A, D]
             kv = lane_kv[i] if lane_kv is not None else None
             x = la(x, lane_tok, lane_where, nb.lane_mask, nb.lane_rel, kv)  # [B, A, D]
-            x = ga(x, signal_tok, nb.signal_idx, nb.signal_mask, nb.signal_rel)  # [B, A, D]
+            x = ga(x, signal_tok, signal_where, nb.signal_mask, nb.signal_rel)  # [B, A, D]
         return x + self.out(self.out_norm(x))  # [B, A, D]
 
 
@@ -382,10 +407,10 @@ class SceneEncoder(nn.Module):
         if self.agent_former is not None:
             x = self.agent_former(x, nb)  # [B, A, D]
         if self.map_former is not None:
-            sig_tok = self.map_former.signals(signal_state)  # [B, S, D]
+            sig_tok, sig_where = self.map_former.signal_tokens(signal_state, nb)  # [1, U, D], [B, A, Ks]
             if map_enc is not None:  # the map's lane keys and values, encoded once
-                x = self.map_former(x, None, nb.lane_idx, sig_tok, nb, map_enc.lane_kv)  # [B, A, D]
+                x = self.map_former(x, None, nb.lane_idx, sig_tok, sig_where, nb, map_enc.lane_kv)  # [B, A, D]
             else:
                 lane_tok, where = self.map_former.lane_tokens(lane_xy, lane_valid, lane_attr, lane_centroid, nb)
-                x = self.map_former(x, lane_tok, where, sig_tok, nb)  # [B, A, D]
+                x = self.map_former(x, lane_tok, where, sig_tok, sig_where, nb)  # [B, A, D]
         return self.norm(x)  # [B, A, D]

@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -21,6 +22,7 @@ from model.config import ModelConfig, NormStats
 from model.decoder import TrajectoryDecoder
 from model.diffusion import Denoiser, FutureEncoder, NoiseSchedule
 from model.encoder import MapEncoding, Neighbours, SceneEncoder, build_neighbours, lane_geometry
+from model.layers import KeyTree
 from model.scene import FutureTensors, SceneTensors, Trajectories, collate
 
 STILL_M = 1e-3  # a step shorter than this keeps the previous heading (m)
@@ -77,14 +79,19 @@ class TSDiT(nn.Module):
         # MapEncoding per (map_key, lanes, points, device, bf16): used at inference only, dropped
         # whenever the mode or the weights change
         self._map_cache: dict[tuple, MapEncoding] = {}
+        # per (map_key, signals, device): the stop lines [S, 2] and a k-d tree over them (they are
+        # static like the lanes; kept only while a scene's stop lines are these)
+        self._signal_cache: dict[tuple, tuple[torch.Tensor, KeyTree]] = {}
         self.to(cfg.device)
 
     def train(self, mode: bool = True) -> TSDiT:
         self._map_cache.clear()
+        self._signal_cache.clear()
         return super().train(mode)
 
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
         self._map_cache.clear()
+        self._signal_cache.clear()
         return super().load_state_dict(state_dict, strict=strict, assign=assign)
 
     # ---- normalisation statistics ------------------------------------------------------------
@@ -118,6 +125,21 @@ class TSDiT(nn.Module):
             self._map_cache[key] = enc
         return enc
 
+    def signal_tree(self, scene: SceneTensors) -> KeyTree | None:
+        """A k-d tree over a keyed scene's stop lines (scene frame), kept while they stay the same."""
+        if self.map_encoding(scene) is None:
+            return None
+        xy = scene.signal_xy[0]  # [S, 2]
+        key = (scene.map_key, xy.shape[0], str(self.device))
+        kept = self._signal_cache.get(key)
+        if kept is None or not torch.equal(kept[0], xy):
+            valid = scene.signal_valid[0].cpu().numpy()
+            kept = (xy.clone(), KeyTree.build(xy.cpu().numpy().astype(np.float64), valid))
+            while len(self._signal_cache) >= MAP_CACHE_SIZE:
+                self._signal_cache.pop(next(iter(self._signal_cache)))
+            self._signal_cache[key] = kept
+        return kept[1]
+
     def encode(self, scene: SceneTensors) -> Encoded:
         """Re-centre a batched scene, find neighbours once, run the encoder."""
         cfg = self.cfg
@@ -131,12 +153,18 @@ class TSDiT(nn.Module):
         map_enc = self.map_encoding(scene)
         lane_xy = None
         if map_enc is not None:  # a known map: its geometry and lane keys/values are encoded already
-            centroid = (map_enc.centroid - ref[0]).float()[None]  # [1, L, 2] re-centred
-            k_lanes = min(cfg.k_lanes, centroid.shape[1])
-            idx, mask = map_enc.tree.query(cur[0].cpu().numpy(), cur_valid[0].cpu().numpy(), k_lanes)  # [A, Kl] x2
-            lane_knn = (torch.from_numpy(idx)[None].to(self.device), torch.from_numpy(mask)[None].to(self.device))
-            nb = build_neighbours(cfg, state, scene.agent_valid, scene.predicted, centroid, map_enc.direction[None],
-                                  map_enc.valid[None], sig_xy, scene.signal_valid, lane_knn)  # fmt: skip
+            cur_np, valid_np = cur[0].cpu().numpy(), cur_valid[0].cpu().numpy()
+            k_lanes = min(cfg.k_lanes, map_enc.centroid.shape[0])
+            idx, mask = map_enc.tree.query(cur_np, valid_np, k_lanes)  # [A, Kl] x2
+            l_idx = torch.from_numpy(idx).to(self.device)  # [A, Kl]
+            near_xy = (map_enc.centroid[l_idx] - ref[0]).float()[None]  # [1, A, Kl, 2] re-centred
+            lane_knn = (l_idx[None], torch.from_numpy(mask)[None].to(self.device), near_xy, map_enc.direction[l_idx][None])
+            k_sig = min(cfg.k_signals, sig_xy.shape[1])
+            s_idx, s_mask = self.signal_tree(scene).query(cur_np, valid_np, k_sig)  # [A, Ks] x2
+            signal_knn = (torch.from_numpy(s_idx)[None].to(self.device), torch.from_numpy(s_mask)[None].to(self.device))
+            centroid = None  # the encoder reads the map's lanes from map_enc
+            nb = build_neighbours(cfg, state, scene.agent_valid, scene.predicted, None, None, None, sig_xy,
+                                  scene.signal_valid, lane_knn, signal_knn)  # fmt: skip
         elif cfg.use_map_former:
             lane_xy = (scene.lane_xy.to(torch.float64) - ref[:, None, None]).float()  # [B, L, P, 2]
             centroid, direction, piece_valid = lane_geometry(lane_xy, scene.lane_valid)  # [B, L, 2] ...

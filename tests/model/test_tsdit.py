@@ -261,9 +261,10 @@ def test_degenerate_scenes_generate(tiny_model, make_scene, kw):
 
 
 def test_a_keyed_map_is_encoded_once_and_gives_the_same_trajectories(tiny_model, make_scene):
-    """With a map_key, generate() keeps the map's lane encoding and reuses it; the output is that of
-    the uncached path (float rounding aside), for the first call and the ones after."""
-    scene, _ = make_scene(num_agents=8, extra_lanes=20)
+    """With a map_key, generate() keeps the map's lane encoding and the stop lines' k-d tree and
+    reuses them; the output is that of the uncached path (float rounding aside), for the first call
+    and the ones after, and for stop lines that moved under the same key."""
+    scene, _ = make_scene(num_agents=8, extra_lanes=20, num_signals=6)
     keyed = dataclasses.replace(scene, map_key="net-a")
     plain = _gen(tiny_model, scene)
     first = _gen(tiny_model, keyed)
@@ -275,16 +276,19 @@ def test_a_keyed_map_is_encoded_once_and_gives_the_same_trajectories(tiny_model,
     moved = dataclasses.replace(keyed, agent_state=keyed.agent_state + torch.tensor([3.0, -2.0, 0.0, 0.0]))
     torch.testing.assert_close(_gen(tiny_model, moved).xy, _gen(tiny_model, dataclasses.replace(moved, map_key="")).xy,
                                atol=1e-3, rtol=0)  # fmt: skip
-    assert len(tiny_model._map_cache) == 1
+    assert len(tiny_model._map_cache) == 1 and len(tiny_model._signal_cache) == 1
+    shifted = dataclasses.replace(keyed, signal_xy=keyed.signal_xy.flip(0))  # same key, other stop lines
+    torch.testing.assert_close(_gen(tiny_model, shifted).xy, _gen(tiny_model, dataclasses.replace(shifted, map_key="")).xy,
+                               atol=1e-3, rtol=0)  # fmt: skip
 
 
 def test_the_map_cache_is_dropped_when_the_weights_or_the_mode_change(tiny_model, make_scene):
     scene, _ = make_scene(num_agents=4)
     keyed = dataclasses.replace(scene, map_key="net-b")
     _gen(tiny_model, keyed)
-    assert tiny_model._map_cache
+    assert tiny_model._map_cache and tiny_model._signal_cache
     tiny_model.load_state_dict(tiny_model.state_dict())
-    assert not tiny_model._map_cache
+    assert not tiny_model._map_cache and not tiny_model._signal_cache
     _gen(tiny_model, keyed)
     tiny_model.train()
     assert not tiny_model._map_cache
