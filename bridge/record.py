@@ -417,7 +417,7 @@ class _Cutter:
         self.pending.append(_Window(
             step=k, uid=uid[order], state=hist[order], valid=hval[order],
             size=np.stack([t.length[s], t.width[s]], -1).astype(np.float32),
-            agent_type=t.agent_type[s].copy(), signal_state=obs.signal_hist.copy(),
+            agent_type=t.agent_type[s].copy(), signal_state=obs.signal_history(),
             labelled=None if labelled is None else labelled[order],
         ))  # fmt: skip
 
