@@ -49,7 +49,12 @@ LOOKAHEAD_STEPS = round(AHEAD_S / STEP_S)  # plan steps ahead that show a lane c
 
 def _where(ids: list[str], mask: np.ndarray) -> list[str]:
     """The ids [n] where `mask` [n] is set."""
-    return [ids[j] for j in np.flatnonzero(mask).tolist()] if mask.any() else []
+    return _pick(ids, np.flatnonzero(mask).tolist()) if mask.any() else []
+
+
+def _pick(ids, rows: list[int]) -> list[str]:
+    """The ids at `rows` (positions into `ids`)."""
+    return list(map(ids.__getitem__, rows))
 
 
 def write_json_atomic(path: Path, data: dict) -> None:
@@ -347,7 +352,7 @@ class Loop:
         ok = plan.valid[pr, age]
         self._hand_back_rows(act, taken, frame, fr[~ok], "non_finite")
         fr, pr = fr[ok], pr[ok]
-        vids = [frame.ids[i] for i in fr.tolist()]
+        vids = _pick(frame.ids, fr.tolist())
         errors = self._traci_errors()
         for vid in [v for v in vids if v not in taken]:
             try:
@@ -393,7 +398,7 @@ class Loop:
         if not len(sel):
             return nothing
         fr, pr, target, yaw, xy = fr[sel], pr[sel], target[sel], yaw[sel], xy[sel]
-        ids = [vids[j] for j in sel.tolist()]
+        ids = _pick(vids, sel.tolist())
         speed = plan.speed[pr, age].astype(np.float64)  # [n]
         # The box is turned by the vehicle's current heading, not the plan's: the plan's heading of a
         # (nearly) standing vehicle is the direction of a millimetre of noise, and turning the box by it
@@ -438,7 +443,7 @@ class Loop:
         advance = np.maximum(((target - xy) * np.stack([np.cos(yaw), np.sin(yaw)], -1)).sum(1), 0.0) / self.dt
         along_sel = along[sel]
         rows = np.flatnonzero(along_sel).tolist()
-        failed = act.advance_all([ids[j] for j in rows], advance[along_sel].tolist(), errors)
+        failed = act.advance_all(_pick(ids, rows), advance[along_sel].tolist(), errors)
         failed = [rows[j] for j in failed]
         xy_moves = np.flatnonzero(~along_sel)  # [n_xy] the moves written with moveToXY
         front = centre_to_front(target[xy_moves], yaw[xy_moves], table.length[slot[xy_moves]]).tolist()  # [n_xy, 2]
@@ -475,7 +480,7 @@ class Loop:
     def _hand_back_rows(self, act: Actuator, taken: set, frame, rows, cause: str) -> None:
         """Hand the vehicles at frame `rows` back to SUMO for this step and log why."""
         rows = np.asarray(rows, dtype=np.int64)
-        vids = [frame.ids[i] for i in rows]
+        vids = _pick(frame.ids, rows.tolist())
         self.events.add("handback", cause, frame.time_s, vids, frame.xy[rows])
         for vid in vids:
             self._hand_back(act, taken, vid)

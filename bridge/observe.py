@@ -8,6 +8,7 @@ vehicle is first seen. Tensorize is one vectorised pass: no Python loop over veh
 from __future__ import annotations
 
 import dataclasses
+import itertools
 
 import numpy as np
 import torch
@@ -272,10 +273,11 @@ class Observer:
         current = set(ids)
         for gone in [k for k in known if k not in current]:
             table.release(gone)
-        slot = np.fromiter(
-            (known[i] if i in known else table.admit(api, i) for i in ids), dtype=np.int64, count=len(ids)
-        )
-        front = np.array(list(map(v.getPosition, ids)), dtype=np.float64).reshape(-1, 2)  # [A, 2]
+        for vid in [i for i in ids if i not in known]:  # first seen
+            table.admit(api, vid)
+        slot = np.fromiter(map(known.__getitem__, ids), dtype=np.int64, count=len(ids))  # [A]
+        front = np.fromiter(itertools.chain.from_iterable(map(v.getPosition, ids)), np.float64, 2 * len(ids))
+        front = front.reshape(-1, 2)  # [A, 2]
         angle = np.fromiter(map(v.getAngle, ids), dtype=np.float64, count=len(ids))  # [A] deg
         speed = np.fromiter(map(v.getSpeed, ids), dtype=np.float64, count=len(ids))  # [A]
         yaw = sumo_angle_to_yaw(angle)

@@ -105,10 +105,11 @@ def read_surroundings(api, ids: list[str], speed_of: dict[str, float], speed: np
     past_end = to_lane_end - longest < look
     look = np.where(to_lane_end > 0.0, np.where(past_end, np.maximum(look, to_lane_end + LEADER_SLACK_M), look), reach)
     found = list(map(v.getLeader, ids, look.tolist()))  # (leader id, gap) or None / ("", -1)
-    has = np.fromiter((bool(f and f[0]) for f in found), dtype=bool, count=n)
-    hit = np.flatnonzero(has)
-    gap[hit] = [f[1] for f, h in zip(found, has.tolist()) if h]
-    lspeed[hit] = [speed_of.get(f[0], 0.0) for f, h in zip(found, has.tolist()) if h]
+    hit = [i for i, f in enumerate(found) if f and f[0]]  # the vehicles with a leader
+    if hit:
+        leaders = [found[i] for i in hit]
+        gap[hit] = [f[1] for f in leaders]
+        lspeed[hit] = [speed_of.get(f[0], 0.0) for f in leaders]
     near = to_lane_end <= np.maximum(reach, JUNCTION_LOOKAHEAD_M)  # [n] near a junction
     # near a junction, also SUMO's own driver's speed for this vehicle (right of way, foes, links)
     sumo_speed[near] = np.fromiter(map(v.getSpeedWithoutTraCI, [ids[i] for i in np.flatnonzero(near).tolist()]),
