@@ -231,12 +231,54 @@ def run_bench(quick: bool = False, checkpoint: str | None = None, threads: int |
     return result
 
 
+def plot_bench(path: Path, result: dict) -> None:
+    """`path` (PNG): each case's bridge overhead (read, tensorize, write; ms per step) stacked beside
+    SUMO's native step, with their ratio and the whole step's total; and `generate` time against
+    agents."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cases = result["cases"]
+    phases = ("read", "tensorize", "write")
+    colors = dict(zip(phases, ("tab:blue", "tab:cyan", "tab:green")))
+    fig, (ax, ag) = plt.subplots(1, 2, figsize=(12, 4.5), gridspec_kw={"width_ratios": [2.2, 1]})
+    x = np.arange(len(cases))
+    bottom = np.zeros(len(cases))
+    for ph in phases:
+        v = np.array([c["learned_ms"][ph] for c in cases])
+        ax.bar(x - 0.2, v, 0.4, bottom=bottom, color=colors[ph], label=ph)
+        bottom += v
+    ax.bar(x + 0.2, [c["native_ms"] for c in cases], 0.4, color="black", label="native SUMO step")
+    for xi, c in zip(x, cases):
+        ax.text(xi - 0.2, bottom[xi], f"{c['overhead_vs_native']:.2f}x\ntotal {c['learned_ms']['total']:.0f}",
+                ha="center", va="bottom", fontsize=7)  # fmt: skip
+    ax.set_xticks(x, [f"{c['vehicles']} veh\n{c['grid']}x{c['grid']}, every {c['replan_every']}"
+                      f"{'' if c['safety'] else chr(10) + 'no safety'}" for c in cases], fontsize=7)  # fmt: skip
+    ax.set_ylabel("ms per step (median)")
+    ax.set_ylim(0, 1.2 * max(float(bottom.max()), max(c["native_ms"] for c in cases)))
+    ax.set_title("bridge overhead against SUMO's own step (label: ratio, whole step's total ms)", fontsize=9)
+    ax.legend(fontsize=7, ncol=2)
+    gen = result["generate"]
+    ag.plot([g["agents"] for g in gen], [g["ms"] for g in gen], "o-", label="keyed map (the bridge's path)")
+    ag.plot([g["agents"] for g in gen], [g["ms_uncached"] for g in gen], "s--", label="no map key")
+    ag.set_xlabel("agents")
+    ag.set_ylabel("generate, ms")
+    steps = gen[0]["sampling_steps"] if gen else "?"
+    ag.set_title(f"generate(), tsdit-s, {steps} sampling steps", fontsize=9)
+    ag.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def register(sub) -> None:
     p = sub.add_parser("bench", help="time every phase of the loop against native SUMO (JSON)")
     p.add_argument("--quick", action="store_true", help="small cases, under a minute")
     p.add_argument("--checkpoint", help="model checkpoint (default: the bundled one)")
     p.add_argument("--threads", type=int, help="torch threads")
-    p.add_argument("--out", help="also write the JSON here")
+    p.add_argument("--out", help="also write the JSON here (and a plot beside it, .png)")
     p.set_defaults(func=_cmd)
 
 
@@ -244,8 +286,10 @@ def _cmd(args) -> int:
     result = run_bench(args.quick, args.checkpoint, args.threads)
     text = json.dumps(result, indent=2)
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(text + "\n")
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text + "\n")
+        plot_bench(out.with_suffix(".png"), result)
     sys.stdout.write(text + "\n")
     return 0
 

@@ -1,0 +1,24 @@
+import json
+
+from bridge import bench
+
+STABLE_CASE_KEYS = {"vehicles", "lanes", "replan_every", "native_ms", "learned_ms", "realtime_factor", "rss_mb"}
+PHASES = {"read", "tensorize", "infer", "write", "sumo", "total"}
+
+
+def test_the_bench_reports_every_phase_under_its_stable_keys_and_plots_them(tmp_path, monkeypatch):
+    """A small real case (SUMO's tools build the grid, the bundled checkpoint drives): the JSON has the
+    keys that commits are compared by, every phase of the loop, and the plot is written beside it."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))  # the scenario is built here
+    result = bench.run_bench(quick=True, cases=[bench.BenchCase(60, grid=6)])
+    out = tmp_path / "bench.json"
+    out.write_text(json.dumps(result))
+    bench.plot_bench(out.with_suffix(".png"), result)
+    (case,) = result["cases"]
+    assert STABLE_CASE_KEYS <= case.keys() and set(case["learned_ms"]) == PHASES
+    assert case["vehicles"] > 20 and case["native_ms"] > 0 and case["learned_ms"]["infer"] > 0
+    assert case["learned_ms"]["total"] >= case["learned_ms"]["infer"]
+    assert [g["agents"] for g in result["generate"]] == [100, 500]
+    assert all(g["sampling_steps"] == result["model"]["sampling_steps"] and g["ms"] > 0 for g in result["generate"])
+    assert {"agents", "world_ms", "agent_ms", "speedup"} <= result["world_vs_agent_centric"].keys()
+    assert out.with_suffix(".png").stat().st_size > 10_000
