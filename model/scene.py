@@ -170,6 +170,14 @@ class SceneTensors:
             raise ValueError("predicted: a predicted agent must be valid at the current step")
         return self
 
+    def as_batch(self) -> SceneTensors:
+        """This unbatched scene as a batch of one: views with a leading axis of 1, no copy (`collate`
+        would copy every lane of the network, ~2 ms for a 32x32 grid's 67k lane pieces)."""
+        return dataclasses.replace(
+            self,
+            **{f.name: getattr(self, f.name)[None] for f in dataclasses.fields(self) if f.name not in _NOT_TENSORS},
+        )
+
     def to(self, device: torch.device | str) -> SceneTensors:
         """A copy with every tensor on `device` (origin stays float64)."""
         return dataclasses.replace(

@@ -23,7 +23,7 @@ from model.decoder import TrajectoryDecoder
 from model.diffusion import Denoiser, FutureEncoder, NoiseSchedule
 from model.encoder import MapEncoding, Neighbours, SceneEncoder, build_neighbours, lane_geometry
 from model.layers import KeyTree
-from model.scene import FutureTensors, SceneTensors, Trajectories, collate
+from model.scene import FutureTensors, SceneTensors, Trajectories
 
 STILL_M = 1e-3  # a step shorter than this keeps the previous heading (m)
 NOISE_BLOCK = 256  # agents per block of start noise (see agent_noise)
@@ -329,7 +329,7 @@ class TSDiT(nn.Module):
                 raise ValueError("generate: expected one scene (unbatched, or a batch of one)")
             batch = scene
         else:
-            batch = collate([scene])
+            batch = scene.as_batch()
         batch = batch.to(self.device)
         cfg, k = self.cfg, num_samples
         use_bf16 = cfg.bf16_inference and self.device.type == "cpu"
