@@ -252,10 +252,9 @@ class Loop:
             # moves SUMO placed far from their target (silent snapping) are hand-backs
             if last_ids:
                 idx = dict(zip(ids, range(len(ids))))
-                gone = teleported.keys()
                 rows = np.fromiter(map(idx.get, last_ids, itertools.repeat(-1)), np.int64, len(last_ids))
-                if gone:
-                    rows[[j for j, v in enumerate(last_ids) if v in gone]] = -1
+                if teleported:  # not judged: SUMO's for now
+                    rows[[j for j, v in enumerate(last_ids) if v in teleported]] = -1
                 here = rows >= 0
                 err = np.linalg.norm(frame.xy[rows[here]] - last_xy[here], axis=1)
                 self._hand_back_rows(act, taken, frame, rows[here][err > cfg.snap_tolerance_m], "snapped")
@@ -412,7 +411,7 @@ class Loop:
             env = safety.read_surroundings(
                 api, ids, speed_of, speed_now, table.decel[slot], loc.to_end[sel], top, table.tau[slot],
                 lambda rows: self._signals_at_end(act, frame, [ids[r] for r in rows.tolist()], loc, sel[rows]),
-                table.min_gap[slot], float(table.length[frame.slot].max()),
+                min_gap=table.min_gap[slot], longest=float(table.length[frame.slot].max()),
             )  # fmt: skip
             speed, cause = safety.guard_speed(
                 speed_now, speed, env, self.dt, accel=table.accel[slot], decel=table.decel[slot],

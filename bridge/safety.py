@@ -73,8 +73,8 @@ class Surroundings:
 
 def read_surroundings(api, ids: list[str], speed_of: dict[str, float], speed: np.ndarray,
                       decel: np.ndarray, to_lane_end: np.ndarray, top_speed: np.ndarray, tau: np.ndarray,
-                      signal_at_end: Callable[[np.ndarray], list[str]] | None = None,
-                      min_gap: np.ndarray | float = 0.0, longest: float = 0.0) -> Surroundings:  # fmt: skip
+                      signal_at_end: Callable[[np.ndarray], list[str]] | None = None, *,
+                      min_gap: np.ndarray, longest: float) -> Surroundings:  # fmt: skip
     """One getLeader per vehicle, looking as far as a leader could slow it; SUMO's junction speed for
     those near the end of their lane; the junction's foes and signal for those that could reach its
     stop line too fast to stop.
