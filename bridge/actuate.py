@@ -218,7 +218,7 @@ class Actuator:
                 except errors:
                     present[j] = False
         row_of = self._lane_row
-        for lane in {lane for lane in lane_ids if lane not in row_of}:  # lanes met for the first time
+        for lane in dict.fromkeys(lane for lane in lane_ids if lane not in row_of):  # met for the first time, in order
             self._add_row(lane)
         rows = np.fromiter(map(row_of.__getitem__, lane_ids), np.int64, n)
         rows[~present] = 0

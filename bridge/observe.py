@@ -124,35 +124,6 @@ class SignalLayout:
         return signal_chars_to_state(chars)[self.char_index], chars
 
 
-class SignalReader:
-    """Reads the traffic lights' states step by step, asking SUMO only for the lights whose logic may
-    have switched since the last read: a light's state changes only when its program switches, at
-    the time `getNextSwitch` names (static, actuated and SUMO's other programs alike; a light that is
-    due is read again every step until its next switch lies ahead). On a 32x32 grid (1,020 lights)
-    one getter per light and step cost ~0.5 ms."""
-
-    def __init__(self, layout: SignalLayout, dt: float):
-        self.layout = layout
-        self.dt = dt
-        self._chars = [""] * len(layout.tls_ids)  # each light's last state string
-        self._next = np.full(len(layout.tls_ids), -np.inf)  # [n_tls] s, when each light switches next
-        self._state = np.zeros(layout.num_signals, dtype=np.int64)  # [S] (replaced, never written into)
-        self._joined = ""
-
-    def read(self, api, now: float) -> tuple[np.ndarray, str]:
-        """SignalState [S] of every link at simulation time `now` and the concatenated state strings
-        (as `SignalLayout.state`)."""
-        due = np.flatnonzero(self._next <= now + 0.5 * self.dt)
-        if len(due):
-            tl, tls_ids = api.trafficlight, self.layout.tls_ids
-            for i in due.tolist():
-                self._chars[i] = tl.getRedYellowGreenState(tls_ids[i])
-                self._next[i] = tl.getNextSwitch(tls_ids[i])
-            self._joined = "".join(self._chars)
-            self._state = signal_chars_to_state(self._joined)[self.layout.char_index]
-        return self._state, self._joined
-
-
 class VehicleTable:
     """Per-vehicle rows: static properties and the history ring buffer, reused as vehicles come and go.
 
@@ -252,7 +223,6 @@ class Observer:
         self.dt = dt
         self.table = VehicleTable(t_history, map_.origin)
         self.signals = SignalLayout.read(api, map_)
-        self._signal_reader = SignalReader(self.signals, dt)
         self._signal_ring = np.zeros((self.signals.num_signals, t_history), dtype=np.int64)  # [S, T_h] ring
         self._signal_head = -1  # ring column of the current step
         self._map_torch = {
@@ -284,7 +254,9 @@ class Observer:
         xy = front_to_centre(front, yaw, table.length[slot])
         table.push(slot, xy, yaw, speed)
         now = api.simulation.getTime()
-        state, chars = self._signal_reader.read(api, now)
+        # every light, every step: a program can also change off its own schedule (a WAUT, a TraCI
+        # client, sumo-gui, rail signals), which `getNextSwitch` does not announce
+        state, chars = self.signals.state(api)
         self._signal_head = (self._signal_head + 1) % self._signal_ring.shape[1]
         self._signal_ring[:, self._signal_head] = state
         return Frame(now, ids, slot, xy, yaw, speed, state, chars)
