@@ -93,6 +93,11 @@ class Located:
         return Located(present, lanes, pos, lat, route_index, route_len, lane_index, on_lane, internal, to_end,
                        width, count)  # fmt: skip
 
+    def subset(self, idx: np.ndarray) -> Located:
+        """The rows `idx` [m] (positions into these arrays)."""
+        arrays = {f.name: getattr(self, f.name)[idx] for f in dataclasses.fields(self) if f.name != "lanes"}
+        return Located(lanes=list(map(self.lanes.__getitem__, idx.tolist())), **arrays)
+
 
 @dataclasses.dataclass(frozen=True)
 class LanePlan:

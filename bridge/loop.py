@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from bridge import safety
-from bridge.actuate import AHEAD_S, ALONG_LAT_M, Actuator
+from bridge.actuate import AHEAD_S, ALONG_LAT_M, Actuator, Located
 from bridge.config import RunConfig
 from bridge.convert import centre_to_front, to_net
 from bridge.errors import InputError, SimulationError
@@ -55,6 +55,33 @@ def _where(ids: list[str], mask: np.ndarray) -> list[str]:
 def _pick(ids, rows: list[int]) -> list[str]:
     """The ids at `rows` (positions into `ids`)."""
     return list(map(ids.__getitem__, rows))
+
+
+def _plan_rows(plan_of: dict[str, int], ids) -> np.ndarray:
+    """Each vehicle's row in the plan [A] (-1: none)."""
+    return np.fromiter(map(plan_of.get, ids, itertools.repeat(-1)), np.int64, len(ids))
+
+
+@dataclasses.dataclass(frozen=True)
+class _Survey:
+    """What the write needs of SUMO for the vehicles it may move this step, read before the model
+    runs: its forward pass evicts SUMO's data from the caches, and none of this depends on the plan
+    (measured at 500 vehicles: the first SUMO calls after a forward pass took 1.7x as long).
+
+    Attributes:
+        rows: [m] frame rows of the vehicles surveyed (taken by the bridge).
+        vids: [m] their ids.
+        pos_of: [A] i64, each frame row's position in `rows` (-1: not surveyed).
+        loc: where they are (`Located` [m]).
+        env: what lies ahead of them (`Surroundings` [m]; `nothing` where gone or off lane); None
+            without the safety layer.
+    """
+
+    rows: np.ndarray
+    vids: list[str]
+    pos_of: np.ndarray
+    loc: Located
+    env: safety.Surroundings | None
 
 
 def write_json_atomic(path: Path, data: dict) -> None:
@@ -283,7 +310,14 @@ class Loop:
                 t_mon = time.perf_counter()
                 self.monitor.update(frame, table.length[frame.slot], table.width[frame.slot], learned_now)
                 st.monitor_s += time.perf_counter() - t_mon
-            if self.policy.drives and k % cfg.replan_every == 0 and learned_now.any():
+            replan = self.policy.drives and k % cfg.replan_every == 0 and learned_now.any()
+            survey = None
+            if replan or (plan is not None and plan_of):
+                t_survey = time.perf_counter()
+                moving = learned_now if replan else learned_now & (_plan_rows(plan_of, ids) >= 0)  # [A]
+                survey = self._survey(act, api, frame, np.flatnonzero(moving), taken)
+                st.phase_s["read"] += time.perf_counter() - t_survey
+            if replan:
                 t = time.perf_counter()
                 scene = obs.scene(frame, learned_now)
                 t2 = time.perf_counter()
@@ -301,7 +335,8 @@ class Loop:
             t_write = time.perf_counter()
             last_ids, last_xy = [], last_xy[:0]
             if plan is not None and plan_of:
-                last_ids, last_xy = self._write(act, api, frame, plan, plan_of, k - plan_step, learned_now, taken, finished)
+                last_ids, last_xy = self._write(act, frame, plan, plan_of, k - plan_step, learned_now, taken, finished,
+                                                survey)  # fmt: skip
             t_step = time.perf_counter()
             st.phase_s["write"] += t_step - t_write
 
@@ -333,7 +368,40 @@ class Loop:
                 break
         bar.close()
 
-    def _write(self, act, api, frame, plan, plan_of, age, learned_now, taken, finished) -> tuple[list[str], np.ndarray]:
+    def _survey(self, act: Actuator, api, frame, rows: np.ndarray, taken: set) -> _Survey:
+        """Take the vehicles at frame `rows` [m], locate them and, with the safety layer, read what lies
+        ahead of them (see `_Survey`)."""
+        vids = _pick(frame.ids, rows.tolist())
+        errors = self._traci_errors()
+        for vid in [v for v in vids if v not in taken]:
+            try:
+                act.take(vid)
+                taken.add(vid)
+            except errors:
+                pass  # removed since the read: located as absent below
+        loc = act.locate(vids, errors)
+        pos_of = np.full(frame.num_vehicles, -1, dtype=np.int64)
+        pos_of[rows] = np.arange(len(rows))
+        env = None
+        if self.cfg.safety:
+            env = safety.Surroundings.nothing(len(rows))
+            on = np.flatnonzero(loc.present & loc.on_lane)  # [m'] positions in rows
+            if len(on):
+                table, fr = self.table, rows[on]
+                slot, ids, speed_now = frame.slot[fr], _pick(vids, on.tolist()), frame.speed[fr]
+                top = np.minimum(table.max_speed[slot], speed_now + table.accel[slot] * self.dt)  # [m'] m/s
+                got = safety.read_surroundings(
+                    api, ids, dict(zip(frame.ids, frame.speed.tolist())), speed_now, table.decel[slot],
+                    loc.to_end[on], top, table.tau[slot],
+                    lambda r: self._signals_at_end(act, frame, [ids[i] for i in r.tolist()], loc, on[r]),
+                    min_gap=table.min_gap[slot], longest=float(table.length[frame.slot].max()),
+                )  # fmt: skip
+                env.leader_gap[on], env.leader_speed[on] = got.leader_gap, got.leader_speed
+                env.stop_dist[on], env.sumo_speed[on] = got.stop_dist, got.sumo_speed
+        return _Survey(rows, vids, pos_of, loc, env)
+
+    def _write(self, act, frame, plan, plan_of, age, learned_now, taken, finished,
+               survey: _Survey) -> tuple[list[str], np.ndarray]:  # fmt: skip
         """Move every learned vehicle to the next pose of its plan (guarded unless --no-safety); returns the
         ids of the vehicles moved and their targets [n, 2] (box centre, net coordinates)."""
         nothing = ([], np.zeros((0, 2)))
@@ -343,7 +411,7 @@ class Loop:
             self._hand_back_rows(act, taken, frame, rows, "plan_exhausted")
             return nothing
         # frame rows and plan rows of the learned vehicles that have a plan
-        plan_row = np.fromiter(map(plan_of.get, frame.ids, itertools.repeat(-1)), np.int64, frame.num_vehicles)  # [A]
+        plan_row = _plan_rows(plan_of, frame.ids)  # [A]
         fr = np.flatnonzero(learned_now & (plan_row >= 0))  # [n] frame rows
         if not len(fr):
             return nothing
@@ -351,15 +419,10 @@ class Loop:
         ok = plan.valid[pr, age]
         self._hand_back_rows(act, taken, frame, fr[~ok], "non_finite")
         fr, pr = fr[ok], pr[ok]
-        vids = _pick(frame.ids, fr.tolist())
+        pos = survey.pos_of[fr]  # [n] positions in the survey (every vehicle with a plan was surveyed)
+        vids = _pick(survey.vids, pos.tolist())
         errors = self._traci_errors()
-        for vid in [v for v in vids if v not in taken]:
-            try:
-                act.take(vid)
-                taken.add(vid)
-            except errors:
-                pass  # removed since the read: located as absent below
-        loc = act.locate(vids, errors)
+        loc = survey.loc.subset(pos)
         gone = ~loc.present  # removed between read and write (a TraCI client, a teleport)
         ev.add("handback", "vanished", t_s, _where(vids, gone), frame.xy[fr[gone]])
         taken.difference_update(_where(vids, gone))
@@ -405,14 +468,8 @@ class Loop:
         # follower). Within one step the heading changes little, and SUMO aligns it with the lane.
         slot = frame.slot[fr]
         if self.cfg.safety:
-            speed_of = dict(zip(frame.ids, frame.speed.tolist()))
             speed_now = frame.speed[fr]  # [n] m/s
-            top = np.minimum(table.max_speed[slot], speed_now + table.accel[slot] * self.dt)  # [n] m/s
-            env = safety.read_surroundings(
-                api, ids, speed_of, speed_now, table.decel[slot], loc.to_end[sel], top, table.tau[slot],
-                lambda rows: self._signals_at_end(act, frame, [ids[r] for r in rows.tolist()], loc, sel[rows]),
-                min_gap=table.min_gap[slot], longest=float(table.length[frame.slot].max()),
-            )  # fmt: skip
+            env = survey.env.subset(pos[sel])
             speed, cause = safety.guard_speed(
                 speed_now, speed, env, self.dt, accel=table.accel[slot], decel=table.decel[slot],
                 emergency_decel=table.emergency_decel[slot], max_speed=table.max_speed[slot], tau=table.tau[slot],
@@ -451,13 +508,21 @@ class Loop:
                 act.move(ids[j], lanes.hint_edge(sel[j]), int(hint_lane[sel[j]]), front_xy, float(speed[j]))
             except errors:
                 failed.append(j)
-        for j in failed:
-            self._hand_back(act, taken, ids[j])
         moved = np.ones(len(sel), dtype=bool)
         moved[failed] = False
+        if failed:  # a vehicle removed since the survey (another TraCI client) vanished; others refused
+            present = set(act.api.vehicle.getIDList())
+            vanished = [j for j in failed if ids[j] not in present]
+            refused = [j for j in failed if ids[j] in present]
+            for j in vanished:
+                taken.discard(ids[j])
+                act.forget(ids[j])
+            for j in refused:
+                self._hand_back(act, taken, ids[j])
+            ev.add("handback", "vanished", t_s, [ids[j] for j in vanished], frame.xy[fr[vanished]])
+            ev.add("handback", "move_failed", t_s, [ids[j] for j in refused], frame.xy[fr[refused]])
         moved_ids = _where(ids, moved) if failed else ids
         st.learned.update(moved_ids)
-        ev.add("handback", "move_failed", t_s, [ids[j] for j in failed], frame.xy[fr[failed]])
         st.learned_vehicle_steps += int(moved.sum())
         st.moves["along"] += int((moved & along[sel]).sum())
         st.moves["xy"] += int((moved & ~along[sel]).sum())

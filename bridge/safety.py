@@ -70,6 +70,16 @@ class Surroundings:
     stop_dist: np.ndarray
     sumo_speed: np.ndarray | None = None
 
+    def subset(self, idx: np.ndarray) -> Surroundings:
+        """The rows `idx` [m] (positions into these arrays)."""
+        return Surroundings(self.leader_gap[idx], self.leader_speed[idx], self.stop_dist[idx],
+                            None if self.sumo_speed is None else self.sumo_speed[idx])  # fmt: skip
+
+    @staticmethod
+    def nothing(n: int) -> Surroundings:
+        """No leader, no stop line, SUMO's driver not asked, for n vehicles."""
+        return Surroundings(np.full(n, np.inf), np.zeros(n), np.full(n, np.inf), np.full(n, np.inf))
+
 
 def read_surroundings(api, ids: list[str], speed_of: dict[str, float], speed: np.ndarray,
                       decel: np.ndarray, to_lane_end: np.ndarray, top_speed: np.ndarray, tau: np.ndarray,
