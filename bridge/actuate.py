@@ -94,7 +94,9 @@ class Located:
                        width, count)  # fmt: skip
 
     def subset(self, idx: np.ndarray) -> Located:
-        """The rows `idx` [m] (positions into these arrays)."""
+        """The rows `idx` [m] (positions into these arrays; all of them in order: this one itself)."""
+        if len(idx) == len(self.present) and np.array_equal(idx, np.arange(len(idx))):
+            return self
         arrays = {f.name: getattr(self, f.name)[idx] for f in dataclasses.fields(self) if f.name != "lanes"}
         return Located(lanes=list(map(self.lanes.__getitem__, idx.tolist())), **arrays)
 

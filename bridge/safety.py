@@ -71,7 +71,9 @@ class Surroundings:
     sumo_speed: np.ndarray | None = None
 
     def subset(self, idx: np.ndarray) -> Surroundings:
-        """The rows `idx` [m] (positions into these arrays)."""
+        """The rows `idx` [m] (positions into these arrays; all of them in order: this one itself)."""
+        if len(idx) == len(self.leader_gap) and np.array_equal(idx, np.arange(len(idx))):
+            return self
         return Surroundings(self.leader_gap[idx], self.leader_speed[idx], self.stop_dist[idx],
                             None if self.sumo_speed is None else self.sumo_speed[idx])  # fmt: skip
 
