@@ -420,6 +420,8 @@ class Loop:
         self._hand_back_rows(act, taken, frame, fr[~ok], "non_finite")
         fr, pr = fr[ok], pr[ok]
         pos = survey.pos_of[fr]  # [n] positions in the survey (every vehicle with a plan was surveyed)
+        if len(pos) and pos.min() < 0:  # a -1 would silently index the survey's last vehicle
+            raise RuntimeError("bridge: a vehicle to be moved was not surveyed")
         vids = _pick(survey.vids, pos.tolist())
         errors = self._traci_errors()
         loc = survey.loc.subset(pos)
