@@ -259,7 +259,8 @@ def keep_clear(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, size: np
     block its follower's move).
 
     Of two moved vehicles that come too close, the one the other is more in front of gives way (a
-    follower, not its leader; at a crossing, the one whose path the other is already in). Two vehicles
+    follower, not its leader; at a crossing, the one whose path the other is already in), unless it
+    waits in full already: then the other gives way. Two vehicles
     that are that close already where they stand are checked without the margin, so that they never
     lock each other in place. Each try tests again only the pairs one of whose boxes moved since the
     last (the others' results cannot change). Returns the targets [n, 2] and which moves were
@@ -311,8 +312,13 @@ def keep_clear(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, size: np
         ab, bb = a[bad & both], b[bad & both]
         ahead_of_a = ((xy_u[bb] - xy_u[ab]) * heading[ab]).sum(1)  # [N'] m, b in front of a
         ahead_of_b = ((xy_u[ab] - xy_u[bb]) * heading[bb]).sum(1)
-        hit[ab[ahead_of_a >= ahead_of_b]] = True
-        hit[bb[ahead_of_b >= ahead_of_a]] = True
+        a_gives, b_gives = ahead_of_a >= ahead_of_b, ahead_of_b >= ahead_of_a
+        # one held in full already cannot give way: then the other does (measured: a standing car, a
+        # centimetre behind a car changing into its lane, was the one to wait, and the change went
+        # through into it)
+        a_stuck, b_stuck = level[u[ab]] == len(parts) - 1, level[u[bb]] == len(parts) - 1
+        hit[ab[(a_gives & ~a_stuck) | (b_gives & b_stuck)]] = True
+        hit[bb[(b_gives & ~b_stuck) | (a_gives & a_stuck)]] = True
         hit[len(mu) :] = False
         hit[: len(mu)] &= level[mu] < len(parts) - 1
         if not hit.any():

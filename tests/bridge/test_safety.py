@@ -131,6 +131,26 @@ def test_a_lane_change_is_checked_where_sumo_puts_the_car_on_the_new_lane_not_at
     assert off.tolist() == [False] and held.tolist() == [True]
 
 
+def test_a_lane_change_into_a_standing_car_is_called_off_even_when_the_changer_is_a_centimetre_ahead():
+    """The one-hour soak's collision (t = 2455.2 s): two moved cars level with each other, heading
+    north; vehicle 773 stands in the left lane, vehicle 571 must change into it (its route turns left)
+    and has crept 1 cm past 773. The rule "the one the other is more in front of gives way" picked the
+    standing 773, whose hold changes nothing, so the change went through into it. A vehicle held in
+    full already cannot give way: the other one does, and the change is called off."""
+    yaw = np.full(2, np.pi / 2)
+    now = np.array([[101.6, 261.11], [104.8, 261.12]])  # [773, 571] box centres
+    plan = np.array([[101.6, 261.11], [104.8, 261.16]])  # 773 stands; 571 creeps on
+    size = np.array([[5.0, 1.8], [5.0, 1.8]])
+    out, held, off = safety.keep_clear_placed(
+        now, plan, yaw, size, np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)),
+        placed=np.array([False, True]), lane_shift=np.array([0.0, 3.2]), own_shift=np.array([0.0, 0.0]),
+        changing=np.array([False, True]),
+    )  # fmt: skip
+    assert off.tolist() == [False, True]  # 571's change is called off ...
+    np.testing.assert_allclose(out[1], [104.8, 261.16], atol=1e-9)  # ... and it moves on its own lane
+    np.testing.assert_allclose(out[0], now[0], atol=1e-12)
+
+
 def test_signal_at_lane_end_from_the_frame_agrees_with_sumos_next_tls(grid_cfg, tmp_path):
     """The safety layer reads the signal at a lane's end from the frame's state strings instead of
     asking getNextTLS per vehicle; over 300 steps of the grid, both give the same state and distance."""
