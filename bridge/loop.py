@@ -69,15 +69,13 @@ class _Survey:
     (measured at 500 vehicles: the first SUMO calls after a forward pass took 1.7x as long).
 
     Attributes:
-        rows: [m] frame rows of the vehicles surveyed (taken by the bridge).
-        vids: [m] their ids.
-        pos_of: [A] i64, each frame row's position in `rows` (-1: not surveyed).
+        vids: [m] ids of the vehicles surveyed (taken by the bridge).
+        pos_of: [A] i64, each frame row's position among them (-1: not surveyed).
         loc: where they are (`Located` [m]).
         env: what lies ahead of them (`Surroundings` [m]; `nothing` where gone or off lane); None
             without the safety layer.
     """
 
-    rows: np.ndarray
     vids: list[str]
     pos_of: np.ndarray
     loc: Located
@@ -243,6 +241,7 @@ class Loop:
         finished: set[str] = set()  # released at their route's end: SUMO's for good
         plan: Plan | None = None
         plan_of: dict[str, int] = {}  # vehicle id -> row in `plan`
+        plan_row = np.zeros(0, dtype=np.int64)  # [A] this step's row of each vehicle in `plan` (-1: none)
         plan_step = 0
         last_ids: list[str] = []  # the vehicles moved at the last step ...
         last_xy = np.zeros((0, 2))  # ... and the box centres they were moved to [n, 2] (net)
@@ -314,7 +313,8 @@ class Loop:
             survey = None
             if replan or (plan is not None and plan_of):
                 t_survey = time.perf_counter()
-                moving = learned_now if replan else learned_now & (_plan_rows(plan_of, ids) >= 0)  # [A]
+                plan_row = _plan_rows(plan_of, ids)  # [A] (the plan stays the same until a replan)
+                moving = learned_now if replan else learned_now & (plan_row >= 0)  # [A]
                 survey = self._survey(act, api, frame, np.flatnonzero(moving), taken)
                 st.phase_s["read"] += time.perf_counter() - t_survey
             if replan:
@@ -329,13 +329,15 @@ class Loop:
                 st.phase_s["infer"] += t3 - t2
                 st.replans += 1
                 plan_of = {ids[r]: i for i, r in enumerate(plan.rows)}
+                plan_row = np.full(len(ids), -1, dtype=np.int64)  # [A]
+                plan_row[plan.rows] = np.arange(len(plan.rows))
                 plan_step = k
 
             # ---- write back ----
             t_write = time.perf_counter()
             last_ids, last_xy = [], last_xy[:0]
             if plan is not None and plan_of:
-                last_ids, last_xy = self._write(act, frame, plan, plan_of, k - plan_step, learned_now, taken, finished,
+                last_ids, last_xy = self._write(act, frame, plan, plan_row, k - plan_step, learned_now, taken, finished,
                                                 survey)  # fmt: skip
             t_step = time.perf_counter()
             st.phase_s["write"] += t_step - t_write
@@ -398,20 +400,19 @@ class Loop:
                 )  # fmt: skip
                 env.leader_gap[on], env.leader_speed[on] = got.leader_gap, got.leader_speed
                 env.stop_dist[on], env.sumo_speed[on] = got.stop_dist, got.sumo_speed
-        return _Survey(rows, vids, pos_of, loc, env)
+        return _Survey(vids, pos_of, loc, env)
 
-    def _write(self, act, frame, plan, plan_of, age, learned_now, taken, finished,
+    def _write(self, act, frame, plan, plan_row, age, learned_now, taken, finished,
                survey: _Survey) -> tuple[list[str], np.ndarray]:  # fmt: skip
         """Move every learned vehicle to the next pose of its plan (guarded unless --no-safety); returns the
         ids of the vehicles moved and their targets [n, 2] (box centre, net coordinates)."""
         nothing = ([], np.zeros((0, 2)))
         st, table, ev, t_s = self.stats, self.table, self.events, frame.time_s
         if age >= plan.xy.shape[1]:
-            rows = [i for i in np.flatnonzero(learned_now) if frame.ids[i] in plan_of]
+            rows = np.flatnonzero(learned_now & (plan_row >= 0))
             self._hand_back_rows(act, taken, frame, rows, "plan_exhausted")
             return nothing
         # frame rows and plan rows of the learned vehicles that have a plan
-        plan_row = _plan_rows(plan_of, frame.ids)  # [A]
         fr = np.flatnonzero(learned_now & (plan_row >= 0))  # [n] frame rows
         if not len(fr):
             return nothing
