@@ -114,15 +114,19 @@ class _Acc:
     n_t: np.ndarray | None = None  # [T] valid (agent, step) counts
     speed: list = dataclasses.field(default_factory=list)
     yaw: list = dataclasses.field(default_factory=list)
+    by_class: dict = dataclasses.field(default_factory=dict)  # manoeuvre -> metric -> [sum, count]
 
-    def add(self, pred_xy, pred_yaw, pred_speed, gt, gt_valid, mask, dt, rng) -> None:
-        """pred_* [K, A, T(, 2)], gt [A, T, 4], gt_valid [A, T], mask [A]."""
+    def add(self, pred_xy, pred_yaw, pred_speed, gt, gt_valid, mask, dt, rng, classes) -> None:
+        """pred_* [K, A, T(, 2)], gt [A, T, 4], gt_valid [A, T], mask [A], classes [A] (index into
+        `M.MANOEUVRES`, -1: not scored by manoeuvre)."""
         res = M.displacement_errors(pred_xy, gt[..., :2], gt_valid, mask, dt=dt, horizons_s=HORIZONS_S)
-        for name, r in res.items():
-            if r.valid:
-                s = self.sums.setdefault(name, [0.0, 0])
-                s[0] += r.value * r.count
-                s[1] += r.count
+        self._pool(self.sums, res)
+        last = HORIZONS_S[-1]
+        if pred_xy.shape[2] == round(last / dt):  # the split is by what the agent does at that horizon
+            for c, name in enumerate(M.MANOEUVRES):
+                part = M.displacement_errors(pred_xy, gt[..., :2], gt_valid, mask & (classes == c), dt=dt,
+                                             horizons_s=(last,))  # fmt: skip
+                self._pool(self.by_class.setdefault(name, {}), part)
         v = gt_valid & mask[:, None]  # [A, T]
         err = np.linalg.norm(pred_xy - gt[None, ..., :2], axis=-1)  # [K, A, T]
         err = np.where(v[None] & np.isfinite(err), err, 0.0)
@@ -143,12 +147,31 @@ class _Acc:
                 values = values[np.sort(rng.choice(len(values), MAX_PER_WINDOW, replace=False))]
             store.append(values.astype(np.float32))
 
+    @staticmethod
+    def _pool(sums: dict, res: dict) -> None:
+        for name, r in res.items():
+            if r.valid:
+                s = sums.setdefault(name, [0.0, 0])
+                s[0] += r.value * r.count
+                s[1] += r.count
+
     def table(self, gt_speed, gt_yaw, bw_speed: float, bw_heading: float) -> dict[str, Any]:
         out: dict[str, Any] = {"windows": self.windows, "agents": self.agents, "k": self.k}
+        mean = lambda s: round(s[0] / s[1], 6) if s and s[1] else None  # noqa: E731
         for name in ("ade", "fde", "min_ade", "min_fde"):
             for h in HORIZONS_S:
-                s = self.sums.get(f"{name}_{h}s")
-                out[f"{name}_{h}s"] = round(s[0] / s[1], 6) if s and s[1] else None
+                out[f"{name}_{h}s"] = mean(self.sums.get(f"{name}_{h}s"))
+        # ADE at the last horizon by what the logged future does (turning, straight, standing): its
+        # agents, their share of the agents and of the summed error, ADE and minADE
+        h = HORIZONS_S[-1]
+        ade = {n: self.by_class.get(n, {}).get(f"ade_{h}s", [0.0, 0]) for n in M.MANOEUVRES}
+        n_all, err_all = sum(s[1] for s in ade.values()), sum(s[0] for s in ade.values())
+        out["by_manoeuvre"] = {
+            n: {"agents": s[1], "share": round(s[1] / n_all, 4) if n_all else None,
+                f"ade_{h}s": mean(s), f"min_ade_{h}s": mean(self.by_class.get(n, {}).get(f"min_ade_{h}s")),
+                "error_share": round(s[0] / err_all, 4) if err_all else None}
+            for n, s in ade.items()
+        }  # fmt: skip
         sp = np.concatenate(self.speed) if self.speed else np.zeros(0)
         yw = np.concatenate(self.yaw) if self.yaw else np.zeros(0)
         r_s = M.mmd(sp, gt_speed, bandwidth=bw_speed)
@@ -249,6 +272,7 @@ def evaluate_open_loop(
             continue
         t_f, dt = gt.shape[1], float(scene.dt)
         state = scene.agent_state.double().numpy()
+        classes = M.manoeuvre_classes(state[:, -1, :2], state[:, -1, 2], gt[..., :2], gt[..., 2], gv)  # [A]
         preds = {
             "cv": constant_velocity(state, t_f, dt),
             "ca": constant_acceleration(state, scene.agent_valid.numpy(), t_f, dt),
@@ -266,7 +290,7 @@ def evaluate_open_loop(
         for n in names:
             p = preds[n]
             tn = p["xy"].shape[2]
-            acc[n].add(p["xy"], p["yaw"], p["speed"], gt[:, :tn], gv[:, :tn], mask, dt, rng)
+            acc[n].add(p["xy"], p["yaw"], p["speed"], gt[:, :tn], gv[:, :tn], mask, dt, rng, classes)
         v = gv & mask[:, None]
         for store, values in ((gt_speed, gt[..., 3][v]), (gt_yaw, gt[..., 2][v])):
             if len(values) > MAX_PER_WINDOW:

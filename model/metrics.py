@@ -165,6 +165,29 @@ def displacement_errors(
     return out
 
 
+MANOEUVRES = ("standing", "straight", "turning")  # the classes of `manoeuvre_classes`, in index order
+
+
+def manoeuvre_classes(
+    now_xy,  # [A, 2] m
+    now_yaw,  # [A] rad
+    gt_xy,  # [A, T, 2] m, steps 1..T after now
+    gt_yaw,  # [A, T] rad
+    gt_valid,  # [A, T] bool
+    turn_rad: float = math.radians(30.0),
+    still_m: float = 1.0,
+) -> np.ndarray:
+    """What each agent's logged future does by its last step T: index into MANOEUVRES [A] i64, -1
+    where step T is invalid. `turning`: the heading at T differs from now's by more than `turn_rad`;
+    `standing`: otherwise, and at T less than `still_m` from where it is now; `straight`: the rest."""
+    now_xy, now_yaw = _np(now_xy, np.float64), _np(now_yaw, np.float64)
+    gt_xy, gt_yaw, valid = _np(gt_xy, np.float64), _np(gt_yaw, np.float64), _np(gt_valid, bool)
+    turned = np.abs(_wrap(gt_yaw[:, -1] - now_yaw)) > turn_rad  # [A]
+    still = np.linalg.norm(gt_xy[:, -1] - now_xy, axis=-1) < still_m  # [A]
+    cls = np.where(turned, 2, np.where(still, 0, 1))
+    return np.where(valid[:, -1], cls, -1).astype(np.int64)
+
+
 def _mean_over(values: np.ndarray, ok: np.ndarray, params: dict[str, Any]) -> MetricResult:
     n = int(ok.sum())
     if n == 0:

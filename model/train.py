@@ -79,6 +79,10 @@ class TrainConfig:
         history_dropout: probability that a predicted agent's past (every history step but the current
             one) is hidden in a training window, so that the model learns to read the scene rather
             than copy its own past motion (ChauffeurNet's past-motion dropout).
+        rotate: turn every training window by a random angle (seeded by the window and the epoch)
+            about its frame's origin: positions and headings, lanes and stop lines alike. The pose
+            embedding sees headings in the scene frame, so a few scenes (a small real dataset) would
+            otherwise teach the model their orientations.
         init_from: a checkpoint whose weights and normalisation start the run (fine-tuning); its
             architecture is kept, and `model` may change only what does not touch the weights (loss
             weights, sampling steps). "" trains from scratch.
@@ -111,6 +115,7 @@ class TrainConfig:
     cache_shards: int = 2  # decompressed shards kept per loader process
     device: str = "cpu"  # cpu or cuda
     history_dropout: float = 0.0  # probability of hiding a predicted agent's past in a training window
+    rotate: bool = False  # turn each training window by a random angle about its frame's origin
     init_from: str = ""  # checkpoint to fine-tune from ("": from scratch)
 
     def to_dict(self) -> dict[str, Any]:
@@ -417,7 +422,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = None) 
             val_list += list_shards(cfg.data, include=cfg.val_shards)[0]
         if not shards:
             raise TrainConfigError(f"{cfg.data}: no training shards (all held out for validation?)")
-        train_ds = WindowDataset(shards, cfg.max_agents, mcfg.t_future, cfg.seed, cfg.cache_shards)
+        train_ds = WindowDataset(shards, cfg.max_agents, mcfg.t_future, cfg.seed, cfg.cache_shards, rotate=cfg.rotate)
         val_ds = WindowDataset(val_list, cfg.max_agents, mcfg.t_future, cfg.seed, 1, random_crop=False)
         if len(train_ds) == 0:
             raise TrainConfigError(f"{cfg.data}: the shards hold no windows")

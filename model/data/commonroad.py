@@ -31,11 +31,12 @@ from model.data.lanes import (
     TRUCK_BUS_LENGTH_M,
     DataImportError,
     RawScene,
+    default_currents,
     lane_attr_rows,
     vehicle_lane_allows,
     write_scenes,
 )
-from model.scene import NUM_AGENT_TYPES, T_HISTORY, AgentType, SignalState
+from model.scene import NUM_AGENT_TYPES, AgentType, SignalState
 
 log = logging.getLogger(__name__)
 
@@ -240,9 +241,7 @@ def read_commonroad(path: str | Path, stride: int | None = None) -> tuple[RawSce
             sig_rows.append(row)
             sig_lane.append(ll.lanelet_id)
 
-    cur = T_HISTORY - 1
-    currents = list(range(cur, t_n - 1, stride)) if stride else []
-    currents = currents or ([cur] if t_n > cur else [])
+    currents = default_currents(t_n, stride)
     raw = RawScene(
         scene_id=str(sc.scenario_id), source=str(path), dt=dt, xy=xy, yaw=np.where(valid, yaw, 0.0),
         speed=np.where(valid, speed, 0.0), valid=valid, size=np.asarray(sizes, np.float64),

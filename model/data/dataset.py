@@ -82,6 +82,27 @@ def crop_window(scene: SceneTensors, future: FutureTensors, max_agents: int, rng
     return scene, FutureTensors(pick(future.state), pick(future.valid))
 
 
+def rotate_window(scene: SceneTensors, future: FutureTensors, angle: float) -> tuple[SceneTensors, FutureTensors]:
+    """The window turned by `angle` (rad, counter-clockwise) about the scene frame's origin: every
+    position (agents, lanes, stop lines, the future) rotated and every heading turned by the same
+    angle, wrapped to (-pi, pi]. Speeds, sizes, masks and signal states are unchanged, and so is
+    `origin`: the window is a turned copy of the recorded world (training augmentation), not the same
+    place in the network."""
+    c, s = math.cos(angle), math.sin(angle)
+    rot = torch.tensor([[c, s], [-s, c]], dtype=torch.float32)  # row vectors: xy @ rot turns by angle
+
+    def turn_state(state: torch.Tensor) -> torch.Tensor:  # [..., 4] (x, y, yaw, speed)
+        yaw = state[..., 2] + angle
+        yaw = torch.atan2(torch.sin(yaw), torch.cos(yaw))
+        return torch.cat([state[..., :2] @ rot, yaw[..., None], state[..., 3:]], -1)
+
+    scene = dataclasses.replace(
+        scene, agent_state=turn_state(scene.agent_state), lane_xy=scene.lane_xy @ rot,
+        signal_xy=scene.signal_xy @ rot, map_key="",
+    )  # fmt: skip
+    return scene, FutureTensors(turn_state(future.state), future.valid)
+
+
 def pad_empty_signals(scene: SceneTensors) -> SceneTensors:
     """A scene without signals gets one invalid padding signal (`signal_valid` False).
 
@@ -110,16 +131,18 @@ class WindowDataset(Dataset):
         seed: seeds the crops (with the epoch and the window's index).
         cache_shards: shards kept decompressed per process.
         random_crop: False: crop around the first predicted agent (deterministic, for validation).
+        rotate: turn each window by a random angle (`rotate_window`), seeded like the crops.
     """
 
     def __init__(self, shards: Sequence[tuple[Path, dict]], max_agents: int = 0, t_future: int | None = None,
-                 seed: int = 0, cache_shards: int = 2, random_crop: bool = True):  # fmt: skip
+                 seed: int = 0, cache_shards: int = 2, random_crop: bool = True, rotate: bool = False):  # fmt: skip
         self.shards = list(shards)
         self.max_agents = max_agents
         self.t_future = t_future
         self.seed = seed
         self.cache_shards = max(1, cache_shards)
         self.random_crop = random_crop
+        self.rotate = rotate
         counts = [int(e["windows"]) for _, e in self.shards]
         self.offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)  # [N_shards + 1]
         self._cache: collections.OrderedDict[int, Shard] = collections.OrderedDict()
@@ -159,6 +182,9 @@ class WindowDataset(Dataset):
             else:
                 rng = np.random.default_rng([self.seed, index])
             scene, future = crop_window(scene, future, self.max_agents, rng)
+        if self.rotate:
+            angle = np.random.default_rng([self.seed, epoch, index, 1]).uniform(-math.pi, math.pi)
+            scene, future = rotate_window(scene, future, float(angle))
         return pad_empty_signals(scene), future
 
 

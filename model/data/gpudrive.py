@@ -62,8 +62,9 @@ def _xy(points: list, path: Path, what: str) -> np.ndarray:
         raise DataImportError(path, f"{what}: points without numeric x/y") from None
 
 
-def read_gpudrive(path: str | Path) -> tuple[RawScene, dict]:
-    """Parse one GPUDrive/Nocturne JSON scene; returns the RawScene and per-file counts."""
+def read_gpudrive(path: str | Path, stride: int | None = None) -> tuple[RawScene, dict]:
+    """Parse one GPUDrive/Nocturne JSON scene; returns the RawScene and per-file counts. `stride`: one
+    window every `stride` steps (default: one window per scene, see `default_currents`)."""
     path = Path(path)
     try:
         with open(path) as f:
@@ -110,7 +111,7 @@ def read_gpudrive(path: str | Path) -> tuple[RawScene, dict]:
         raise DataImportError(path, "non-finite positions, headings or velocities at valid steps")
     degrees = heading_in_degrees(heading, vel, valid)
     yaw = np.deg2rad(heading) if degrees else heading
-    current = default_currents(t_n)
+    current = default_currents(t_n, stride)
     sizes, types = [], []
     for k, kind in enumerate(kinds):
         ln, wd, t = agent_size_and_type(np.full(t_n, length[k]), np.full(t_n, width[k]), valid[k], 10, kind)
@@ -164,7 +165,7 @@ def read_gpudrive(path: str | Path) -> tuple[RawScene, dict]:
     return raw, counts
 
 
-def import_gpudrive(paths: list[Path], out_dir: Path) -> dict:
+def import_gpudrive(paths: list[Path], out_dir: Path, stride: int | None = None) -> dict:
     """Convert GPUDrive/Nocturne JSON scenes into shards (one per file) + manifest."""
     paths = [Path(p) for p in paths]
     extra = {"dropped_objects_other_type": 0, "files_heading_degrees": 0}
@@ -173,7 +174,7 @@ def import_gpudrive(paths: list[Path], out_dir: Path) -> dict:
         for p in paths:
             if not p.is_file():
                 raise DataImportError(p, "no such file")
-            raw, c = read_gpudrive(p)
+            raw, c = read_gpudrive(p, stride)
             extra["dropped_objects_other_type"] += c["dropped_objects_other_type"]
             extra["files_heading_degrees"] += c["heading_degrees"]
             yield raw

@@ -30,7 +30,7 @@ def import_files(source: str, paths: list[Path], out_dir: Path, *, verify_crc: b
     if source == "gpudrive":
         from model.data.gpudrive import import_gpudrive
 
-        return import_gpudrive(paths, Path(out_dir))
+        return import_gpudrive(paths, Path(out_dir), stride=stride)
     if source == "commonroad":
         from model.data.commonroad import import_commonroad
 
@@ -52,7 +52,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--no-verify-crc", dest="verify_crc", action="store_false",
                    help="womd: skip the TFRecord CRC checks")  # fmt: skip
     p.add_argument("--stride", type=int, default=None,
-                   help="commonroad: one window every STRIDE steps (default: one window per scene)")  # fmt: skip
+                   help="gpudrive, commonroad: one window every STRIDE steps (default: one window per scene)")  # fmt: skip
     p.set_defaults(func=run_import)
     return p
 

@@ -410,6 +410,9 @@ def _jsonable(v):
     return v
 
 
-def default_currents(num_steps: int, current: int = T_HISTORY - 1) -> list[int]:
-    """One window with "now" at `current` when the scene reaches it, else none."""
-    return [current] if num_steps > current else []
+def default_currents(num_steps: int, stride: int | None = None, current: int = T_HISTORY - 1) -> list[int]:
+    """The "now" of each window to cut: one at `current` when the scene reaches it (else none), or with
+    `stride`, one every `stride` steps from there while a future step is left (the later windows'
+    futures end with the scene: their missing steps are invalid)."""
+    currents = list(range(current, num_steps - 1, stride)) if stride else []
+    return currents or ([current] if num_steps > current else [])

@@ -75,6 +75,38 @@ def test_constant_acceleration_beats_constant_velocity_on_accelerating_agents(tm
     assert ol["ca"]["ade_8s"] < 0.05 < ol["cv"]["ade_8s"]
 
 
+def test_the_open_loop_report_splits_the_error_by_what_each_logged_future_does(tmp_path):
+    # per window: two agents stand, two drive straight, two turn (0.15 rad/s: 69 degrees in 8 s)
+    a, t = 6, T_H + T_F
+    speed = np.array([0.0, 0.0, 10.0, 10.0, 8.0, 8.0])
+    rate = np.array([0.0, 0.0, 0.0, 0.0, 0.15, -0.15])
+    state = np.zeros((1, a, t, 4), np.float32)
+    yaw = np.zeros((a, t))
+    xy = np.zeros((a, t, 2))
+    xy[:, 0] = np.arange(a)[:, None] * [0.0, 10.0]
+    for i in range(1, t):
+        yaw[:, i] = yaw[:, i - 1] + rate * DT
+        xy[:, i] = xy[:, i - 1] + DT * speed[:, None] * np.stack([np.cos(yaw[:, i]), np.sin(yaw[:, i])], -1)
+    state[0] = np.concatenate([xy, yaw[..., None], np.broadcast_to(speed[:, None, None], (a, t, 1))], -1)
+    valid = np.ones((1, a, T_F), bool)
+    valid[0, 1, -1] = False  # not there at 8 s: not split
+    lanes = np.stack([np.linspace([-100.0, y], [100.0, y], 8) for y in (-20.0, 0.0, 20.0)])
+    data = tmp_path / "data"
+    entry = write_shard(
+        data / "shard-000.npz", DT, origin=np.zeros(2), lane_xy=lanes, lane_valid=np.ones((3, 8), bool),
+        lane_attr=np.zeros((3, LANE_ATTR_DIM)), signal_xy=np.zeros((0, 2)), signal_valid=np.ones(0, bool),
+        agent_state=state[:, :, :T_H], agent_valid=np.ones((1, a, T_H), bool), agent_size=np.tile([4.5, 1.8], (1, a, 1)),
+        agent_type=np.zeros((1, a)), predicted=np.ones((1, a), bool), future_state=state[:, :, T_H:],
+        future_valid=valid, signal_state=np.zeros((1, 0, T_H)), num_agents=np.full(1, a),
+    )  # fmt: skip
+    write_manifest(data, {"source": "test", "licence": "none", "shards": [entry]})
+    split = evaluate_open_loop(data, tmp_path / "out", plots=False)["metrics"]["open_loop"]["cv"]["by_manoeuvre"]
+    assert [split[n]["agents"] for n in ("standing", "straight", "turning")] == [1, 2, 2]
+    assert split["turning"]["share"] == pytest.approx(0.4)
+    assert split["standing"]["ade_8s"] == split["straight"]["ade_8s"] == pytest.approx(0.0, abs=1e-3)
+    assert split["turning"]["ade_8s"] > 5.0 and split["turning"]["error_share"] == pytest.approx(1.0, abs=1e-3)
+
+
 def test_constant_acceleration_clamps_speed_and_needs_two_steps():
     state = np.zeros((2, 5, 4))
     state[:, :, 3] = [[5.0, 4.0, 3.0, 2.0, 1.0], [5.0, 4.0, 3.0, 2.0, 1.0]]  # -10 m/s^2 at 0.1 s

@@ -228,6 +228,29 @@ def test_gpudrive_counts_known_values_and_short_scenes(tmp_path):
 
 
 @needs_data
+def test_a_gpudrive_stride_cuts_later_windows_whose_futures_end_with_the_scene(tmp_path):
+    from model.data.gpudrive import import_gpudrive, read_gpudrive
+
+    m = import_gpudrive([GPU_TL], tmp_path, stride=20)
+    (e,) = m["shards"]
+    assert e["windows"] == 4  # now at steps 10, 30, 50, 70 of 91
+    raw, _ = read_gpudrive(GPU_TL)
+    shard = read_shard(tmp_path / e["file"], e)
+    for w, now in enumerate([10, 30, 50, 70]):
+        scene, future = shard.window(w)
+        assert future.valid[:, 90 - now :].sum() == 0  # past the scene's last step
+        origin = scene.origin.numpy()
+        here = scene.agent_valid[:, -1].numpy()  # [A] the window's agents valid now ...
+        got = scene.agent_state[here, -1, :2].numpy() + origin
+        want = raw.xy[raw.valid[:, now], now]  # ... are the scene's agents valid at `now`
+        np.testing.assert_allclose(np.sort(got, axis=0), np.sort(want, axis=0), atol=1e-3)
+        later = future.valid[:, 4].numpy()  # five steps on, of the agents seen in the history
+        got = future.state[later, 4, :2].numpy() + origin
+        seen = raw.valid[:, now - 10 : now + 1].any(1) & raw.valid[:, now + 5]
+        np.testing.assert_allclose(np.sort(got, axis=0), np.sort(raw.xy[seen, now + 5], axis=0), atol=1e-3)
+
+
+@needs_data
 def test_commonroad_counts_and_known_values(tmp_path):
     pytest.importorskip("commonroad", reason="commonroad-io not installed (extra 'import')")
     from model.data.commonroad import import_commonroad, read_commonroad

@@ -182,3 +182,29 @@ def test_history_dropout_hides_only_the_past_of_predicted_agents(make_scene):
     assert torch.equal(dropped.agent_valid[..., -1], scene.agent_valid[..., -1])  # now stays
     assert torch.equal(dropped.agent_state, scene.agent_state)
     assert 0.3 < hidden.sum() / (scene.predicted & scene.agent_valid[..., :-1].any(-1)).sum() < 0.7
+
+
+def test_rotate_turns_each_training_window_by_its_own_angle_each_epoch_and_the_same_for_the_same_seed(shards):
+    import math
+
+    from model.data.dataset import WindowDataset, list_shards
+
+    found, _ = list_shards([shards])
+    plain = WindowDataset(found, seed=0)
+    turned, again = WindowDataset(found, seed=0, rotate=True), WindowDataset(found, seed=0, rotate=True)
+    n = len(plain)
+
+    def angle(a, b) -> float:  # the turn from window a to window b, read off the current headings
+        s, fa = a
+        t, fb = b
+        m = s.agent_valid[:, -1] & (s.agent_state[:, -1, 3] > 1.0)
+        d = torch.remainder(t.agent_state[m, -1, 2] - s.agent_state[m, -1, 2], 2 * math.pi)
+        assert torch.allclose(d, d[:1], atol=1e-4)  # one angle for every agent of the window
+        assert torch.equal(fa.valid, fb.valid)
+        return float(d[0])
+
+    angles = [angle(plain[i], turned[i]) for i in range(3)]
+    assert len({round(a, 3) for a in angles}) == 3  # each window its own angle
+    assert angle(plain[0], turned[n]) != pytest.approx(angles[0], abs=1e-3)  # another in the next epoch
+    assert torch.equal(turned[1][0].agent_state, again[1][0].agent_state)  # same seed, same windows
+    assert torch.equal(plain[1][0].agent_state, WindowDataset(found, seed=0)[1][0].agent_state)

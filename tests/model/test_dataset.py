@@ -1,0 +1,49 @@
+"""Training-window augmentation (`rotate_window`) and window cutting (`default_currents`)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from model.data.dataset import rotate_window
+from model.data.lanes import default_currents
+
+
+@pytest.mark.parametrize("angle", [0.7, -2.5, math.pi])
+def test_a_turned_window_keeps_every_distance_and_moves_along_its_turned_headings(make_scene, angle):
+    scene, future = make_scene(num_agents=8, seed=3)
+    turned, turned_future = rotate_window(scene, future, angle)
+    points = lambda s, f: torch.cat([s.agent_state[..., :2].reshape(-1, 2), s.lane_xy.reshape(-1, 2),  # noqa: E731
+                                     s.signal_xy, f.state[..., :2].reshape(-1, 2)])  # fmt: skip
+    before, after = points(scene, future), points(turned, turned_future)
+    dist = lambda p: torch.linalg.norm(p[:, None] - p[None], dim=-1)  # noqa: E731
+    assert torch.allclose(dist(before), dist(after), atol=1e-3)
+    assert not torch.allclose(before, after, atol=1.0)  # it did move
+    # the synthetic agents drive along their headings: a turned copy must, too (positions and
+    # headings turned the same way round)
+    state = torch.cat([turned.agent_state, turned_future.state], 1)  # [A, T, 4]
+    step = state[:, 1:, :2] - state[:, :-1, :2]  # [A, T-1, 2]
+    yaw = state[:, 1:, 2]
+    along = torch.stack([torch.cos(yaw), torch.sin(yaw)], -1)
+    assert torch.allclose(step, along * torch.linalg.norm(step, dim=-1, keepdim=True), atol=1e-4)
+    turn = torch.remainder(turned.agent_state[..., 2] - scene.agent_state[..., 2] - angle + math.pi, 2 * math.pi)
+    assert torch.allclose(turn, torch.full_like(turn, math.pi), atol=1e-4)
+    assert turned.agent_state[..., 2].abs().max() <= math.pi + 1e-6  # wrapped
+    for name in ("agent_valid", "agent_size", "predicted", "lane_valid", "lane_attr", "signal_state", "origin"):
+        assert torch.equal(getattr(turned, name), getattr(scene, name)), name
+    assert torch.equal(turned.agent_state[..., 3], scene.agent_state[..., 3])  # speeds
+    back, back_future = rotate_window(turned, turned_future, -angle)
+    assert torch.allclose(back.agent_state[..., :2], scene.agent_state[..., :2], atol=1e-4)
+    assert torch.allclose(back_future.state[..., :2], future.state[..., :2], atol=1e-4)
+
+
+def test_a_stride_cuts_a_window_every_stride_steps_while_a_future_step_is_left():
+    assert default_currents(91) == [10]  # one window per scene: now at the last history step
+    assert default_currents(11) == [10]  # history only: written, no future
+    assert default_currents(10) == []  # shorter than the history
+    assert default_currents(91, stride=20) == [10, 30, 50, 70]  # now at 90 would have no future step
+    assert default_currents(91, stride=10)[-1] == 80
+    assert default_currents(12, stride=5) == [10]
+    assert default_currents(11, stride=5) == [10]  # no future step left: the single window remains
