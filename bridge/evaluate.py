@@ -44,6 +44,7 @@ log = logging.getLogger(__name__)
 HORIZONS_S = (1, 3, 5, 8)
 MAX_PER_WINDOW = 4000  # MMD samples kept per window and side (fixed seed); mmd() subsamples further
 BASELINES = ("cv", "ca")
+MOVE_OFF_S = 1.0  # horizon of the move-off check of agents standing now (`M.move_off`)
 
 
 # ================================================================================================
@@ -115,12 +116,15 @@ class _Acc:
     speed: list = dataclasses.field(default_factory=list)
     yaw: list = dataclasses.field(default_factory=list)
     by_class: dict = dataclasses.field(default_factory=dict)  # manoeuvre -> metric -> [sum, count]
+    start: dict = dataclasses.field(default_factory=dict)  # M.move_off metric -> [sum, count]
 
-    def add(self, pred_xy, pred_yaw, pred_speed, gt, gt_valid, mask, dt, rng, classes) -> None:
+    def add(self, pred_xy, pred_yaw, pred_speed, gt, gt_valid, mask, dt, rng, classes, now) -> None:
         """pred_* [K, A, T(, 2)], gt [A, T, 4], gt_valid [A, T], mask [A], classes [A] (index into
-        `M.MANOEUVRES`, -1: not scored by manoeuvre)."""
+        `M.MANOEUVRES`, -1: not scored by manoeuvre), now [A, 4] (x, y, yaw, speed)."""
         res = M.displacement_errors(pred_xy, gt[..., :2], gt_valid, mask, dt=dt, horizons_s=HORIZONS_S)
         self._pool(self.sums, res)
+        self._pool(self.start, M.move_off(now[:, :2], now[:, 3], pred_xy, gt[..., :2], gt_valid, mask, dt=dt,
+                                          horizon_s=MOVE_OFF_S))  # fmt: skip
         last = HORIZONS_S[-1]
         if pred_xy.shape[2] == round(last / dt):  # the split is by what the agent does at that horizon
             for c, name in enumerate(M.MANOEUVRES):
@@ -172,6 +176,9 @@ class _Acc:
                 "error_share": round(s[0] / err_all, 4) if err_all else None}
             for n, s in ade.items()
         }  # fmt: skip
+        # agents standing now: how many have moved off after MOVE_OFF_S in the log and in the samples
+        out[f"move_off_{MOVE_OFF_S:g}s"] = {"standing_agents": (self.start.get("logged_share") or [0, 0])[1],
+                                            **{k: mean(v) for k, v in self.start.items()}}  # fmt: skip
         sp = np.concatenate(self.speed) if self.speed else np.zeros(0)
         yw = np.concatenate(self.yaw) if self.yaw else np.zeros(0)
         r_s = M.mmd(sp, gt_speed, bandwidth=bw_speed)
@@ -290,7 +297,7 @@ def evaluate_open_loop(
         for n in names:
             p = preds[n]
             tn = p["xy"].shape[2]
-            acc[n].add(p["xy"], p["yaw"], p["speed"], gt[:, :tn], gv[:, :tn], mask, dt, rng, classes)
+            acc[n].add(p["xy"], p["yaw"], p["speed"], gt[:, :tn], gv[:, :tn], mask, dt, rng, classes, state[:, -1])
         v = gv & mask[:, None]
         for store, values in ((gt_speed, gt[..., 3][v]), (gt_yaw, gt[..., 2][v])):
             if len(values) > MAX_PER_WINDOW:

@@ -188,6 +188,47 @@ def manoeuvre_classes(
     return np.where(valid[:, -1], cls, -1).astype(np.int64)
 
 
+def move_off(
+    now_xy,  # [A, 2] m
+    now_speed,  # [A] m/s
+    pred_xy,  # [K, A, T, 2] m, steps 1..T after now
+    gt_xy,  # [A, T, 2] m
+    gt_valid,  # [A, T] bool
+    agent_mask,  # [A] bool
+    dt: float = 0.1,
+    horizon_s: float = 1.0,
+    standing_mps: float = 0.3,
+    moved_m: float = 0.5,
+) -> dict[str, MetricResult]:
+    """How often agents that stand now have moved off `horizon_s` later, in the log and in the samples.
+
+    Over the agents of `agent_mask` slower than `standing_mps` now and valid at the horizon:
+    `logged_share` / `sampled_share`, the share of them (of them x K samples) more than `moved_m`
+    from where they stand; `logged_m` / `sampled_m`, their mean displacement (m). A model that
+    starts standing cars later than the log does shows it here first (in closed loop, where it
+    replans every step, a start that is always a little later never comes)."""
+    pred = _np(pred_xy, np.float64)
+    if pred.ndim == 3:
+        pred = pred[None]
+    gt, valid = _np(gt_xy, np.float64), _np(gt_valid, bool)
+    now, speed, mask = _np(now_xy, np.float64), _np(now_speed, np.float64), _np(agent_mask, bool)
+    n = int(round(horizon_s / dt))
+    params = {"horizon_s": float(horizon_s), "standing_mps": standing_mps, "moved_m": moved_m}
+    names = ("logged_share", "sampled_share", "logged_m", "sampled_m")
+    if n < 1 or n > min(pred.shape[2], gt.shape[1]):
+        return {k: MetricResult.invalid(params) for k in names}
+    ok = mask & (speed < standing_mps) & valid[:, n - 1]  # [A]
+    logged = np.linalg.norm(gt[:, n - 1] - now, axis=-1)  # [A] m
+    sampled = np.linalg.norm(pred[:, :, n - 1] - now[None], axis=-1)  # [K, A] m
+    sampled = np.where(np.isfinite(sampled), sampled, 0.0)
+    return {
+        "logged_share": _mean_over((logged > moved_m).astype(np.float64), ok, params),
+        "sampled_share": _mean_over((sampled > moved_m).mean(0), ok, params),
+        "logged_m": _mean_over(logged, ok, params),
+        "sampled_m": _mean_over(sampled.mean(0), ok, params),
+    }
+
+
 def _mean_over(values: np.ndarray, ok: np.ndarray, params: dict[str, Any]) -> MetricResult:
     n = int(ok.sum())
     if n == 0:

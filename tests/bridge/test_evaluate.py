@@ -100,7 +100,10 @@ def test_the_open_loop_report_splits_the_error_by_what_each_logged_future_does(t
         future_valid=valid, signal_state=np.zeros((1, 0, T_H)), num_agents=np.full(1, a),
     )  # fmt: skip
     write_manifest(data, {"source": "test", "licence": "none", "shards": [entry]})
-    split = evaluate_open_loop(data, tmp_path / "out", plots=False)["metrics"]["open_loop"]["cv"]["by_manoeuvre"]
+    cv = evaluate_open_loop(data, tmp_path / "out", plots=False)["metrics"]["open_loop"]["cv"]
+    start = cv["move_off_1s"]  # the two standing agents stay in the log and under constant velocity
+    assert start["standing_agents"] == 2 and start["logged_share"] == start["sampled_share"] == 0.0
+    split = cv["by_manoeuvre"]
     assert [split[n]["agents"] for n in ("standing", "straight", "turning")] == [1, 2, 2]
     assert split["turning"]["share"] == pytest.approx(0.4)
     assert split["standing"]["ade_8s"] == split["straight"]["ade_8s"] == pytest.approx(0.0, abs=1e-3)

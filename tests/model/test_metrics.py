@@ -385,3 +385,26 @@ def test_kinematic_features_of_constant_turn():
     np.testing.assert_allclose(f["linear_speed"][0, 1:-1], v, rtol=1e-3)
     np.testing.assert_allclose(f["angular_speed"][0, 1:-1], w, rtol=1e-9)
     np.testing.assert_allclose(f["linear_acceleration"][0, 2:-2], 0.0, atol=1e-6)
+
+
+def test_move_off_counts_standing_agents_that_have_left_their_spot_after_a_second_in_log_and_samples():
+    from model.metrics import move_off
+
+    t = 20
+    now = np.zeros((5, 2))
+    now_speed = np.array([0.0, 0.0, 0.1, 8.0, 0.0])  # agent 3 drives: not standing
+    gt = np.zeros((5, t, 2))
+    gt[0, :, 0] = np.linspace(0.1, 2.0, t)  # moves off: 1 m after 1 s
+    gt[3, :, 0] = np.linspace(0.8, 16.0, t)
+    valid = np.ones((5, t), bool)
+    valid[4, 9] = False  # not there at 1 s: not counted
+    pred = np.zeros((2, 5, t, 2))
+    pred[0, 0, :, 0] = np.linspace(0.1, 2.0, t)  # one of two samples moves agent 0 off
+    pred[1, 2, :, 1] = np.linspace(0.1, 2.0, t)  # and one moves agent 2, which the log keeps standing
+    r = move_off(now, now_speed, pred, gt, valid, np.ones(5, bool), dt=0.1, horizon_s=1.0)
+    assert r["logged_share"].count == 3  # agents 0, 1, 2
+    assert r["logged_share"].value == pytest.approx(1 / 3)
+    assert r["sampled_share"].value == pytest.approx((0.5 + 0.0 + 0.5) / 3)
+    assert r["logged_m"].value == pytest.approx(1.0 / 3)
+    assert r["sampled_m"].value == pytest.approx((0.5 + 0.0 + 0.5) / 3)
+    assert not move_off(now, now_speed, pred, gt, valid, np.ones(5, bool), horizon_s=5.0)["logged_share"].valid
