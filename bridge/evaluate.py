@@ -116,14 +116,14 @@ class _Acc:
     speed: list = dataclasses.field(default_factory=list)
     yaw: list = dataclasses.field(default_factory=list)
     by_class: dict = dataclasses.field(default_factory=dict)  # manoeuvre -> metric -> [sum, count]
-    start: dict = dataclasses.field(default_factory=dict)  # M.move_off metric -> [sum, count]
+    moved_off: dict = dataclasses.field(default_factory=dict)  # M.move_off metric -> [sum, count]
 
     def add(self, pred_xy, pred_yaw, pred_speed, gt, gt_valid, mask, dt, rng, classes, now) -> None:
         """pred_* [K, A, T(, 2)], gt [A, T, 4], gt_valid [A, T], mask [A], classes [A] (index into
         `M.MANOEUVRES`, -1: not scored by manoeuvre), now [A, 4] (x, y, yaw, speed)."""
         res = M.displacement_errors(pred_xy, gt[..., :2], gt_valid, mask, dt=dt, horizons_s=HORIZONS_S)
         self._pool(self.sums, res)
-        self._pool(self.start, M.move_off(now[:, :2], now[:, 3], pred_xy, gt[..., :2], gt_valid, mask, dt=dt,
+        self._pool(self.moved_off, M.move_off(now[:, :2], now[:, 3], pred_xy, gt[..., :2], gt_valid, mask, dt=dt,
                                           horizon_s=MOVE_OFF_S))  # fmt: skip
         last = HORIZONS_S[-1]
         if pred_xy.shape[2] == round(last / dt):  # the split is by what the agent does at that horizon
@@ -177,8 +177,8 @@ class _Acc:
             for n, s in ade.items()
         }  # fmt: skip
         # agents standing now: how many have moved off after MOVE_OFF_S in the log and in the samples
-        out[f"move_off_{MOVE_OFF_S:g}s"] = {"standing_agents": (self.start.get("logged_share") or [0, 0])[1],
-                                            **{k: mean(v) for k, v in self.start.items()}}  # fmt: skip
+        out[f"move_off_{MOVE_OFF_S:g}s"] = {"standing_agents": (self.moved_off.get("logged_share") or [0, 0])[1],
+                                            **{k: mean(v) for k, v in self.moved_off.items()}}  # fmt: skip
         sp = np.concatenate(self.speed) if self.speed else np.zeros(0)
         yw = np.concatenate(self.yaw) if self.yaw else np.zeros(0)
         r_s = M.mmd(sp, gt_speed, bandwidth=bw_speed)
