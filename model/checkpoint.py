@@ -5,6 +5,7 @@ statistics and an `extra` dict (training manifest, validation figures), in plain
 from __future__ import annotations
 
 import os
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -58,6 +59,8 @@ def load_checkpoint(
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
+    if not zipfile.is_zipfile(path):  # torch.save writes a zip archive; say so rather than quote torch
+        raise CheckpointError(f"{path}: not a readable checkpoint (not a torch.save archive: truncated or another file)")
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # truncated, corrupted, not a torch file, or unsafe contents
