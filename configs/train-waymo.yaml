@@ -6,7 +6,7 @@
 #   tsdit-sumo import gpudrive <16 training scenes> --stride 5 --out work/waymo/fit5
 #   tsdit-sumo import gpudrive <4 tuning scenes> --out work/waymo/tune
 #   tsdit-sumo import gpudrive <5 test scenes> --out work/waymo/val
-#   tsdit-sumo import womd ../shared/data/womd/*.tfrecord --out work/waymo/womd
+#   tsdit-sumo import womd ../shared/data/womd/*.tfrecord --stride 10 --out work/waymo/womd
 #   tsdit-sumo train configs/train-waymo.yaml
 #   tsdit-sumo evaluate --data work/waymo/val --checkpoint work/waymo-exp/best.pt --k 6 --seed S --out DIR
 data: [work/waymo/fit5, work/waymo/womd]

@@ -26,7 +26,7 @@ def import_files(source: str, paths: list[Path], out_dir: Path, *, verify_crc: b
     if source == "womd":
         from model.data.womd import import_womd
 
-        return import_womd(paths, Path(out_dir), verify_crc=verify_crc)
+        return import_womd(paths, Path(out_dir), verify_crc=verify_crc, stride=stride)
     if source == "gpudrive":
         from model.data.gpudrive import import_gpudrive
 
@@ -52,7 +52,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--no-verify-crc", dest="verify_crc", action="store_false",
                    help="womd: skip the TFRecord CRC checks")  # fmt: skip
     p.add_argument("--stride", type=int, default=None,
-                   help="gpudrive, commonroad: one window every STRIDE steps (default: one window per scene)")  # fmt: skip
+                   help="one window every STRIDE steps (default: one window per scene)")  # fmt: skip
     p.set_defaults(func=run_import)
     return p
 

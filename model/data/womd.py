@@ -390,8 +390,9 @@ def step_length(ts: np.ndarray, default: float = 0.1) -> float:
     return float(np.round(np.median(np.diff(ts)), 4))
 
 
-def scenario_to_raw(sc: WomdScenario, source: str) -> tuple[RawScene, int]:
-    """A RawScene from a decoded Scenario, and how many tracks were dropped (type unset/other)."""
+def scenario_to_raw(sc: WomdScenario, source: str, stride: int | None = None) -> tuple[RawScene, int]:
+    """A RawScene from a decoded Scenario, and how many tracks were dropped (type unset/other).
+    `stride`: one window every `stride` steps from the current step (default: one window)."""
     t_n = len(sc.timestamps_seconds)
     keep = [i for i, tr in enumerate(sc.tracks) if tr.object_type in (1, 2, 3)]
     for i in keep:
@@ -443,7 +444,7 @@ def scenario_to_raw(sc: WomdScenario, source: str) -> tuple[RawScene, int]:
         lane_next={ln.id: ln.exit_lanes for ln in sc.lanes},
         signal_xy=np.asarray([sig_xy[k] for k in sig_lanes], np.float64).reshape(-1, 2),
         signal_state=sig_state, signal_lane=sig_lanes,
-        currents=default_currents(t_n, sc.current_time_index),
+        currents=default_currents(t_n, stride, current=sc.current_time_index),
         extra={
             "lane_prev": {str(ln.id): ln.entry_lanes for ln in sc.lanes},
             "sdc_track_id": sc.tracks[sc.sdc_track_index].id if 0 <= sc.sdc_track_index < len(sc.tracks) else None,
@@ -455,7 +456,7 @@ def scenario_to_raw(sc: WomdScenario, source: str) -> tuple[RawScene, int]:
     return raw, len(sc.tracks) - len(keep)
 
 
-def import_womd(paths: list[Path], out_dir: Path, verify_crc: bool = True) -> dict:
+def import_womd(paths: list[Path], out_dir: Path, verify_crc: bool = True, stride: int | None = None) -> dict:
     """Convert Waymo Open Motion Scenario TFRecords into shards (one per scenario) + manifest."""
     paths = [Path(p) for p in paths]
     extra = {"dropped_tracks_other_type": 0}  # filled while write_scenes consumes the generator
@@ -466,7 +467,7 @@ def import_womd(paths: list[Path], out_dir: Path, verify_crc: bool = True) -> di
                 raise DataImportError(p, "no such file")
             n = 0
             for sc in read_scenarios(p, verify_crc):
-                raw, d = scenario_to_raw(sc, str(p))
+                raw, d = scenario_to_raw(sc, str(p), stride)
                 extra["dropped_tracks_other_type"] += d
                 n += 1
                 yield raw

@@ -182,7 +182,8 @@ def test_womd_counts_and_known_values(tmp_path):
     assert {ls.lane: ls.state for ls in sc.dynamic_map_states[10]}[443] == 4  # LANE_STATE_STOP
 
     m = import_womd([WOMD], tmp_path)
-    assert m["counts"]["scenes"] == 1 and m["counts"]["windows_full_future"] == 1
+    assert m["counts"]["scenes"] == m["counts"]["windows"] == m["counts"]["windows_full_future"] == 1
+    assert import_womd([WOMD], tmp_path / "strided", stride=10)["counts"]["windows"] == 8  # now at 10, 20, ..., 80
     assert "non-commercial" in m["licence"]
     _check_shards(tmp_path)
     sh = read_shard(tmp_path / m["shards"][0]["file"])
