@@ -610,8 +610,11 @@ def handler(args) -> int:
             if row is None:
                 log.info("%s: none (%s)", n, m["note"])
             else:
-                log.info("%s: windows %d agents %d ade_8s %s fde_8s %s min_ade_8s %s", n, row["windows"],
-                         row["agents"], row["ade_8s"], row["fde_8s"], row["min_ade_8s"])  # fmt: skip
+                start = row[f"move_off_{MOVE_OFF_S:g}s"]
+                log.info("%s: windows %d agents %d ade_8s %s fde_8s %s min_ade_8s %s; of %d standing, moved off "
+                         "after %gs: %s sampled, %s logged", n, row["windows"], row["agents"], row["ade_8s"],
+                         row["fde_8s"], row["min_ade_8s"], start["standing_agents"], MOVE_OFF_S,
+                         start.get("sampled_share"), start.get("logged_share"))  # fmt: skip
     else:
         m = evaluate_closed_loop(args.scenario, args.policy, args.rollouts, args.steps, args.out,
                                  args.learned, args.checkpoint, args.jobs)  # fmt: skip
