@@ -11,8 +11,11 @@ Only agents marked `predicted` are scored. ADE/FDE/minADE/minFDE (m) come from
 `model.metrics.displacement_errors` per window and are pooled over windows weighted by the agents
 each averages over (which equals the mean over all agents). Speed and heading MMD use one
 bandwidth per feature for every policy, the median heuristic on the logged values, so the policies
-are comparable; the bandwidths are stated in `metrics.json`. Plots: ADE(t) per policy, a few
-agents' trajectories over the lanes, speed histograms.
+are comparable; the bandwidths are stated in `metrics.json`. Per policy also: ADE and minADE at 8 s
+split by what each agent's logged future does (`by_manoeuvre`: turning, straight, standing; see
+`model.metrics.manoeuvre_classes`), and how often agents standing now have moved off after 1 s in
+the log and in the samples (`move_off_1s`, `model.metrics.move_off`). Plots: ADE(t) per policy, a
+few agents' trajectories over the lanes, speed histograms.
 
 Closed loop (`--scenario X.sumocfg`): K rollouts (seeds 0..K-1) of `--policy` and one native
 `sumo` run (seed 0) as the reference, each `Loop(RunConfig(...)).run()` in its own spawned process
