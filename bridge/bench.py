@@ -3,8 +3,10 @@
 Scenarios are built with SUMO's own tools (netgenerate, randomTrips.py), seeded, and cached:
 a signalised grid with about 100, 500 and 2,000 vehicles inserted at once at random positions, so
 the count holds steady while the bench measures. For each case the bench runs the native SUMO
-step alone, then the learned loop (read, tensorize, infer, write, sumo) and reports medians and
-spreads in milliseconds per step. The JSON keys are stable from commit to commit:
+step alone, then the learned loop (read, tensorize, infer, write, sumo), then native again, and
+reports medians and spreads in milliseconds per step (`native_ms` pools both native runs;
+`native_before_ms` and `native_after_ms` show how far the host drifted). The JSON keys are stable
+from commit to commit:
 
 {"machine", "torch_threads", "model": {...}, "cases": [{"vehicles", "lanes", "replan_every",
  "native_ms", "learned_ms": {"read", "tensorize", "infer", "write", "sumo", "total"},
@@ -82,8 +84,8 @@ def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def native_ms(cfg: Path, warmup: int, steps: int) -> tuple[float, float, int, int]:
-    """Median and spread (IQR) of SUMO's own step (ms), mean vehicles, and lanes, with no bridge."""
+def native_times(cfg: Path, warmup: int, steps: int) -> tuple[np.ndarray, int, int]:
+    """SUMO's own step times [steps] (ms) after `warmup` steps with no bridge, mean vehicles, and lanes."""
     with SumoSession(SessionOptions(config=cfg, out_dir=None)) as sim:
         for _ in range(warmup):
             sim.step()
@@ -94,8 +96,8 @@ def native_ms(cfg: Path, warmup: int, steps: int) -> tuple[float, float, int, in
             times.append(time.perf_counter() - t)
             counts.append(sim.api.vehicle.getIDCount())
         lanes = sim.api.lane.getIDCount()
-    q = np.percentile(np.asarray(times) * 1e3, [25, 50, 75])
-    return float(q[1]), float(q[2] - q[0]), int(np.mean(counts)), int(lanes)
+    return np.asarray(times) * 1e3, int(np.mean(counts)), int(lanes)
+
 
 
 def learned_ms(cfg: Path, policy, replan_every: int, warmup: int, steps: int, seed: int = 0,
@@ -213,13 +215,19 @@ def run_bench(quick: bool = False, checkpoint: str | None = None, threads: int |
               "cases": []}  # fmt: skip
     for case in cases:
         cfg = build_scenario(case)
-        nat, nat_iqr, count, lanes = native_ms(cfg, warmup, steps)
+        # native runs before and after the learned one, pooled: a host whose speed drifts during the
+        # case moves both sides of the overhead ratio alike
+        before, count, lanes = native_times(cfg, warmup, steps)
         lm = learned_ms(cfg, policy, case.replan_every, warmup, steps, safety=case.safety)
+        after, _, _ = native_times(cfg, warmup, steps)
+        q = np.percentile(np.concatenate([before, after]), [25, 50, 75])
+        nat, nat_iqr = float(q[1]), float(q[2] - q[0])
         total = lm["median"]["total"]
         overhead = lm["median"]["read"] + lm["median"]["tensorize"] + lm["median"]["write"]
         result["cases"].append({
             "vehicles": count, "inserted": case.vehicles, "grid": case.grid, "lanes": lanes,
             "replan_every": case.replan_every, "safety": case.safety, "native_ms": round(nat, 3), "native_iqr_ms": round(nat_iqr, 3),
+            "native_before_ms": round(float(np.median(before)), 3), "native_after_ms": round(float(np.median(after)), 3),
             "learned_ms": lm["median"], "spread_ms": lm["iqr"],
             "bridge_overhead_ms": round(overhead, 3), "overhead_vs_native": round(overhead / nat, 3) if nat else None,
             "realtime_factor": round(100.0 / total, 3) if total else None, "rss_mb": round(_rss_mb(), 1),

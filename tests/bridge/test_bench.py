@@ -17,6 +17,9 @@ def test_the_bench_reports_every_phase_under_its_stable_keys_and_plots_them(tmp_
     (case,) = result["cases"]
     assert STABLE_CASE_KEYS <= case.keys() and set(case["learned_ms"]) == PHASES
     assert case["vehicles"] > 20 and case["native_ms"] > 0 and case["learned_ms"]["infer"] > 0
+    # native is run before and after the learned loop and pooled
+    lo, hi = sorted([case["native_before_ms"], case["native_after_ms"]])
+    assert lo > 0 and lo - 1e-3 <= case["native_ms"] <= hi + 1e-3
     assert case["learned_ms"]["total"] >= case["learned_ms"]["infer"]
     assert [g["agents"] for g in result["generate"]] == [100, 500]
     assert all(g["sampling_steps"] == result["model"]["sampling_steps"] and g["ms"] > 0 for g in result["generate"])
