@@ -426,23 +426,23 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = None) 
         val_ds = WindowDataset(val_list, cfg.max_agents, mcfg.t_future, cfg.seed, 1, random_crop=False)
         if len(train_ds) == 0:
             raise TrainConfigError(f"{cfg.data}: the shards hold no windows")
-        stats = combined_stats(summaries)
-        norm = NormStats(
-            delta_scale_m=float(stats["step_displacement_m"]) if stats["step_displacement_m"] > 0.05 else 1.0,
-            speed_scale_mps=float(stats["speed_mps"]) if stats["speed_mps"] > 0.5 else 10.0,
-        )  # fmt: skip
-
-        if cfg.init_from:
+        if cfg.init_from:  # its weights come with its normalisation: the new data's is not used
             start, _ = load_checkpoint(cfg.init_from, map_location=device)
+            norm = start.norm
             try:
                 mcfg = start.cfg.replace(**cfg.model, device=device.type)
-                model = TSDiT(mcfg, start.norm).to(device)
+                model = TSDiT(mcfg, norm).to(device)
                 model.load_state_dict(start.state_dict())
             except (ValueError, RuntimeError) as e:
                 raise TrainConfigError(f"{cfg.init_from}: cannot start from it with model={cfg.model} ({e})") from e
             model.train()
             del start
         else:
+            stats = combined_stats(summaries)
+            norm = NormStats(
+                delta_scale_m=float(stats["step_displacement_m"]) if stats["step_displacement_m"] > 0.05 else 1.0,
+                speed_scale_mps=float(stats["speed_mps"]) if stats["speed_mps"] > 0.5 else 10.0,
+            )  # fmt: skip
             model = TSDiT(mcfg, norm).to(device)
         ema = copy.deepcopy(model).eval()
         for p in ema.parameters():

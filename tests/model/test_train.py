@@ -81,16 +81,27 @@ def test_resume_continues_from_the_saved_step(shards, tmp_path):
 
 
 def test_init_from_starts_from_a_checkpoints_weights_with_new_loss_weights(shards, tmp_path):
+    import shutil
+
     cfg = _config(tmp_path, shards, total_steps=5, eval_every=0)
     assert _cli(["train", str(cfg), "--no-progress"]) == 0
     start, _ = load_checkpoint(tmp_path / "run" / "last.pt")
+    # fine-tune on data whose statistics differ: the start's normalisation must stay, and be what
+    # the checkpoint reports
+    other = tmp_path / "other-data"
+    shutil.copytree(shards, other)
+    manifest = json.loads((other / "manifest.json").read_text())
+    for st in manifest["stats"].values():
+        st["mean"] *= 2.0
+    (other / "manifest.json").write_text(json.dumps(manifest))
     out = tmp_path / "tuned"
     sets = ["--set", f"init_from={tmp_path / 'run' / 'last.pt'}", "--set", f"out={out}", "--set", "total_steps=1",
-            "--set", "lr=1e-9", "--set", "warmup_steps=0", "--set", "model.w_start=4", "--no-progress"]  # fmt: skip
+            "--set", "lr=1e-9", "--set", "warmup_steps=0", "--set", "model.w_start=4", "--set", f"data=[{other}]",
+            "--no-progress"]  # fmt: skip
     assert _cli(["train", str(cfg), *sets]) == 0
     tuned, extra = load_checkpoint(out / "last.pt")
     assert tuned.cfg.w_start == 4.0 and extra["train_config"]["lr"] == 1e-9  # "1e-9" read as a number
-    assert tuned.norm == start.norm
+    assert tuned.norm == start.norm and extra["norm_stats"] == start.norm.to_list()
     for (name, a), b in zip(start.state_dict().items(), tuned.state_dict().values()):
         torch.testing.assert_close(a, b, atol=1e-6, rtol=0, msg=name)  # one step at lr 1e-9
     with pytest.raises(TrainConfigError, match="init_from"):
