@@ -99,7 +99,6 @@ def native_times(cfg: Path, warmup: int, steps: int) -> tuple[np.ndarray, int, i
     return np.asarray(times) * 1e3, int(np.mean(counts)), int(lanes)
 
 
-
 def learned_ms(cfg: Path, policy, replan_every: int, warmup: int, steps: int, seed: int = 0,
                safety: bool = True) -> dict:  # fmt: skip
     """Per-phase medians (ms per step) of the learned loop, measured after `warmup` steps."""
