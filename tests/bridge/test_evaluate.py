@@ -34,6 +34,16 @@ def make_shards(
         state[w, :, :, 1] = xy0[:, 1:] + dist * np.sin(yaw)[:, None]
         state[w, :, :, 2] = yaw[:, None]
         state[w, :, :, 3] = v
+    return write_windows(folder, state, signals=signals)
+
+
+def write_windows(folder: Path, state: np.ndarray, future_valid: np.ndarray | None = None, signals: int = 0) -> Path:
+    """One shard of windows cut from `state` [W, A, T_H + T_F, 4] (every agent predicted, every
+    history step valid; the future valid where `future_valid` [W, A, T_F] says, default everywhere)
+    over three straight lanes, and its manifest."""
+    windows, agents = state.shape[:2]
+    if future_valid is None:
+        future_valid = np.ones((windows, agents, T_F), bool)
     lanes = np.stack([np.linspace([-100.0, y], [100.0, y], 8) for y in (-20.0, 0.0, 20.0)])
     entry = write_shard(
         folder / "shard-000.npz", DT, origin=np.zeros(2), lane_xy=lanes, lane_valid=np.ones((3, 8), bool),
@@ -41,7 +51,7 @@ def make_shards(
         agent_state=state[:, :, :T_H], agent_valid=np.ones((windows, agents, T_H), bool),
         agent_size=np.tile([4.5, 1.8], (windows, agents, 1)), agent_type=np.zeros((windows, agents)),
         predicted=np.ones((windows, agents), bool), future_state=state[:, :, T_H:],
-        future_valid=np.ones((windows, agents, T_F), bool), signal_state=np.zeros((windows, signals, T_H)),
+        future_valid=future_valid, signal_state=np.zeros((windows, signals, T_H)),
         num_agents=np.full(windows, agents),
     )  # fmt: skip
     write_manifest(folder, {"source": "test", "licence": "none", "shards": [entry]})
@@ -90,16 +100,7 @@ def test_the_open_loop_report_splits_the_error_by_what_each_logged_future_does(t
     state[0] = np.concatenate([xy, yaw[..., None], np.broadcast_to(speed[:, None, None], (a, t, 1))], -1)
     valid = np.ones((1, a, T_F), bool)
     valid[0, 1, -1] = False  # not there at 8 s: not split
-    lanes = np.stack([np.linspace([-100.0, y], [100.0, y], 8) for y in (-20.0, 0.0, 20.0)])
-    data = tmp_path / "data"
-    entry = write_shard(
-        data / "shard-000.npz", DT, origin=np.zeros(2), lane_xy=lanes, lane_valid=np.ones((3, 8), bool),
-        lane_attr=np.zeros((3, LANE_ATTR_DIM)), signal_xy=np.zeros((0, 2)), signal_valid=np.ones(0, bool),
-        agent_state=state[:, :, :T_H], agent_valid=np.ones((1, a, T_H), bool), agent_size=np.tile([4.5, 1.8], (1, a, 1)),
-        agent_type=np.zeros((1, a)), predicted=np.ones((1, a), bool), future_state=state[:, :, T_H:],
-        future_valid=valid, signal_state=np.zeros((1, 0, T_H)), num_agents=np.full(1, a),
-    )  # fmt: skip
-    write_manifest(data, {"source": "test", "licence": "none", "shards": [entry]})
+    data = write_windows(tmp_path / "data", state, valid)
     cv = evaluate_open_loop(data, tmp_path / "out", plots=False)["metrics"]["open_loop"]["cv"]
     start = cv["move_off_1s"]  # the two standing agents stay in the log and under constant velocity
     assert start["standing_agents"] == 2 and start["logged_share"] == start["sampled_share"] == 0.0
