@@ -29,6 +29,8 @@ import logging
 import numpy as np
 import traci.constants as tc
 
+from bridge.session import VehicleCalls
+
 log = logging.getLogger(__name__)
 
 SPEED_MODE_DEFAULT = 31  # SUMO's default speed mode (all checks on)
@@ -134,6 +136,7 @@ class Actuator:
         `lateral`: vehicles can stand off their lane's centre line (SUMO's sublane model or continuous
         lane changes); without, SUMO keeps every vehicle on it and the offset is not read (0)."""
         self.api = api
+        self.vehicle = VehicleCalls(api)  # the per-vehicle calls of locate, the leader search, advance_all
         self.euler = euler
         self.lateral = lateral
         self.invalid_angle = float(tc.INVALID_DOUBLE_VALUE)
@@ -207,10 +210,10 @@ class Actuator:
     def locate(self, vids: list[str], errors: tuple[type[BaseException], ...]) -> Located:
         """Lane, position and route progress of each vehicle; a vehicle that raises one of `errors`
         (removed since the read) is marked absent."""
-        v = self.api.vehicle
+        v = self.vehicle
         n = len(vids)
         try:  # the common case, no vehicle gone: one bound getter per column
-            lane_ids = [v.getLaneID(i) for i in vids]
+            lane_ids = list(map(v.getLaneID, vids))
             pos = np.fromiter(map(v.getLanePosition, vids), np.float64, n)
             lat = np.fromiter(map(v.getLateralLanePosition, vids), np.float64, n) if self.lateral else np.zeros(n)
             ri = np.fromiter(map(v.getRouteIndex, vids), np.int64, n)
@@ -297,10 +300,10 @@ class Actuator:
     def advance_all(self, vids: list[str], speeds: list[float], errors: tuple[type[BaseException], ...]) -> list[int]:
         """Drive each vehicle `speed * dt` along its lane and route in the next step (Euler update);
         returns the positions in `vids` of the vehicles that raised one of `errors` (gone)."""
-        set_speed = self.api.vehicle.setSpeed
+        set_speed = self.vehicle.setSpeed
         try:
-            for vid, speed in zip(vids, speeds):
-                set_speed(vid, speed if speed > 0.0 else 0.0)
+            s = np.asarray(speeds, dtype=np.float64)
+            list(map(set_speed, vids, np.where(s > 0.0, s, 0.0).tolist()))  # a C-level loop: no frame per call
             return []
         except errors:  # some vehicle left since the read: one by one, to find which
             failed = []

@@ -393,7 +393,7 @@ class Loop:
                 slot, ids, speed_now = frame.slot[fr], _pick(vids, on.tolist()), frame.speed[fr]
                 top = np.minimum(table.max_speed[slot], speed_now + table.accel[slot] * self.dt)  # [m'] m/s
                 got = safety.read_surroundings(
-                    api, ids, dict(zip(frame.ids, frame.speed.tolist())), speed_now, table.decel[slot],
+                    act.vehicle, ids, dict(zip(frame.ids, frame.speed.tolist())), speed_now, table.decel[slot],
                     loc.to_end[on], top, table.tau[slot],
                     lambda r: self._signals_at_end(act, frame, [ids[i] for i in r.tolist()], loc, on[r]),
                     min_gap=table.min_gap[slot], longest=float(table.length[frame.slot].max()),

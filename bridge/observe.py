@@ -21,6 +21,7 @@ from bridge.convert import (
     vclass_to_agent_type,
 )
 from bridge.network import MapTensors
+from bridge.session import VehicleCalls
 from model.scene import SceneTensors
 
 
@@ -219,6 +220,7 @@ class Observer:
 
     def __init__(self, api, map_: MapTensors, t_history: int, dt: float):
         self.api = api
+        self.vehicle = VehicleCalls(api)  # the per-vehicle getters of `read`
         self.map = map_
         self.dt = dt
         self.table = VehicleTable(t_history, map_.origin)
@@ -237,7 +239,7 @@ class Observer:
     def read(self) -> Frame:
         """All vehicles' pose and speed, and the signal states, at the current simulation time."""
         api, table = self.api, self.table
-        v = api.vehicle
+        v = self.vehicle
         ids = tuple(v.getIDList())
         known = table.slot_of
         current = set(ids)
