@@ -303,7 +303,9 @@ def keep_clear(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, size: np
     exact_c = exact_off + xy_u[:, None, :]
     bad = np.zeros(len(i), dtype=bool)  # [N]
     dirty = np.ones(len(i), dtype=bool)  # [N] pairs to test again: a box of theirs moved since
-    for _ in range(2 * len(parts)):
+    # every try that holds someone takes one vehicle a part further, so this many tries settle every
+    # conflict (a queue's holds travel back one car a try; a fixed six left longer ones unresolved)
+    for _ in range(len(mu) * (len(parts) - 1) + 1):
         k = np.flatnonzero(dirty)
         ak, bk, ck = a[k], b[k], close[k, None, None]
         bad[k] = corners_overlap(np.where(ck, exact_c[ak], grown_c[ak]), np.where(ck, exact_c[bk], grown_c[bk]),

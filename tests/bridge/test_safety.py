@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 from bridge import safety
+from model.metrics import box_overlaps
 
 
 def _limits(n):
@@ -105,6 +106,18 @@ def test_a_vehicle_held_back_holds_back_its_follower_and_close_neighbours_can_st
     # two cars 0.3 m apart side by side (within the margin already) may drive on if they do not touch
     out, held = _keep_clear([[0.0, 0.0]], [[1.0, 0.0]], [[0.0, 2.3]])
     assert held.tolist() == [False]
+
+
+def test_holds_travel_back_a_whole_queue_so_no_moved_box_ends_in_another():
+    # twelve 5 m cars 0.4 m apart behind a standing one, each planning 1 m: the front one must wait,
+    # then the one behind it, and so on; each try settles one car more (a fixed six tries left the
+    # back of the queue driving into the cars held in front of it)
+    n, pitch = 12, 5.4
+    now = np.array([[-pitch * (i + 1), 0.0] for i in range(n)])
+    out, held = _keep_clear(now.tolist(), (now + [1.0, 0.0]).tolist(), [[0.0, 0.0]])
+    assert held.all()
+    boxes = np.concatenate([out, [[0.0, 0.0]]])
+    assert len(box_overlaps(boxes, np.zeros(n + 1), np.tile([5.0, 2.0], (n + 1, 1)))) == 0
 
 
 def test_a_lane_change_is_checked_where_sumo_puts_the_car_on_the_new_lane_not_at_the_plans_point():
