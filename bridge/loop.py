@@ -487,13 +487,14 @@ class Loop:
             others = np.flatnonzero(rest)
             size = np.stack([table.length, table.width], axis=-1)
             # the boxes are checked where SUMO will put them: on a normal lane, a `moveToXY` lands on the
-            # hint lane's centre and a speed command keeps the vehicle on its own lane's centre (measured:
-            # checked with the plan's sideways drift, a car creeping beside a merging one was let through
-            # into a 0.06 mm overlap); on a junction (no hint) the route decides
+            # hint lane's centre, and a speed command moves the vehicle along its lane without any
+            # sideways part (measured: checked with the plan's sideways drift, a car creeping beside a
+            # merging one was let through into a 0.06 mm overlap); on a junction (no hint) the route decides
             placed = hint_lane[sel] >= 0
+            shift = np.where(along[sel], 0.0, (hint_lane[sel] - cur_lane[sel]) * loc.width[sel] - loc.lat[sel])
             target, held, off = safety.keep_clear_placed(
                 xy, target, yaw, size[slot], frame.xy[others], frame.yaw[others], size[frame.slot[others]],
-                placed, (hint_lane[sel] - cur_lane[sel]) * loc.width[sel] - loc.lat[sel], -loc.lat[sel],
+                placed, shift, -loc.lat[sel],
                 hint_lane[sel] != cur_lane[sel],
             )  # fmt: skip
             hint_lane[sel[off]] = cur_lane[sel[off]]
