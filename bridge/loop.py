@@ -486,12 +486,9 @@ class Loop:
             rest[fr] = False
             others = np.flatnonzero(rest)
             size = np.stack([table.length, table.width], axis=-1)
-            # the boxes are checked where SUMO will put them: on a normal lane, a `moveToXY` lands on the
-            # hint lane's centre, and a speed command moves the vehicle along its lane without any
-            # sideways part (measured: checked with the plan's sideways drift, a car creeping beside a
-            # merging one was let through into a 0.06 mm overlap); on a junction (no hint) the route decides
-            placed = hint_lane[sel] >= 0
-            shift = np.where(along[sel], 0.0, (hint_lane[sel] - cur_lane[sel]) * loc.width[sel] - loc.lat[sel])
+            # the boxes are checked where SUMO will put them
+            placed, shift = safety.sumo_lane_shift(along[sel], hint_lane[sel], cur_lane[sel], loc.width[sel],
+                                                   loc.lat[sel])  # fmt: skip
             target, held, off = safety.keep_clear_placed(
                 xy, target, yaw, size[slot], frame.xy[others], frame.yaw[others], size[frame.slot[others]],
                 placed, shift, -loc.lat[sel],

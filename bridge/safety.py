@@ -213,6 +213,20 @@ def clamp_advance(
     return xy_now + d * scale[:, None], reversed_
 
 
+def sumo_lane_shift(along: np.ndarray, hint_lane: np.ndarray, lane: np.ndarray, width: np.ndarray,
+                    lat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Which moves [n] SUMO puts on a lane by its own rule, and how far left of where each vehicle is
+    now (m; see `placed_by_sumo`): on a normal lane (`hint_lane` >= 0), a speed command (`along`)
+    moves the vehicle along its lane with no sideways part, and a `moveToXY` lands on the hint lane's
+    centre line (`lane` the current lane index, `width` its width, `lat` the vehicle's offset from
+    its centre line, m); on a junction (no hint) the route decides, and the plan's point is checked.
+
+    Measured: checked with the plan's sideways drift, a car creeping beside a merging one was let
+    through into a 0.06 mm overlap (the highway on-ramp, before the eighth stop)."""
+    placed = hint_lane >= 0
+    return placed, np.where(along, 0.0, (hint_lane - lane) * width - lat)
+
+
 def placed_by_sumo(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, lane_shift: np.ndarray) -> np.ndarray:
     """Where SUMO puts a box [n, 2] that `moveToXY` sends to `target` with a lane hint: SUMO's lane model
     (no sublane) sets the vehicle on the hint lane's centre line, so the box lands `lane_shift` [n] m

@@ -120,6 +120,18 @@ def test_holds_travel_back_a_whole_queue_so_no_moved_box_ends_in_another():
     assert len(box_overlaps(boxes, np.zeros(n + 1), np.tile([5.0, 2.0], (n + 1, 1)))) == 0
 
 
+def test_a_speed_command_is_checked_with_no_sideways_part_and_a_lane_change_on_the_new_lanes_centre():
+    # three vehicles 0.4 m left of their lane's centre (3.2 m lanes): a speed command on lane 1, a
+    # change from lane 1 to lane 2, and a move on a junction (no hint)
+    along, hint, lane = np.array([True, False, True]), np.array([1, 2, -1]), np.array([1, 1, -1])
+    placed, shift = safety.sumo_lane_shift(along, hint, lane, np.full(3, 3.2), np.full(3, 0.4))
+    assert placed.tolist() == [True, True, False]
+    np.testing.assert_allclose(shift[:2], [0.0, 3.2 - 0.4])
+    # placed: a plan drifting 0.1 m sideways is checked where SUMO puts it, straight ahead
+    at = safety.placed_by_sumo(np.zeros((1, 2)), np.array([[1.0, 0.1]]), np.zeros(1), shift[:1])
+    np.testing.assert_allclose(at, [[1.0, 0.0]])
+
+
 def test_a_lane_change_is_checked_where_sumo_puts_the_car_on_the_new_lane_not_at_the_plans_point():
     # heading north (yaw 90 deg): left is -x. The route needs the lane to the left (3.2 m wide) before
     # the edge ends, so the lane hint is that lane although the plan's step drifts only 0.2 m; a car
