@@ -79,9 +79,9 @@ class TSDiT(nn.Module):
         # MapEncoding per (map_key, lanes, points, device, bf16): used at inference only, dropped
         # whenever the mode or the weights change
         self._map_cache: dict[tuple, MapEncoding] = {}
-        # per (map_key, signals, device): the stop lines [S, 2] and a k-d tree over them (they are
-        # static like the lanes; kept only while a scene's stop lines are these)
-        self._signal_cache: dict[tuple, tuple[torch.Tensor, KeyTree]] = {}
+        # per (map_key, signals, device): the stop lines [S, 2], their validity [S] and a k-d tree over
+        # the valid ones (static like the lanes in the bridge; kept only while a scene's are these)
+        self._signal_cache: dict[tuple, tuple[torch.Tensor, torch.Tensor, KeyTree]] = {}
         self.to(cfg.device)
 
     def train(self, mode: bool = True) -> TSDiT:
@@ -129,16 +129,17 @@ class TSDiT(nn.Module):
         """A k-d tree over a keyed scene's stop lines (scene frame), kept while they stay the same."""
         if self.map_encoding(scene) is None:
             return None
-        xy = scene.signal_xy[0]  # [S, 2]
+        xy, valid = scene.signal_xy[0], scene.signal_valid[0]  # [S, 2], [S]
         key = (scene.map_key, xy.shape[0], str(self.device))
         kept = self._signal_cache.get(key)
-        if kept is None or not torch.equal(kept[0], xy):
-            valid = scene.signal_valid[0].cpu().numpy()
-            kept = (xy.clone(), KeyTree.build(xy.cpu().numpy().astype(np.float64), valid))
+        # the map key promises the lanes only: the stop lines and which of them are valid are checked
+        if kept is None or not (torch.equal(kept[0], xy) and torch.equal(kept[1], valid)):
+            tree = KeyTree.build(xy.cpu().numpy().astype(np.float64), valid.cpu().numpy())
+            kept = (xy.clone(), valid.clone(), tree)
             while len(self._signal_cache) >= MAP_CACHE_SIZE:
                 self._signal_cache.pop(next(iter(self._signal_cache)))
             self._signal_cache[key] = kept
-        return kept[1]
+        return kept[2]
 
     def encode(self, scene: SceneTensors) -> Encoded:
         """Re-centre a batched scene, find neighbours once, run the encoder."""

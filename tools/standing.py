@@ -112,7 +112,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     policy = _Keeper(args.checkpoint, set(args.at))
     cfg = RunConfig(scenario=str(ROOT / "networks" / args.network / f"{args.network}.sumocfg"),
-                    checkpoint=str(args.checkpoint), steps=max(args.at) + 1, out=str(args.out.parent / "standing-run"),
+                    checkpoint=str(args.checkpoint), steps=max(args.at) + 1,
+                    out=str(args.out.with_name(f"{args.out.stem}-run")),  # beside --out: runs can go side by side
                     fcd=False, threads=1, progress=False)  # fmt: skip
     Loop(cfg, policy=policy).run()
     model = policy.model

@@ -263,7 +263,7 @@ def test_degenerate_scenes_generate(tiny_model, make_scene, kw):
 def test_a_keyed_map_is_encoded_once_and_gives_the_same_trajectories(tiny_model, make_scene):
     """With a map_key, generate() keeps the map's lane encoding and the stop lines' k-d tree and
     reuses them; the output is that of the uncached path (float rounding aside), for the first call
-    and the ones after, and for stop lines that moved under the same key."""
+    and the ones after, and for stop lines that moved or were hidden under the same key."""
     scene, _ = make_scene(num_agents=8, extra_lanes=20, num_signals=6)
     keyed = dataclasses.replace(scene, map_key="net-a")
     plain = _gen(tiny_model, scene)
@@ -271,6 +271,11 @@ def test_a_keyed_map_is_encoded_once_and_gives_the_same_trajectories(tiny_model,
     assert len(tiny_model._map_cache) == 1
     again = _gen(tiny_model, keyed)
     assert torch.equal(first.xy, again.xy)
+    # the same stop lines, none of them valid (the tree kept for them must not be reused)
+    hidden = dataclasses.replace(keyed, signal_valid=torch.zeros_like(keyed.signal_valid))
+    torch.testing.assert_close(_gen(tiny_model, hidden).xy, _gen(tiny_model, dataclasses.replace(hidden, map_key="")).xy,
+                               atol=1e-3, rtol=0)  # fmt: skip
+    assert not torch.allclose(_gen(tiny_model, hidden).xy, first.xy, atol=1e-3)  # the signals did count
     torch.testing.assert_close(first.xy, plain.xy, atol=1e-3, rtol=0)
     # other agents on the same map reuse the encoding too
     moved = dataclasses.replace(keyed, agent_state=keyed.agent_state + torch.tensor([3.0, -2.0, 0.0, 0.0]))
