@@ -297,19 +297,20 @@ class Actuator:
         v.setSpeed(vid, speed if speed > 0.0 else 0.0)
         v.moveToXY(vid, edge, lane, front_xy[0], front_xy[1], self.invalid_angle, 1)
 
-    def advance_all(self, vids: list[str], speeds: list[float], errors: tuple[type[BaseException], ...]) -> list[int]:
-        """Drive each vehicle `speed * dt` along its lane and route in the next step (Euler update);
-        returns the positions in `vids` of the vehicles that raised one of `errors` (gone)."""
+    def advance_all(self, vids: list[str], speeds: np.ndarray, errors: tuple[type[BaseException], ...]) -> list[int]:
+        """Drive each vehicle `speeds` [n] (m/s, negative or NaN: 0) times dt along its lane and route in
+        the next step (Euler update); returns the positions in `vids` of the vehicles that raised one
+        of `errors` (gone)."""
         set_speed = self.vehicle.setSpeed
+        speeds = np.where(speeds > 0.0, speeds, 0.0).tolist()
         try:
-            s = np.asarray(speeds, dtype=np.float64)
-            list(map(set_speed, vids, np.where(s > 0.0, s, 0.0).tolist()))  # a C-level loop: no frame per call
+            list(map(set_speed, vids, speeds))  # a C-level loop: no frame per call
             return []
         except errors:  # some vehicle left since the read: one by one, to find which
             failed = []
             for j, (vid, speed) in enumerate(zip(vids, speeds)):
                 try:
-                    set_speed(vid, speed if speed > 0.0 else 0.0)
+                    set_speed(vid, speed)
                 except errors:
                     failed.append(j)
             return failed

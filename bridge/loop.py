@@ -502,7 +502,7 @@ class Loop:
         advance = np.maximum(((target - xy) * np.stack([np.cos(yaw), np.sin(yaw)], -1)).sum(1), 0.0) / self.dt
         along_sel = along[sel]
         rows = np.flatnonzero(along_sel).tolist()
-        failed = act.advance_all(_pick(ids, rows), advance[along_sel].tolist(), errors)
+        failed = act.advance_all(_pick(ids, rows), advance[along_sel], errors)
         failed = [rows[j] for j in failed]
         xy_moves = np.flatnonzero(~along_sel)  # [n_xy] the moves written with moveToXY
         front = centre_to_front(target[xy_moves], yaw[xy_moves], table.length[slot[xy_moves]]).tolist()  # [n_xy, 2]

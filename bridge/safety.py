@@ -83,13 +83,13 @@ class Surroundings:
         return Surroundings(np.full(n, np.inf), np.zeros(n), np.full(n, np.inf), np.full(n, np.inf))
 
 
-def read_surroundings(vehicle, ids: list[str], speed_of: dict[str, float], speed: np.ndarray,
+def read_surroundings(v, ids: list[str], speed_of: dict[str, float], speed: np.ndarray,
                       decel: np.ndarray, to_lane_end: np.ndarray, top_speed: np.ndarray, tau: np.ndarray,
                       signal_at_end: Callable[[np.ndarray], list[str]] | None = None, *,
                       min_gap: np.ndarray, longest: float) -> Surroundings:  # fmt: skip
     """One getLeader per vehicle, looking as far as a leader could slow it; SUMO's junction speed for
     those near the end of their lane; the junction's foes and signal for those that could reach its
-    stop line too fast to stop. `vehicle` is SUMO's vehicle domain (`api.vehicle`, or the
+    stop line too fast to stop. `v` is SUMO's vehicle domain (`api.vehicle`, or the
     `bridge.session.VehicleCalls` of it).
 
     `to_lane_end` [n] (m) is the distance to the end of the current lane; a junction can only be
@@ -102,7 +102,6 @@ def read_surroundings(vehicle, ids: list[str], speed_of: dict[str, float], speed
     asked, ~9 us a call). `min_gap` [n] (m): the vehicle types' minGap (SUMO's leader gaps exclude it,
     its look-ahead does not); `longest` (m): the longest vehicle in the simulation.
     """
-    v = vehicle
     n = len(ids)
     gap = np.full(n, np.inf)
     lspeed = np.zeros(n)
