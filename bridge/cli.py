@@ -31,6 +31,8 @@ def _add_run(sub) -> argparse.ArgumentParser:
                    help="write the model's plan unguarded")  # fmt: skip
     p.add_argument("--threads", type=int, help="torch threads")
     p.add_argument("--device", help="torch device (cpu, cuda)")
+    p.add_argument("--sampling-steps", type=int, dest="sampling_steps",
+                   help="DDIM steps of the model's sampler (default: the checkpoint's)")
     return p
 
 
@@ -39,7 +41,7 @@ def _cmd_run(args) -> int:
     from bridge.loop import Loop
 
     names = ("scenario", "policy", "checkpoint", "learned", "steps", "end", "seed", "replan_every",
-             "gui", "port", "out", "fcd", "safety", "threads", "device")  # fmt: skip
+             "gui", "port", "out", "fcd", "safety", "threads", "device", "sampling_steps")  # fmt: skip
     cfg = run_config(args.config, {n: getattr(args, n) for n in names})
     loop = Loop(cfg)
     summary = loop.run()

@@ -30,6 +30,7 @@ class RunConfig:
         fcd: write SUMO's FCD output (fcd.xml).
         threads: torch threads (None: torch's default).
         device: torch device of the model.
+        sampling_steps: DDIM steps of the model's sampler (None: the checkpoint's own).
         safety: guard each planned step before it is written (off: the model's raw behaviour).
         snap_tolerance_m: a move that SUMO placed farther than this from its target is a hand-back.
         progress: show a progress bar (None: only on a terminal).
@@ -51,6 +52,7 @@ class RunConfig:
     fcd: bool = True
     threads: int | None = None
     device: str = "cpu"
+    sampling_steps: int | None = None
     safety: bool = True
     snap_tolerance_m: float = 3.0
     progress: bool | None = None
@@ -65,6 +67,8 @@ class RunConfig:
             raise InputError(source, f"steps must be at least 1, got {self.steps}")
         if self.replan_every < 1:
             raise InputError(source, f"replan_every must be at least 1, got {self.replan_every}")
+        if self.sampling_steps is not None and self.sampling_steps < 1:
+            raise InputError(source, f"sampling_steps must be at least 1, got {self.sampling_steps}")
         if self.threads is not None and self.threads < 1:
             raise InputError(source, f"threads must be at least 1, got {self.threads}")
         if self.snap_tolerance_m <= 0:

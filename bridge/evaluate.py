@@ -207,8 +207,8 @@ def _median_bandwidth(x: np.ndarray, seed: int = 0) -> float:
     return med if med > 0 else 1.0
 
 
-def _load_model(checkpoint: str | None):
-    """(model or None, path or None, reason when None)."""
+def _load_model(checkpoint: str | None, sampling_steps: int | None = None):
+    """(model or None, path or None, reason when None); `sampling_steps` replaces the checkpoint's."""
     from bridge.policies import default_checkpoint
 
     path = Path(checkpoint) if checkpoint else default_checkpoint()
@@ -221,9 +221,11 @@ def _load_model(checkpoint: str | None):
     except ImportError as e:
         raise InputError(str(path), f"cannot load checkpoints ({e})") from None
     try:
-        model, _extra = load_checkpoint(path, map_location="cpu")
+        model, _extra = load_checkpoint(path, map_location="cpu", sampling_steps=sampling_steps)
     except CheckpointError as e:
         raise InputError(str(path), str(e).split(": ", 1)[-1]) from None
+    except ValueError as e:  # the sampling steps asked for
+        raise InputError("--sampling-steps", str(e)) from None
     model.eval()
     return model, str(path), None
 
@@ -258,15 +260,16 @@ def evaluate_open_loop(
     max_windows: int | None = None,
     seed: int = 0,
     plots: bool = True,
+    sampling_steps: int | None = None,
 ) -> dict:
     """Score the model (if any) and the baselines on the shards in `data`; write metrics.json and
-    plots into `out`. Returns the metrics dict."""
+    plots into `out`. `sampling_steps` replaces the checkpoint's DDIM steps. Returns the metrics dict."""
     data, out = Path(data), Path(out)
     if not data.is_dir():
         raise InputError(str(data), "no such folder")
     if k < 1:
         raise InputError("--k", f"must be at least 1, got {k}")
-    model, ckpt, why = _load_model(checkpoint)
+    model, ckpt, why = _load_model(checkpoint, sampling_steps)
     if model is None:
         log.info("%s", why)
     names = (["model"] if model is not None else []) + list(BASELINES)
@@ -322,6 +325,7 @@ def evaluate_open_loop(
         "data": str(data),
         "checkpoint": ckpt,
         "model": ckpt,
+        "sampling_steps": None if model is None else int(model.cfg.sampling_steps),
         "note": why,
         "horizons_s": list(HORIZONS_S),
         "mmd": {
@@ -527,6 +531,7 @@ def evaluate_closed_loop(
     learned: str = "all",
     checkpoint: str | None = None,
     jobs: int = 2,
+    sampling_steps: int | None = None,
 ) -> dict:
     """K rollouts of `policy` and the native reference, each in its own process; writes metrics.json."""
     from bridge.config import RunConfig
@@ -537,7 +542,7 @@ def evaluate_closed_loop(
         raise InputError("--rollouts", f"must be at least 1, got {rollouts}")
     out = Path(out)
     base = RunConfig(scenario=str(Path(scenario).resolve()), policy=policy, checkpoint=checkpoint,
-                     learned=learned, steps=steps, fcd=False, progress=False,
+                     learned=learned, steps=steps, fcd=False, progress=False, sampling_steps=sampling_steps,
                      threads=max(1, (os.cpu_count() or 1) // max(1, jobs))).validate("evaluate")  # fmt: skip
     cfgs = {f"{policy}-s{k}": dataclasses.replace(base, seed=k, out=str(out / "rollouts" / f"{policy}-s{k}"))
             for k in range(rollouts)}  # fmt: skip
@@ -593,6 +598,8 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--k", type=int, default=6, help="samples per window (open loop)")
     p.add_argument("--max-windows", type=int, dest="max_windows", help="score at most N windows")
     p.add_argument("--seed", type=int, default=0, help="sampling seed (open loop)")
+    p.add_argument("--sampling-steps", type=int, dest="sampling_steps",
+                   help="DDIM steps of the model's sampler (default: the checkpoint's)")
     p.add_argument("--no-plots", dest="plots", action="store_false", help="skip the PNG plots")
     p.add_argument("--policy", default="tsdit", choices=("sumo", "cv", "tsdit"), help="closed loop: policy")
     p.add_argument("--rollouts", type=int, default=4, help="closed loop: rollouts (seeds 0..K-1)")
@@ -607,7 +614,7 @@ def register(subparsers) -> argparse.ArgumentParser:
 def handler(args) -> int:
     if args.data:
         m = evaluate_open_loop(
-            args.data, args.out, args.checkpoint, args.k, args.max_windows, args.seed, args.plots
+            args.data, args.out, args.checkpoint, args.k, args.max_windows, args.seed, args.plots, args.sampling_steps
         )
         for n, row in m["metrics"]["open_loop"].items():
             if row is None:
@@ -620,7 +627,7 @@ def handler(args) -> int:
                          start.get("sampled_share"), start.get("logged_share"))  # fmt: skip
     else:
         m = evaluate_closed_loop(args.scenario, args.policy, args.rollouts, args.steps, args.out,
-                                 args.learned, args.checkpoint, args.jobs)  # fmt: skip
+                                 args.learned, args.checkpoint, args.jobs, args.sampling_steps)  # fmt: skip
         meta = (m["metrics"]["closed_loop"]["realism"] or {}).get("meta")
         log.info("closed loop %s x%d: realism meta %s", args.policy, args.rollouts, meta)
     log.info("wrote %s", Path(args.out) / "metrics.json")

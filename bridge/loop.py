@@ -160,7 +160,7 @@ class Loop:
         self.tap = tap
         self.sumo_args = tuple(sumo_args)
         self.scenario = load_scenario(cfg.scenario)
-        self.policy = policy or make_policy(cfg.policy, cfg.checkpoint, cfg.device, cfg.threads)
+        self.policy = policy or make_policy(cfg.policy, cfg.checkpoint, cfg.device, cfg.threads, cfg.sampling_steps)
         self.selector = LearnedSelector.parse(cfg.learned if self.policy.drives else "none", cfg.seed)
         self.dt = float(getattr(self.policy, "step_s", STEP_S))
         if abs(self.dt - STEP_S) > 1e-9:
@@ -583,6 +583,7 @@ class Loop:
             "scenario": str(self.scenario.config),
             "policy": self.policy.name,
             "checkpoint": self.policy.checkpoint,
+            "sampling_steps": self.policy.sampling_steps,
             "learned": self.selector.kind + (f":{self.selector.value}" if self.selector.value else ""),
             "seed": self.cfg.seed,
             "step_length_s": self.dt,

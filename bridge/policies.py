@@ -49,6 +49,7 @@ class Policy:
     name = "base"
     drives = True  # False: the policy never moves a vehicle (the native run)
     checkpoint: str | None = None
+    sampling_steps: int | None = None  # the model's DDIM steps (None: no model)
 
     def plan(self, scene: SceneTensors, seed: int) -> Plan:
         raise NotImplementedError
@@ -89,17 +90,21 @@ class TSDiTPolicy(Policy):
 
     name = "tsdit"
 
-    def __init__(self, checkpoint: Path, device: str = "cpu", threads: int | None = None):
+    def __init__(self, checkpoint: Path, device: str = "cpu", threads: int | None = None,
+                 sampling_steps: int | None = None):  # fmt: skip
         from model.checkpoint import CheckpointError, load_checkpoint
 
         if threads:
             torch.set_num_threads(threads)
         try:
-            self.model, self.extra = load_checkpoint(checkpoint, map_location=device)
+            self.model, self.extra = load_checkpoint(checkpoint, map_location=device, sampling_steps=sampling_steps)
         except CheckpointError as e:
             raise InputError(str(checkpoint), str(e).split(": ", 1)[-1]) from None
+        except ValueError as e:  # the sampling steps asked for
+            raise InputError("--sampling-steps", str(e)) from None
         self.model.eval()
         self.checkpoint = str(checkpoint)
+        self.sampling_steps = int(self.model.cfg.sampling_steps)
         self.step_s = float(self.model.cfg.dt)
 
     def plan(self, scene: SceneTensors, seed: int) -> Plan:
@@ -121,7 +126,8 @@ def default_checkpoint() -> Path:
     return Path(__file__).resolve().parent / "checkpoints" / "tsdit-s.pt"
 
 
-def make_policy(name: str, checkpoint: str | None, device: str = "cpu", threads: int | None = None) -> Policy:
+def make_policy(name: str, checkpoint: str | None, device: str = "cpu", threads: int | None = None,
+                sampling_steps: int | None = None) -> Policy:  # fmt: skip
     if name == "sumo":
         return SumoPolicy()
     if name == "cv":
@@ -131,5 +137,5 @@ def make_policy(name: str, checkpoint: str | None, device: str = "cpu", threads:
         if not path.is_file():
             where = "--checkpoint" if checkpoint else "the bundled checkpoint"
             raise InputError(str(path), f"no checkpoint available ({where} does not exist)")
-        return TSDiTPolicy(path, device=device, threads=threads)
+        return TSDiTPolicy(path, device=device, threads=threads, sampling_steps=sampling_steps)
     raise InputError("--policy", f"unknown policy '{name}' (choose sumo, cv or tsdit)")

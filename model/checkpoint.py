@@ -51,11 +51,13 @@ def _one_line(e: BaseException) -> str:
 
 
 def load_checkpoint(
-    path: str | os.PathLike, map_location: str | torch.device = "cpu"
+    path: str | os.PathLike, map_location: str | torch.device = "cpu", sampling_steps: int | None = None
 ) -> tuple[TSDiT, dict[str, Any]]:
     """Read a checkpoint -> (model in eval mode on `map_location`, extra). The config's device is
-    replaced by `map_location`. Raises CheckpointError for a missing, truncated or corrupted file, a
-    non-checkpoint, another format version, or a config that does not match the weights."""
+    replaced by `map_location`, and its DDIM `sampling_steps` by `sampling_steps` where given (an
+    inference setting: the weights do not depend on it). Raises CheckpointError for a missing,
+    truncated or corrupted file, a non-checkpoint, another format version, or a config that does not
+    match the weights; ValueError for `sampling_steps` outside 1..the schedule's training steps."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
@@ -83,6 +85,11 @@ def load_checkpoint(
         stats = NormStats.from_list(list(payload["norm_stats"]))
     except (ValueError, TypeError) as e:
         raise CheckpointError(f"{path}: bad config ({_one_line(e)})") from e
+    if sampling_steps is not None:
+        if not 1 <= sampling_steps <= cfg.diffusion_train_steps:
+            raise ValueError(f"sampling steps {sampling_steps} outside 1..{cfg.diffusion_train_steps} "
+                             f"(the diffusion steps {path.name} was trained with)")  # fmt: skip
+        cfg = cfg.replace(sampling_steps=sampling_steps)
     model = TSDiT(cfg, stats)
     try:
         model.load_state_dict(payload["state_dict"], strict=True)

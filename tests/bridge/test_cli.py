@@ -111,3 +111,10 @@ def test_interrupted_run_leaves_valid_outputs(grid_cfg, tmp_path, sig, code):
     assert s["interrupted"] is True and 0 < s["steps"] < 100000
     for name in ("fcd.xml", "tripinfo.xml", "collisions.xml"):
         ET.parse(out / name)  # well-formed: SUMO closed its outputs
+
+
+def test_sampling_steps_beyond_the_checkpoints_schedule_exit_2(grid_cfg, tmp_path, capsys):
+    assert main(["run", str(grid_cfg), "--sampling-steps", "5000", "--steps", "5", "--out", str(tmp_path)]) == 2
+    assert "--sampling-steps: sampling steps 5000 outside 1..100" in _err(capsys)
+    assert main(["run", str(grid_cfg), "--sampling-steps", "0", "--out", str(tmp_path)]) == 2
+    assert "sampling_steps must be at least 1, got 0" in _err(capsys)

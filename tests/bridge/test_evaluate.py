@@ -155,3 +155,15 @@ def test_closed_loop_reports_counts_and_realism(tmp_path):
     assert cl["reference"]["steps"] == 100 and "collisions" in cl["reference"]["all"]
     meta = cl["realism"]["meta"]
     assert meta["valid"] and 0.0 < meta["value"] <= 1.0
+
+
+def test_open_loop_runs_and_records_the_sampling_steps_asked_for(tmp_path):
+    from bridge.policies import default_checkpoint
+    from model.checkpoint import load_checkpoint
+
+    data = make_shards(tmp_path / "data")
+    own = evaluate_open_loop(data, tmp_path / "own", plots=False)
+    one = evaluate_open_loop(data, tmp_path / "one", plots=False, sampling_steps=1)
+    assert own["sampling_steps"] == load_checkpoint(default_checkpoint())[0].cfg.sampling_steps != 1
+    assert one["sampling_steps"] == 1
+    assert own["metrics"]["open_loop"]["model"]["ade_8s"] != one["metrics"]["open_loop"]["model"]["ade_8s"]

@@ -6,6 +6,7 @@ from bridge.cli import main
 from bridge.config import RunConfig
 from bridge.loop import Loop
 from bridge.policies import default_checkpoint
+from model.checkpoint import load_checkpoint
 
 
 def _run(grid_cfg, out, **kw) -> dict:
@@ -16,6 +17,7 @@ def _run(grid_cfg, out, **kw) -> dict:
 def test_bundled_checkpoint_drives_the_grid_without_collisions(grid_cfg, tmp_path):
     s = _run(grid_cfg, tmp_path, steps=400, seed=0)
     assert s["checkpoint"] == str(default_checkpoint())
+    assert s["sampling_steps"] == load_checkpoint(default_checkpoint())[0].cfg.sampling_steps
     assert s["learned_vehicle_steps"] > 1000
     assert s["events"]["collisions"] == 0 and s["events"]["teleports"] == 0
     mon = json.loads((tmp_path / "monitor.json").read_text())

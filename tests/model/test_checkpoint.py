@@ -65,3 +65,19 @@ def test_config_that_does_not_match_the_weights_is_rejected(tmp_path, tiny_model
     payload["config"]["no_such_key"] = 1
     torch.save(payload, path)
     _expect_error(path, "bad config")
+
+
+def test_sampling_steps_given_at_load_replace_the_checkpoints_and_change_only_the_sampler(tmp_path, tiny_model, make_scene):
+    path, _ = _save(tmp_path, tiny_model)
+    steps = tiny_model.cfg.sampling_steps
+    fewer, _ = load_checkpoint(path, sampling_steps=1)
+    assert fewer.cfg == tiny_model.cfg.replace(sampling_steps=1)
+    same, _ = load_checkpoint(path, sampling_steps=steps)
+    scene, _ = make_scene(num_agents=4)
+    sample = lambda m: m.generate(scene, 1, torch.Generator().manual_seed(3)).xy  # noqa: E731
+    assert torch.equal(sample(same), sample(tiny_model))
+    assert not torch.equal(sample(fewer), sample(tiny_model))
+    for bad in (0, tiny_model.cfg.diffusion_train_steps + 1):
+        with pytest.raises(ValueError, match=f"sampling steps {bad} outside 1..") as info:
+            load_checkpoint(path, sampling_steps=bad)
+        assert not isinstance(info.value, CheckpointError)  # the file is fine: the request is not
