@@ -133,7 +133,7 @@ def config_from_dict(d: Mapping[str, Any], base: ModelConfig | None = None) -> M
 PRESETS: dict[str, ModelConfig] = {
     "tsdit-s": ModelConfig(
         d_model=64, heads=4, n_agent_layers=1, n_map_layers=1, n_dit_blocks=2, n_decoder_layers=1,
-        d_denoiser=64, k_agents=16, k_lanes=32, k_signals=8, latent_dim=8, sampling_steps=4,
+        d_denoiser=64, k_agents=16, k_lanes=32, k_signals=8, latent_dim=8, sampling_steps=3,
     ),
     "tsdit-b": ModelConfig(
         d_model=256, heads=8, mlp_ratio=4.0, n_agent_layers=2, n_map_layers=3, n_dit_blocks=4,

@@ -5,7 +5,11 @@ Each run is `tsdit-sumo run` (through bridge.loop) with `--learned all`, in its 
 (libsumo: one simulation per process), two at a time with one torch thread each. Writes
 closed_loop.json and closed_loop.md into --out:
 
-    python tools/closed_loop.py [--steps 3000] [--checkpoint PATH] [--out runs/closed-loop] [-j 2]
+    python tools/closed_loop.py [--steps 3000] [--checkpoint PATH] [--sampling-steps N] [--out runs/closed-loop] [-j 2]
+                                [--networks grid ...] [--policies tsdit ...]
+
+`--policies` picks rows from sumo, cv, tsdit and tsdit-nosafety; the native `sumo` run of each network,
+which every row is compared with, always runs.
 """
 
 from __future__ import annotations
@@ -21,17 +25,18 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 NETWORKS = ("grid", "arterial", "highway", "roundabout")
 POLICIES = (("sumo", True), ("cv", True), ("tsdit", True), ("tsdit", False))
+ROW_NAMES = {"sumo": ("sumo", True), "cv": ("cv", True), "tsdit": ("tsdit", True), "tsdit-nosafety": ("tsdit", False)}
 
 
 def _one(args: tuple) -> dict:
-    network, policy, safety, steps, checkpoint, out, seed = args
+    network, policy, safety, steps, checkpoint, out, seed, sampling_steps = args
     from bridge.config import RunConfig
     from bridge.loop import Loop
 
     name = f"{network}-{policy}{'' if safety else '-nosafety'}"
     cfg = RunConfig(scenario=str(ROOT / "networks" / network / f"{network}.sumocfg"), policy=policy,
                     checkpoint=checkpoint, learned="all", steps=steps, seed=seed, out=str(Path(out) / name),
-                    fcd=False, progress=False, threads=1, safety=safety)  # fmt: skip
+                    fcd=False, progress=False, threads=1, safety=safety, sampling_steps=sampling_steps)  # fmt: skip
     s = Loop(cfg).run()
     mon = json.loads((Path(cfg.out) / "monitor.json").read_text())
     return {"name": name, "network": network, "policy": policy, "safety": safety, "summary": s, "monitor": mon}
@@ -70,9 +75,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=str(ROOT / "runs" / "closed-loop"))
     ap.add_argument("-j", "--jobs", type=int, default=2)
     ap.add_argument("--networks", nargs="*", default=list(NETWORKS))
+    ap.add_argument("--policies", nargs="*", default=list(ROW_NAMES), choices=list(ROW_NAMES))
+    ap.add_argument("--sampling-steps", type=int, default=None, help="the model's DDIM steps (default: the checkpoint's)")
     args = ap.parse_args(argv)
+    rows_asked = [ROW_NAMES[p] for p in dict.fromkeys(["sumo", *args.policies])]
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    jobs = [(n, p, safe, args.steps, args.checkpoint, args.out, args.seed) for n in args.networks for p, safe in POLICIES]
+    jobs = [(n, p, safe, args.steps, args.checkpoint, args.out, args.seed, args.sampling_steps)
+            for n in args.networks for p, safe in POLICIES if (p, safe) in rows_asked]  # fmt: skip
     ctx = multiprocessing.get_context("spawn")
     with cf.ProcessPoolExecutor(max_workers=args.jobs, mp_context=ctx) as pool:
         results = list(pool.map(_one, jobs))
@@ -80,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = [_row(r, native[r["network"]]) for r in results]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "closed_loop.json").write_text(json.dumps({"steps": args.steps, "seed": args.seed, "rows": rows}, indent=2) + "\n")
+    (out / "closed_loop.json").write_text(json.dumps({"steps": args.steps, "seed": args.seed, "sampling_steps": args.sampling_steps, "rows": rows}, indent=2) + "\n")
     cols = ["network", "policy", "vehicles", "learned_vehicle_steps", "collisions_sumo", "collisions_box",
             "collisions_per_1000_vkm", "red_light_per_1000_vkm", "offroad_per_1000_vkm", "teleports",
             "fixes_pct_of_learned_steps", "mean_speed_mps", "mean_speed_vs_native_pct", "throughput_veh_per_h",

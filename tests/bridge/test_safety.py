@@ -216,9 +216,10 @@ def test_the_short_leader_search_finds_every_binding_leader_or_leaves_it_to_sumo
     search is cheaper). Over 200 steps of a busy grid driven by the model, wherever SUMO's search over
     max(30 m, 6 s) finds a leader near enough to bind, the short search reports the same leader at the
     same gap (including leaders whose back is still on the vehicle's lane while their front is on the
-    junction), or the leader is a vehicle wholly on the junction, which SUMO's search reports as a
-    foe with a gap shorter than its distance: then SUMO's own driver's speed, which weighs it, was
-    read for the vehicle (the junction clamp of `guard_speed`)."""
+    junction), or the leader is a junction foe with no part of it on the vehicle's lane, which SUMO's
+    search reports with a gap shorter than its distance: then it is among the vehicle's junction foes
+    and SUMO's own driver's speed, which weighs it, was read for the vehicle (the junction clamp of
+    `guard_speed`)."""
     from bridge.actuate import Actuator
     from bridge.bench import BenchCase, build_scenario
     from bridge.config import RunConfig
@@ -247,9 +248,14 @@ def test_the_short_leader_search_finds_every_binding_leader_or_leaves_it_to_sumo
                 assert env.leader_speed[i] == api.vehicle.getSpeed(far[0])
                 seen["same"] += 1
                 seen["beyond_lane"] += leader_lane != api.vehicle.getLaneID(vid)
-            else:  # missed: only a foe wholly on the junction (no part of it left on a lane behind)
+            else:  # missed: only a foe on the junction with no part of it on this vehicle's lane (wholly on
+                # the junction, or coming from another approach; measured: a car 0.6 m short of wholly on
+                # the junction from the crossing road, reported at 0.24 m while 15 m ahead)
                 whole = api.vehicle.getLanePosition(far[0]) >= api.vehicle.getLength(far[0])
-                assert leader_lane.startswith(":") and whole and np.isfinite(env.sumo_speed[i]), (k, vid, far, leader_lane)
+                came_from = api.vehicle.getRoute(far[0])[api.vehicle.getRouteIndex(far[0])]
+                foes = {f[0] for f in api.vehicle.getJunctionFoes(vid, safety.JUNCTION_LOOKAHEAD_M)}
+                assert leader_lane.startswith(":") and (whole or came_from != api.vehicle.getRoadID(vid)), (k, vid, far)
+                assert far[0] in foes and np.isfinite(env.sumo_speed[i]), (k, vid, far, leader_lane)
                 seen["junction_foe"] += 1
         return np.zeros(frame.num_vehicles, dtype=bool)
 
