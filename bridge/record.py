@@ -49,6 +49,8 @@ log = logging.getLogger(__name__)
 CAR_FOLLOWING = ("Krauss", "IDM", "EIDM", "KraussPS", "KraussOrig1", "SmartSK", "Wiedemann", "W99", "ACC",
                  "CACC", "Daniel1", "PWagner2009", "BKerner")  # fmt: skip
 LICENCE = "generated with SUMO (EPL-2.0) from the project's own networks; EPL-2.0"
+HOLD_MIN_S = 3.0  # the shortest hold of a `hold_share` recording (s): long enough to come to a halt
+STANDING_MPS = 0.3  # a released vehicle slower than this stands: its window is labelled
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,6 +79,14 @@ class RecordOptions:
             is handed to SUMO's driver for the window's future, which labels only them (`ExpertTap`).
             A model trained on native runs only never sees the states it drives itself into (standing
             where SUMO's drivers would have moved off); these windows show it SUMO's answer there.
+        hold_share: 0 records as usual; above 0, SUMO's drivers restarting after a stop they did not
+            choose (the states the safety layer leaves a learned vehicle in): at every window step
+            this share of the vehicles not held is brought to a halt (`setSpeed(0)`, within the
+            vehicle's own braking) and held for a random 3 s to `hold_s`, then given back to its
+            driver; a window is cut at each release and predicts only the vehicles released there
+            standing (their history: the halt; their future: their own driver's restart, or not, at
+            the light, leader or junction where they stand). No other window is cut.
+        hold_s: the longest hold (s).
         checkpoint: the model of the closed loop (None: the bundled one).
         expert_share: share of the learned vehicles handed to SUMO's driver at each window step.
         replan_every: the closed loop's model call every K steps.
@@ -96,6 +106,8 @@ class RecordOptions:
     speeddev: float = 0.1
     startup_delay: float = 0.0
     closed_loop: bool = False
+    hold_share: float = 0.0
+    hold_s: float = 8.0
     checkpoint: str | None = None
     expert_share: float = 0.08
     replan_every: int = 1
@@ -240,6 +252,12 @@ class Recorder:
             raise InputError("--expert-share", f"{opts.expert_share}: expected a share in (0, 1]")
         if opts.replan_every < 1:
             raise InputError("--replan-every", f"{opts.replan_every}: expected >= 1")
+        if not 0 <= opts.hold_share <= 1:
+            raise InputError("--hold-share", f"{opts.hold_share}: expected a share in [0, 1]")
+        if opts.hold_share > 0 and opts.closed_loop:
+            raise InputError("--hold-share", "holds are for native recordings, not --closed-loop")
+        if not (opts.hold_s >= HOLD_MIN_S and math.isfinite(opts.hold_s)):
+            raise InputError("--hold-s", f"{opts.hold_s}: expected a number of seconds >= {HOLD_MIN_S:g}")
         for s in opts.demand_scale:
             if not (s > 0 and math.isfinite(s)):
                 raise InputError("--demand-scale", f"{s}: expected a positive number")
@@ -294,6 +312,8 @@ class Recorder:
             "t_future": T_FUTURE,
             "speeddev": opts.speeddev,
             "startup_delay": opts.startup_delay,
+            "holds": None if not opts.hold_share else {"share": opts.hold_share, "min_s": HOLD_MIN_S,
+                                                        "max_s": opts.hold_s},
             "closed_loop": None if not opts.closed_loop else {
                 "checkpoint": str(Path(opts.checkpoint).resolve() if opts.checkpoint else default_checkpoint()),
                 "expert_share": opts.expert_share, "replan_every": opts.replan_every,
@@ -336,13 +356,19 @@ class Recorder:
         sopts = SessionOptions(config=sc.config, step_length_s=STEP_S, seed=v.seed,
                                end_s=sc.begin_s + (n_steps + 1) * STEP_S, out_dir=None, fcd=False,
                                extra_args=extra)  # fmt: skip
+        holds = _Holds(opts.hold_share, opts.hold_s, opts.every, v.seed) if opts.hold_share > 0 else None
         with SumoSession(sopts) as sim:
             obs = Observer(sim.api, map_, T_HISTORY, STEP_S)
             for k in range(n_steps):
                 frame = obs.read()
                 uid = cut.read(k, obs, frame)
                 if k % opts.every == 0 and frame.num_vehicles:
-                    cut.open(k, obs, frame, uid)
+                    if holds is None:
+                        cut.open(k, obs, frame, uid)
+                    else:
+                        released = holds.step(k, sim.api, frame)  # [A] bool
+                        if released.any():
+                            cut.open(k, obs, frame, uid, labelled=released)
                 cut.close_ready(k)
                 sim.step()
                 bar.update(1)
@@ -466,6 +492,36 @@ class _Cutter:
         self.done = []
 
 
+class _Holds:
+    """The holds of a recording with `hold_share` (see RecordOptions): which vehicles stand held, and
+    until which step. Seeded, so a recording is reproducible."""
+
+    def __init__(self, share: float, hold_s: float, every: int, seed: int):
+        self.share, self.every = share, every
+        # a hold lasts a whole number of window periods, from HOLD_MIN_S to hold_s
+        period_s = every * STEP_S
+        self.periods = (math.ceil(HOLD_MIN_S / period_s - 1e-9), max(1, math.floor(hold_s / period_s + 1e-9)))
+        self.rng = np.random.default_rng([seed, 0x401D])
+        self.until: dict[str, int] = {}  # vehicle id -> step of its release
+
+    def step(self, k: int, api, frame) -> np.ndarray:
+        """At a window step: give back the holds due, start new ones; returns [A] bool, the vehicles
+        released now that stand (the window's labels)."""
+        ids, v = frame.ids, api.vehicle
+        present = set(ids)
+        self.until = {vid: end for vid, end in self.until.items() if vid in present}  # arrived: gone
+        due = np.fromiter((self.until.get(vid, -1) == k for vid in ids), bool, count=len(ids))  # [A]
+        for j in np.flatnonzero(due).tolist():
+            v.setSpeed(ids[j], -1.0)  # its own driver again from the next step
+            del self.until[ids[j]]
+        free = np.fromiter((vid not in self.until for vid in ids), bool, count=len(ids)) & ~due  # [A]
+        cand = np.flatnonzero(free)
+        for j in cand[self.rng.random(len(cand)) < self.share].tolist():
+            v.setSpeed(ids[j], 0.0)
+            self.until[ids[j]] = k + self.every * int(self.rng.integers(self.periods[0], self.periods[1] + 1))
+        return due & (frame.speed < STANDING_MPS)
+
+
 class ExpertTap:
     """The learned loop's hook for a closed-loop recording (DAgger's data: SUMO labels the states the
     model drives itself into).
@@ -529,6 +585,11 @@ def register(subparsers) -> None:
     p.add_argument("--closed-loop", action="store_true", dest="closed_loop",
                    help="record from the learned loop: SUMO's driver takes a share of the learned vehicles "
                         "at each window step and labels their future (DAgger data)")  # fmt: skip
+    p.add_argument("--hold-share", type=float, default=0.0, dest="hold_share",
+                   help="record restarts after forced stops: share of the vehicles held standing at each "
+                        "window step; windows only at releases (default 0: off)")  # fmt: skip
+    p.add_argument("--hold-s", type=float, default=8.0, dest="hold_s",
+                   help=f"the longest hold (s; the shortest is {HOLD_MIN_S:g} s; default 8)")
     p.add_argument("--checkpoint", help="the closed loop's model (default: the bundled checkpoint)")
     p.add_argument("--expert-share", type=float, default=0.08, dest="expert_share",
                    help="share of the learned vehicles SUMO's driver takes at each window step (default 0.08)")  # fmt: skip
@@ -546,7 +607,8 @@ def _cmd_record(args) -> int:
         scenarios=tuple(Path(s) for s in args.scenarios), out=Path(args.out), seeds=tuple(args.seeds),
         car_following=tuple(args.car_following), demand_scale=tuple(args.demand_scale), steps=args.steps,
         every=args.every, windows_per_shard=args.windows_per_shard, speeddev=args.speeddev,
-        startup_delay=args.startup_delay, closed_loop=args.closed_loop, checkpoint=args.checkpoint,
+        startup_delay=args.startup_delay, closed_loop=args.closed_loop, hold_share=args.hold_share,
+        hold_s=args.hold_s, checkpoint=args.checkpoint,
         expert_share=args.expert_share, replan_every=args.replan_every, threads=args.threads, progress=args.progress, command=shlex.join(["tsdit-sumo", *sys.argv[1:]]),
     )  # fmt: skip
     record(opts)

@@ -162,3 +162,33 @@ def test_a_closed_loop_recording_labels_only_the_vehicles_sumo_drives_through_th
     assert m["counts"]["agent_windows"] > 2 * m["counts"]["predicted"]  # everyone else is context
     with pytest.raises(InputError, match="expert-share"):
         record(RecordOptions(scenarios=(GRID,), out=tmp_path / "bad", closed_loop=True, expert_share=0.0))
+
+
+def test_a_hold_recording_labels_vehicles_released_standing_and_sumo_restarts_most_of_them(tmp_path):
+    def run(out: Path) -> dict:
+        assert _cli(["record", str(GRID), "--out", str(out), "--steps", "600", "--every", "10",
+                     "--hold-share", "0.1", "--no-progress"]) == 0  # fmt: skip
+        return read_manifest(out)
+
+    m = run(tmp_path / "a")
+    assert m["holds"] == {"share": 0.1, "min_s": 3.0, "max_s": 8.0}
+    moved, labelled = [], 0
+    for entry in m["shards"]:
+        sh = read_shard(tmp_path / "a" / entry["file"]).arrays
+        assert all(step % 10 == 0 for step in entry["steps"])
+        for w, a in zip(*np.nonzero(sh["predicted"])):
+            labelled += 1
+            assert sh["agent_state"][w, a, -1, 3] < 0.3  # released standing
+            if sh["future_valid"][w, a, 29]:
+                moved.append(float(np.linalg.norm(sh["future_state"][w, a, 29, :2] - sh["agent_state"][w, a, -1, :2])))
+    assert labelled == m["counts"]["predicted"] > 30
+    assert m["counts"]["agent_windows"] > 5 * labelled  # everyone else is context
+    started = np.mean(np.array(moved) > 1.0)
+    assert 0.3 < started < 0.95  # SUMO's drivers move most of them off; those at a red light or in a queue stay
+    digest = lambda d: sorted(hashlib.sha256(p.read_bytes()).hexdigest() for p in d.glob("*.npz"))  # noqa: E731
+    run(tmp_path / "b")
+    assert digest(tmp_path / "a") == digest(tmp_path / "b")  # the holds are seeded
+    for bad, match in (({"hold_share": 1.5}, "hold-share"), ({"hold_share": 0.1, "hold_s": 1.0}, "hold-s"),
+                       ({"hold_share": 0.1, "closed_loop": True}, "hold-share")):  # fmt: skip
+        with pytest.raises(InputError, match=match):
+            record(RecordOptions(scenarios=(GRID,), out=tmp_path / "bad", **bad))
