@@ -35,6 +35,10 @@ class ModelConfig:
     k_agents: int = 16  # nearest agents each agent attends to (itself included)
     k_lanes: int = 32  # nearest lane pieces (by centroid) each agent attends to
     k_signals: int = 8  # nearest signal stop lines each agent attends to
+    # > 0: of its k_signals nearest, an agent attends only to the stop lines on its path: at most this
+    # far (m) to either side of its heading line and no more than SIGNAL_BEHIND_M behind it (a
+    # crossing road's lines, of another colour, are left out); 0: all k_signals nearest
+    signal_corridor_m: float = 0.0
     k_denoiser: int = 8  # nearest agents each agent attends to inside the denoiser (<= k_agents)
     knn_chunk: int = 1024  # queries per chunk of the neighbour search (bounds its memory)
     rel_scale_m: float = 20.0  # relative offsets are divided by this before their embedding (m)
@@ -88,6 +92,8 @@ class ModelConfig:
             raise ValueError(f"t_history {self.t_history} (>= 2) / t_future {self.t_future} (>= 1)")
         if min(self.k_agents, self.k_lanes, self.k_signals, self.k_denoiser) < 1:
             raise ValueError("k_agents, k_lanes, k_signals and k_denoiser must be >= 1")
+        if not self.signal_corridor_m >= 0.0:
+            raise ValueError(f"signal_corridor_m {self.signal_corridor_m}: expected >= 0")
         if self.k_denoiser > self.k_agents:
             raise ValueError(f"k_denoiser {self.k_denoiser} > k_agents {self.k_agents}")
         if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):

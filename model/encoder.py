@@ -114,6 +114,19 @@ def _union(idx: torch.Tensor, mask: torch.Tensor, n: int) -> tuple[torch.Tensor,
     return uniq, where
 
 
+SIGNAL_BEHIND_M = 1.0  # a stop line at most this far behind an agent's centre is still on its path (m)
+
+
+def on_path(xy: torch.Tensor, yaw: torch.Tensor, key_xy: torch.Tensor, corridor_m: float) -> torch.Tensor:
+    """Which keys [B, A, K, 2] lie on each agent's path (xy [B, A, 2], yaw [B, A]): at most `corridor_m`
+    to either side of its heading line, and ahead of it or at most SIGNAL_BEHIND_M behind."""
+    d = key_xy - xy[:, :, None, :]  # [B, A, K, 2]
+    c, s = torch.cos(yaw)[..., None], torch.sin(yaw)[..., None]  # [B, A, 1] x2
+    along = c * d[..., 0] + s * d[..., 1]  # [B, A, K] m
+    side = -s * d[..., 0] + c * d[..., 1]  # [B, A, K] m
+    return (side.abs() <= corridor_m) & (along >= -SIGNAL_BEHIND_M)
+
+
 def build_neighbours(
     cfg: ModelConfig,
     agent_state: torch.Tensor,  # [B, A, T, 4] re-centred
@@ -161,7 +174,10 @@ def build_neighbours(
         if signal_knn is None:
             signal_knn = knn_indices(xy, valid, signal_xy, signal_valid, cfg.k_signals, cfg.knn_chunk)
         s_idx, s_mask = signal_knn
-        s_rel = relative_features(xy, yaw, gather_rows(signal_xy, s_idx), None, s)  # [B, A, Ks, R]
+        s_xy = gather_rows(signal_xy, s_idx)  # [B, A, Ks, 2]
+        if cfg.signal_corridor_m > 0:
+            s_mask = s_mask & on_path(xy, yaw, s_xy, cfg.signal_corridor_m)  # [B, A, Ks]
+        s_rel = relative_features(xy, yaw, s_xy, None, s)  # [B, A, Ks, R]
     else:
         s_idx, s_mask, s_rel = empty()
     return Neighbours(xy, yaw, valid, pred, a_idx, a_mask, a_rel, a_pred, l_idx, l_mask, l_rel,
