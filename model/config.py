@@ -37,7 +37,7 @@ class ModelConfig:
     k_signals: int = 8  # nearest signal stop lines each agent attends to
     # > 0: of its k_signals nearest, an agent attends only to the stop lines on its path: at most this
     # far (m) to either side of its heading line and no more than SIGNAL_BEHIND_M behind it (a
-    # crossing road's lines, of another colour, are left out); 0: all k_signals nearest
+    # crossing road's lines are left out); 0: all k_signals nearest
     signal_corridor_m: float = 0.0
     k_denoiser: int = 8  # nearest agents each agent attends to inside the denoiser (<= k_agents)
     knn_chunk: int = 1024  # queries per chunk of the neighbour search (bounds its memory)
