@@ -217,16 +217,10 @@ def _load_model(checkpoint: str | None, sampling_steps: int | None = None):
             raise InputError(str(path), "no such checkpoint file")
         return None, None, f"no checkpoint ({path} does not exist): baselines only"
     try:
-        from model.checkpoint import CheckpointError, load_checkpoint
+        from bridge.policies import load_model
     except ImportError as e:
         raise InputError(str(path), f"cannot load checkpoints ({e})") from None
-    try:
-        model, _extra = load_checkpoint(path, map_location="cpu", sampling_steps=sampling_steps)
-    except CheckpointError as e:
-        raise InputError(str(path), str(e).split(": ", 1)[-1]) from None
-    except ValueError as e:  # the sampling steps asked for
-        raise InputError("--sampling-steps", str(e)) from None
-    model.eval()
+    model, _extra = load_model(path, "cpu", sampling_steps)
     return model, str(path), None
 
 

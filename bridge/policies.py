@@ -92,17 +92,9 @@ class TSDiTPolicy(Policy):
 
     def __init__(self, checkpoint: Path, device: str = "cpu", threads: int | None = None,
                  sampling_steps: int | None = None):  # fmt: skip
-        from model.checkpoint import CheckpointError, load_checkpoint
-
         if threads:
             torch.set_num_threads(threads)
-        try:
-            self.model, self.extra = load_checkpoint(checkpoint, map_location=device, sampling_steps=sampling_steps)
-        except CheckpointError as e:
-            raise InputError(str(checkpoint), str(e).split(": ", 1)[-1]) from None
-        except ValueError as e:  # the sampling steps asked for
-            raise InputError("--sampling-steps", str(e)) from None
-        self.model.eval()
+        self.model, self.extra = load_model(checkpoint, device, sampling_steps)
         self.checkpoint = str(checkpoint)
         self.sampling_steps = int(self.model.cfg.sampling_steps)
         self.step_s = float(self.model.cfg.dt)
@@ -119,6 +111,20 @@ class TSDiTPolicy(Policy):
             traj.speed[0, rows].double().numpy(),
             traj.valid[0, rows].numpy() & np.isfinite(xy).all(-1),
         )
+
+
+def load_model(checkpoint: Path, device: str = "cpu", sampling_steps: int | None = None):
+    """A checkpoint for inference -> (model in eval mode, extra); `sampling_steps` replaces its DDIM
+    steps. A bad file or a bad number of steps is an InputError naming the file or the flag."""
+    from model.checkpoint import CheckpointError, load_checkpoint
+
+    try:
+        model, extra = load_checkpoint(checkpoint, map_location=device, sampling_steps=sampling_steps)
+    except CheckpointError as e:
+        raise InputError(str(checkpoint), str(e).split(": ", 1)[-1]) from None
+    except ValueError as e:  # the sampling steps asked for
+        raise InputError("--sampling-steps", str(e)) from None
+    return model.eval(), extra
 
 
 def default_checkpoint() -> Path:

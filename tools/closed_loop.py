@@ -24,8 +24,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 NETWORKS = ("grid", "arterial", "highway", "roundabout")
-POLICIES = (("sumo", True), ("cv", True), ("tsdit", True), ("tsdit", False))
-ROW_NAMES = {"sumo": ("sumo", True), "cv": ("cv", True), "tsdit": ("tsdit", True), "tsdit-nosafety": ("tsdit", False)}
+# row name -> (policy, safety layer on), in the table's order
+ROWS = {"sumo": ("sumo", True), "cv": ("cv", True), "tsdit": ("tsdit", True), "tsdit-nosafety": ("tsdit", False)}
 
 
 def _one(args: tuple) -> dict:
@@ -75,13 +75,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=str(ROOT / "runs" / "closed-loop"))
     ap.add_argument("-j", "--jobs", type=int, default=2)
     ap.add_argument("--networks", nargs="*", default=list(NETWORKS))
-    ap.add_argument("--policies", nargs="*", default=list(ROW_NAMES), choices=list(ROW_NAMES))
+    ap.add_argument("--policies", nargs="*", default=list(ROWS), choices=list(ROWS))
     ap.add_argument("--sampling-steps", type=int, default=None, help="the model's DDIM steps (default: the checkpoint's)")
     args = ap.parse_args(argv)
-    rows_asked = [ROW_NAMES[p] for p in dict.fromkeys(["sumo", *args.policies])]
+    asked = {"sumo", *args.policies}  # the native run: every row is compared with it
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     jobs = [(n, p, safe, args.steps, args.checkpoint, args.out, args.seed, args.sampling_steps)
-            for n in args.networks for p, safe in POLICIES if (p, safe) in rows_asked]  # fmt: skip
+            for n in args.networks for row, (p, safe) in ROWS.items() if row in asked]  # fmt: skip
     ctx = multiprocessing.get_context("spawn")
     with cf.ProcessPoolExecutor(max_workers=args.jobs, mp_context=ctx) as pool:
         results = list(pool.map(_one, jobs))
