@@ -228,8 +228,9 @@ class Actuator:
                 except errors:
                     present[j] = False
         row_of = self._lane_row
-        for lane in dict.fromkeys(lane for lane in lane_ids if lane not in row_of):  # met for the first time, in order
-            self._add_row(lane)
+        if not row_of.keys() >= set(lane_ids):  # (a set operation first: most steps meet no new lane)
+            for lane in dict.fromkeys(lane for lane in lane_ids if lane not in row_of):  # first met, in order
+                self._add_row(lane)
         rows = np.fromiter(map(row_of.__getitem__, lane_ids), np.int64, n)
         rows[~present] = 0
         lanes = list(map(self._row_info.__getitem__, rows.tolist()))

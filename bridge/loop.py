@@ -256,18 +256,22 @@ class Loop:
             before = dict(st.phase_s)
             frame = obs.read()
             ids = frame.ids
-            current = set(ids)
-            for vid in [v for v in taken if v not in current]:
-                taken.discard(vid)
-                act.forget(vid)
-            for vid in [v for v in chosen if v not in current]:
-                chosen.pop(vid)
-                finished.discard(vid)
+            current = frame.id_set
+            # (set operations first: at most steps nobody came or went)
+            if not taken <= current:
+                for vid in [v for v in taken if v not in current]:
+                    taken.discard(vid)
+                    act.forget(vid)
+            if not chosen.keys() <= current:
+                for vid in [v for v in chosen if v not in current]:
+                    chosen.pop(vid)
+                    finished.discard(vid)
             table = obs.table
-            for j in [j for j, vid in enumerate(ids) if vid not in chosen]:  # first seen
-                s = frame.slot[j]
-                chosen[ids[j]] = self.selector.chooses(ids[j], table.vtype[s], table.vclass[s])
-                st.seen.add(ids[j])
+            if len(chosen) < len(ids):
+                for j in [j for j, vid in enumerate(ids) if vid not in chosen]:  # first seen
+                    s = frame.slot[j]
+                    chosen[ids[j]] = self.selector.chooses(ids[j], table.vtype[s], table.vclass[s])
+                    st.seen.add(ids[j])
             # a vehicle SUMO has just teleported is SUMO's until its history is continuous again: the
             # jump in it is no motion the model knows (measured over an hour of a jammed grid: SUMO
             # collisions 28 -> 3; 24 of the 28 were our placements, mostly of just-teleported vehicles)
@@ -277,8 +281,7 @@ class Loop:
                 self._hand_back_rows(act, taken, frame, np.flatnonzero(back), "teleported")
             # moves SUMO placed far from their target (silent snapping) are hand-backs
             if last_ids:
-                idx = dict(zip(ids, range(len(ids))))
-                rows = np.fromiter(map(idx.get, last_ids, itertools.repeat(-1)), np.int64, len(last_ids))
+                rows = frame.rows_of(last_ids)
                 if teleported:  # not judged: SUMO's for now
                     rows[[j for j, v in enumerate(last_ids) if v in teleported]] = -1
                 here = rows >= 0
@@ -313,8 +316,11 @@ class Loop:
             survey = None
             if replan or (plan is not None and plan_of):
                 t_survey = time.perf_counter()
-                plan_row = _plan_rows(plan_of, ids)  # [A] (the plan stays the same until a replan)
-                moving = learned_now if replan else learned_now & (plan_row >= 0)  # [A]
+                if replan:
+                    moving = learned_now  # [A]
+                else:
+                    plan_row = _plan_rows(plan_of, ids)  # [A] (the plan stays the same until a replan)
+                    moving = learned_now & (plan_row >= 0)
                 survey = self._survey(act, api, frame, np.flatnonzero(moving), taken)
                 st.phase_s["read"] += time.perf_counter() - t_survey
             if replan:
@@ -375,12 +381,13 @@ class Loop:
         ahead of them (see `_Survey`)."""
         vids = _pick(frame.ids, rows.tolist())
         errors = self._traci_errors()
-        for vid in [v for v in vids if v not in taken]:
-            try:
-                act.take(vid)
-                taken.add(vid)
-            except errors:
-                pass  # removed since the read: located as absent below
+        if not taken.issuperset(vids):
+            for vid in [v for v in vids if v not in taken]:
+                try:
+                    act.take(vid)
+                    taken.add(vid)
+                except errors:
+                    pass  # removed since the read: located as absent below
         loc = act.locate(vids, errors)
         pos_of = np.full(frame.num_vehicles, -1, dtype=np.int64)
         pos_of[rows] = np.arange(len(rows))
@@ -393,7 +400,7 @@ class Loop:
                 slot, ids, speed_now = frame.slot[fr], _pick(vids, on.tolist()), frame.speed[fr]
                 top = np.minimum(table.max_speed[slot], speed_now + table.accel[slot] * self.dt)  # [m'] m/s
                 got = safety.read_surroundings(
-                    act.vehicle, ids, dict(zip(frame.ids, frame.speed.tolist())), speed_now, table.decel[slot],
+                    act.vehicle, ids, frame.speed_of, speed_now, table.decel[slot],
                     loc.to_end[on], top, table.tau[slot],
                     lambda r: self._signals_at_end(act, frame, [ids[i] for i in r.tolist()], loc, on[r]),
                     min_gap=table.min_gap[slot], longest=float(table.length[frame.slot].max()),

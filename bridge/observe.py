@@ -8,7 +8,9 @@ vehicle is first seen. Tensorize is one vectorised pass: no Python loop over veh
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -21,7 +23,7 @@ from bridge.convert import (
     vclass_to_agent_type,
 )
 from bridge.network import MapTensors
-from bridge.session import VehicleCalls
+from bridge.session import BoundCalls, VehicleCalls
 from model.scene import SceneTensors
 
 
@@ -52,6 +54,25 @@ class Frame:
     @property
     def num_vehicles(self) -> int:
         return len(self.ids)
+
+    @functools.cached_property
+    def row_of(self) -> dict[str, int]:
+        """Each vehicle id's row in this frame (built once, on first use)."""
+        return dict(zip(self.ids, range(len(self.ids))))
+
+    @functools.cached_property
+    def id_set(self) -> frozenset[str]:
+        """The ids, as a set (built once, on first use)."""
+        return frozenset(self.ids)
+
+    def rows_of(self, ids: Sequence[str]) -> np.ndarray:
+        """Rows [k] i64 of the vehicles `ids` [k] in this frame (-1: not in it)."""
+        return np.fromiter(map(self.row_of.get, ids, itertools.repeat(-1)), np.int64, len(ids))
+
+    def speed_of(self, ids: Sequence[str]) -> np.ndarray:
+        """Speeds [k] (m/s) of the vehicles `ids` [k] in this frame (0 where not in it)."""
+        rows = self.rows_of(ids)
+        return np.where(rows >= 0, self.speed[rows], 0.0) if len(self.speed) else np.zeros(len(rows))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,12 +137,12 @@ class SignalLayout:
             link_char=link_char,
         )
 
-    def state(self, api) -> tuple[np.ndarray, str]:
+    def state(self, trafficlight) -> tuple[np.ndarray, str]:
         """Current SignalState [S] of every link and the concatenated state strings: one getter per
-        traffic light, one lookup."""
+        traffic light, one lookup. `trafficlight`: SUMO's traffic light domain (or `BoundCalls` of it)."""
         if not self.tls_ids:
             return np.zeros(0, dtype=np.int64), ""
-        chars = "".join(api.trafficlight.getRedYellowGreenState(t) for t in self.tls_ids)
+        chars = "".join(map(trafficlight.getRedYellowGreenState, self.tls_ids))
         return signal_chars_to_state(chars)[self.char_index], chars
 
 
@@ -221,6 +242,7 @@ class Observer:
     def __init__(self, api, map_: MapTensors, t_history: int, dt: float):
         self.api = api
         self.vehicle = VehicleCalls(api)  # the per-vehicle getters of `read`
+        self.trafficlight = BoundCalls(api, "trafficlight", ("getRedYellowGreenState",))  # one call a light
         self.map = map_
         self.dt = dt
         self.table = VehicleTable(t_history, map_.origin)
@@ -242,11 +264,13 @@ class Observer:
         v = self.vehicle
         ids = tuple(v.getIDList())
         known = table.slot_of
-        current = set(ids)
-        for gone in [k for k in known if k not in current]:
-            table.release(gone)
-        for vid in [i for i in ids if i not in known]:  # first seen
-            table.admit(api, vid)
+        current = frozenset(ids)
+        if not known.keys() <= current:  # (set operations: most steps nobody comes or goes)
+            for gone in [k for k in known if k not in current]:
+                table.release(gone)
+        if len(known) < len(current):
+            for vid in [i for i in ids if i not in known]:  # first seen
+                table.admit(api, vid)
         slot = np.fromiter(map(known.__getitem__, ids), dtype=np.int64, count=len(ids))  # [A]
         front = np.fromiter(itertools.chain.from_iterable(map(v.getPosition, ids)), np.float64, 2 * len(ids))
         front = front.reshape(-1, 2)  # [A, 2]
@@ -258,7 +282,7 @@ class Observer:
         now = api.simulation.getTime()
         # every light, every step: a program can also change off its own schedule (a WAUT, a TraCI
         # client, sumo-gui, rail signals), which `getNextSwitch` does not announce
-        state, chars = self.signals.state(api)
+        state, chars = self.signals.state(self.trafficlight)
         self._signal_head = (self._signal_head + 1) % self._signal_ring.shape[1]
         self._signal_ring[:, self._signal_head] = state
         return Frame(now, ids, slot, xy, yaw, speed, state, chars)

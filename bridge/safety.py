@@ -27,12 +27,12 @@ or holding the move), and every correction is counted by cause.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from model.metrics import box_offsets, corners_overlap
+from model.metrics import centres_overlap, pair_axes, pair_extents
 
 # cause codes of a guarded step
 OK, LEADER, SIGNAL, ACCEL, DECEL, SPEED, JUNCTION = 0, 1, 2, 3, 4, 5, 6
@@ -83,14 +83,15 @@ class Surroundings:
         return Surroundings(np.full(n, np.inf), np.zeros(n), np.full(n, np.inf), np.full(n, np.inf))
 
 
-def read_surroundings(v, ids: list[str], speed_of: dict[str, float], speed: np.ndarray,
+def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.ndarray], speed: np.ndarray,
                       decel: np.ndarray, to_lane_end: np.ndarray, top_speed: np.ndarray, tau: np.ndarray,
                       signal_at_end: Callable[[np.ndarray], list[str]] | None = None, *,
                       min_gap: np.ndarray, longest: float) -> Surroundings:  # fmt: skip
     """One getLeader per vehicle, looking as far as a leader could slow it; SUMO's junction speed for
     those near the end of their lane; the junction's foes and signal for those that could reach its
     stop line too fast to stop. `v` is SUMO's vehicle domain (`api.vehicle`, or the
-    `bridge.session.VehicleCalls` of it).
+    `bridge.session.VehicleCalls` of it). `speed_of(ids)` gives the speeds [k] (m/s) of the vehicles
+    with these ids (0 where unknown): those of the frame, as read this step.
 
     `to_lane_end` [n] (m) is the distance to the end of the current lane; a junction can only be
     reached within the look-ahead when that is short. `top_speed` [n] (m/s), with the Krauss `tau`
@@ -116,24 +117,27 @@ def read_surroundings(v, ids: list[str], speed_of: dict[str, float], speed: np.n
     # past the lane's end (measured: missed otherwise); on a junction (to_lane_end 0) as far as before
     past_end = to_lane_end - longest < look
     look = np.where(to_lane_end > 0.0, np.where(past_end, np.maximum(look, to_lane_end + LEADER_SLACK_M), look), reach)
-    found = list(map(v.getLeader, ids, look.tolist()))  # (leader id, gap) or None / ("", -1)
-    hit = [i for i, f in enumerate(found) if f and f[0]]  # the vehicles with a leader
-    if hit:
-        leaders = [found[i] for i in hit]
-        gap[hit] = [f[1] for f in leaders]
-        lspeed[hit] = [speed_of.get(f[0], 0.0) for f in leaders]
+    found = list(map(v.getLeader, ids, look.tolist()))  # (leader id, gap), or ("", -1) / None: no leader
+    if n:
+        if None in found:  # libsumo's wrapper and TraCI say None where the compiled call says ("", -1)
+            found = [f or ("", -1.0) for f in found]
+        leader, leader_gap = zip(*found)
+        hit = np.fromiter(map(bool, leader), bool, n)  # [n] a leader in range
+        gap[hit] = np.asarray(leader_gap, dtype=np.float64)[hit]
+        lspeed[hit] = speed_of(_pick(leader, np.flatnonzero(hit)))
     near = to_lane_end <= np.maximum(reach, JUNCTION_LOOKAHEAD_M)  # [n] near a junction
     # near a junction, also SUMO's own driver's speed for this vehicle (right of way, foes, links)
-    sumo_speed[near] = np.fromiter(map(v.getSpeedWithoutTraCI, [ids[i] for i in np.flatnonzero(near).tolist()]),
-                                   np.float64, int(near.sum()))  # fmt: skip
+    sumo_speed[near] = np.fromiter(map(v.getSpeedWithoutTraCI, _pick(ids, np.flatnonzero(near))), np.float64,
+                                   int(near.sum()))  # fmt: skip
     binding = near & (to_lane_end - STOP_MARGIN_M <= stopping_gap(top_speed + TOLERANCE_MPS, decel, tau) + 1.0)
     rows = np.flatnonzero(binding)  # [k]
     known = signal_at_end(rows) if signal_at_end is not None else [""] * len(rows)
-    for i, state_at_end in zip(rows.tolist(), known):
+    foes = [v.getJunctionFoes(ids[i], JUNCTION_LOOKAHEAD_M) for i in rows.tolist()]
+    foe_speeds = iter(speed_of([foe[0] for of_one in foes for foe in of_one]).tolist())
+    for i, state_at_end, of_one in zip(rows.tolist(), known, foes):
         vid = ids[i]
-        for foe in v.getJunctionFoes(vid, JUNCTION_LOOKAHEAD_M):
+        for foe, foe_speed in zip(of_one, foe_speeds):
             foe_id, ego_dist, foe_dist, _ego_exit, foe_exit, _el, _fl, ego_yields, _foe_yields = foe
-            foe_speed = speed_of.get(foe_id, 0.0)
             # a foe that stands (at its own red light, say) is not arriving: yielding to it deadlocks
             arriving = ego_yields and foe_speed > FOE_MOVING_MPS and foe_dist / foe_speed < YIELD_HORIZON_S
             occupying = foe_dist <= 0.0 < foe_exit  # in the conflict area already, priority or not
@@ -145,6 +149,11 @@ def read_surroundings(v, ids: list[str], speed_of: dict[str, float], speed: np.n
             if state in "rRu" or (state in "yY" and speed[i] ** 2 / (2.0 * decel[i]) < dist - STOP_MARGIN_M):
                 stop[i] = min(stop[i], dist - STOP_MARGIN_M)
     return Surroundings(gap, lspeed, stop, sumo_speed)
+
+
+def _pick(seq: Sequence, rows: np.ndarray) -> list:
+    """The items of `seq` at `rows` (positions)."""
+    return list(map(seq.__getitem__, rows.tolist()))
 
 
 def stopping_gap(v: np.ndarray, decel: np.ndarray, tau: np.ndarray) -> np.ndarray:
@@ -297,53 +306,46 @@ def keep_clear(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, size: np
     # ... and of those, the pairs whose circles round the grown boxes can meet somewhere on the moves
     # (the others can neither be close now nor come close: a shortcut, not a change of the result)
     keep = (i < n) & (np.linalg.norm(xy0[i] - xy0[j], axis=1) <= half_diag[i] + half_diag[j] + move[i] + move[j] + 1e-6)
-    i, j = i[keep], j[keep]
+    i, j = i[keep], j[keep]  # [N] the pairs: i always a moved box, j moved where j < n
     if len(i) == 0:
         return first, np.zeros(n, dtype=bool)
-    # from here on only the boxes of those pairs: u [U] their rows, the pairs (a, b) index u
-    u, inv = np.unique(np.concatenate([i, j]), return_inverse=True)
-    a, b = inv[: len(i)], inv[len(i) :]
-    mu = u[u < n]  # [U'] the moved ones among them (u is sorted, so they come first)
-    yaw_u = yaw_all[u]
-    grown_off, exact_off = box_offsets(yaw_u, grown_all[u]), box_offsets(yaw_u, size_all[u])  # [U, 4, 2]
-    close = corners_overlap(grown_off[a] + xy0[i, None, :], grown_off[b] + xy0[j, None, :], yaw_u[a], yaw_u[b])
-    heading = np.stack([np.cos(yaw_u), np.sin(yaw_u)], -1)  # [U, 2]
+    # the boxes only move, never turn: each pair's axes and extents hold for every try
+    axes = pair_axes(yaw_all[i], yaw_all[j])  # [N, 4, 2]
+    grown = pair_extents(axes, grown_all[i], grown_all[j])  # [N, 4] m
+    close = centres_overlap(xy0[j] - xy0[i], axes, grown)  # [N] too close already where they stand
+    extents = np.where(close[:, None], pair_extents(axes, size_all[i], size_all[j]), grown)
+    heading_i, heading_j = axes[:, 0], axes[:, 2]  # [N, 2]
     both = j < n  # both vehicles of the pair are moved
     level = np.zeros(n, dtype=np.int64)  # [n] index into parts
     xy_all = np.concatenate([first, xy_rest])  # [n + m, 2] where each box ends up
-    xy_u = xy_all[u]  # [U, 2]
-    grown_c = grown_off + xy_u[:, None, :]  # [U, 4, 2]
-    exact_c = exact_off + xy_u[:, None, :]
     bad = np.zeros(len(i), dtype=bool)  # [N]
     dirty = np.ones(len(i), dtype=bool)  # [N] pairs to test again: a box of theirs moved since
+    hit = np.zeros(len(xy0), dtype=bool)  # [n + m] the moved boxes that wait a little more at this try
+    moved = len(np.unique(np.concatenate([i, j[both]])))  # moved boxes in some pair
     # every try that holds someone takes one vehicle a part further, so this many tries settle every
     # conflict (a queue's holds travel back one car a try; a fixed six left longer ones unresolved)
-    for _ in range(len(mu) * (len(parts) - 1) + 1):
+    for _ in range(moved * (len(parts) - 1) + 1):
         k = np.flatnonzero(dirty)
-        ak, bk, ck = a[k], b[k], close[k, None, None]
-        bad[k] = corners_overlap(np.where(ck, exact_c[ak], grown_c[ak]), np.where(ck, exact_c[bk], grown_c[bk]),
-                                 yaw_u[ak], yaw_u[bk])  # fmt: skip
-        hit = np.zeros(len(u), dtype=bool)  # [U]
-        hit[a[bad & ~both]] = True  # a moved vehicle against one that is not moved: the moved one waits
-        ab, bb = a[bad & both], b[bad & both]
-        ahead_of_a = ((xy_u[bb] - xy_u[ab]) * heading[ab]).sum(1)  # [N'] m, b in front of a
-        ahead_of_b = ((xy_u[ab] - xy_u[bb]) * heading[bb]).sum(1)
+        bad[k] = centres_overlap(xy_all[j[k]] - xy_all[i[k]], axes[k], extents[k])
+        hit[:] = False
+        hit[i[bad & ~both]] = True  # a moved vehicle against one that is not moved: the moved one waits
+        pb = np.flatnonzero(bad & both)
+        ab, bb = i[pb], j[pb]
+        ahead_of_a = ((xy_all[bb] - xy_all[ab]) * heading_i[pb]).sum(1)  # [N'] m, b in front of a
+        ahead_of_b = ((xy_all[ab] - xy_all[bb]) * heading_j[pb]).sum(1)
         a_gives, b_gives = ahead_of_a >= ahead_of_b, ahead_of_b >= ahead_of_a
         # one held in full already cannot give way: then the other does (measured: a standing car, a
         # centimetre behind a car changing into its lane, was the one to wait, and the change went
         # through into it)
-        a_stuck, b_stuck = level[u[ab]] == len(parts) - 1, level[u[bb]] == len(parts) - 1
+        a_stuck, b_stuck = level[ab] == len(parts) - 1, level[bb] == len(parts) - 1
         hit[ab[(a_gives & ~a_stuck) | (b_gives & b_stuck)]] = True
         hit[bb[(b_gives & ~b_stuck) | (a_gives & a_stuck)]] = True
-        hit[len(mu) :] = False
-        hit[: len(mu)] &= level[mu] < len(parts) - 1
+        hit[n:] = False
+        hit[:n] &= level < len(parts) - 1
         if not hit.any():
             break
-        rows = mu[hit[: len(mu)]]  # rows of xy_now that wait a little more
+        rows = np.flatnonzero(hit)  # rows of xy_now that wait a little more
         level[rows] += 1
-        xy_u[hit] = xy_now[rows] + parts[level[rows]][:, None] * (target[rows] - xy_now[rows])
-        grown_c[hit] = grown_off[hit] + xy_u[hit][:, None, :]
-        exact_c[hit] = exact_off[hit] + xy_u[hit][:, None, :]
-        dirty = hit[a] | hit[b]
-    xy_all[mu] = xy_u[: len(mu)]
+        xy_all[rows] = xy_now[rows] + parts[level[rows]][:, None] * (target[rows] - xy_now[rows])
+        dirty = hit[i] | hit[j]
     return xy_all[:n].copy(), level > 0

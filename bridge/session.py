@@ -104,25 +104,32 @@ HOT_VEHICLE_CALLS = (
 )  # fmt: skip
 
 
-class VehicleCalls:
-    """`api.vehicle` with its hot per-vehicle calls (`HOT_VEHICLE_CALLS`) bound to libsumo's compiled
-    functions, skipping the Python wrapper libsumo puts around each (measured at 500 vehicles:
-    0.22-0.31 us a call instead of 0.33-0.44, 0.63 instead of 0.78 for `getLeader`). Each compiled
-    function is the one its wrapper calls, with the same arguments and result, except that
-    `getLeader` without a leader returns ("", -1.0) rather than libsumo's legacy None (callers
-    accept both). Over TraCI, or where a libsumo lacks a function, the domain's own call is used;
-    every other attribute is the domain's.
+class BoundCalls:
+    """One of SUMO's domains (`api.vehicle`, `api.trafficlight`, ...) with its hot calls `names` bound to
+    libsumo's compiled functions, skipping the Python wrapper libsumo puts around each (measured at
+    500 vehicles: 0.22-0.31 us a call instead of 0.33-0.44, 0.63 instead of 0.78 for `getLeader`).
+    Each compiled function is the one its wrapper calls, with the same arguments and result, except
+    that `vehicle.getLeader` without a leader returns ("", -1.0) rather than libsumo's legacy None
+    (callers accept both). Over TraCI, or where a libsumo lacks a function, the domain's own call is
+    used; every other attribute is the domain's.
     """
 
-    def __init__(self, api: Any):
-        self._domain = api.vehicle
+    def __init__(self, api: Any, domain: str, names: tuple[str, ...]):
+        self._domain = getattr(api, domain)
         core = getattr(api, "_libsumo", None)  # libsumo's SWIG module (absent on a traci.Connection)
-        for name in HOT_VEHICLE_CALLS:
-            fn = getattr(core, f"vehicle_{name}", None) if core is not None else None
+        for name in names:
+            fn = getattr(core, f"{domain}_{name}", None) if core is not None else None
             setattr(self, name, fn if callable(fn) else getattr(self._domain, name))
 
     def __getattr__(self, name: str) -> Any:  # only for names not bound above
         return getattr(self._domain, name)
+
+
+class VehicleCalls(BoundCalls):
+    """`api.vehicle` with `HOT_VEHICLE_CALLS` bound (see `BoundCalls`)."""
+
+    def __init__(self, api: Any):
+        super().__init__(api, "vehicle", HOT_VEHICLE_CALLS)
 
 
 class SumoSession:

@@ -41,6 +41,9 @@ __all__ = [
     "box_corners",
     "box_offsets",
     "box_overlaps",
+    "pair_axes",
+    "pair_extents",
+    "centres_overlap",
     "collided_agents",
     "DrivableArea",
     "distance_to_road_edge",
@@ -392,6 +395,39 @@ def _box_separation(ci, cj) -> np.ndarray:
 
 
 OVERLAP_EPS_M = 1e-9  # boxes that merely touch (penetration <= this) do not overlap
+
+
+def pair_axes(yaw_i: np.ndarray, yaw_j: np.ndarray) -> np.ndarray:
+    """The separating axes of pairs of oriented boxes (yaw [N] rad each): [N, 4, 2] unit vectors, the
+    heading and left normal of box i, then of box j."""
+    axes = np.empty((len(yaw_i), 4, 2))
+    for k, yaw in ((0, yaw_i), (2, yaw_j)):
+        c, s = np.cos(yaw), np.sin(yaw)
+        axes[:, k, 0], axes[:, k, 1], axes[:, k + 1, 0], axes[:, k + 1, 1] = c, s, -s, c
+    return axes
+
+
+def pair_extents(axes: np.ndarray, size_i: np.ndarray, size_j: np.ndarray) -> np.ndarray:
+    """[N, 4] m: half the extent of box i plus half that of box j (size [N, 2] (length, width) m) along
+    each of their `pair_axes` [N, 4, 2]. It depends on the boxes' headings and sizes only, so it holds
+    wherever their centres move without turning."""
+    hi, hj = 0.5 * size_i, 0.5 * size_j  # [N, 2]
+    cos_d = np.abs((axes[:, 0] * axes[:, 2]).sum(1))  # [N] |cos| of the angle between the headings
+    sin_d = np.abs((axes[:, 1] * axes[:, 2]).sum(1))  # [N] |sin|
+    out = np.empty((len(axes), 4))
+    out[:, 0] = hi[:, 0] + hj[:, 0] * cos_d + hj[:, 1] * sin_d  # along i's heading
+    out[:, 1] = hi[:, 1] + hj[:, 0] * sin_d + hj[:, 1] * cos_d  # along i's left
+    out[:, 2] = hj[:, 0] + hi[:, 0] * cos_d + hi[:, 1] * sin_d  # along j's heading
+    out[:, 3] = hj[:, 1] + hi[:, 0] * sin_d + hi[:, 1] * cos_d  # along j's left
+    return out
+
+
+def centres_overlap(d: np.ndarray, axes: np.ndarray, extents: np.ndarray) -> np.ndarray:
+    """[N] bool: the boxes of each pair, centre j - centre i = `d` [N, 2] m, with `pair_axes` [N, 4, 2]
+    and `pair_extents` [N, 4], overlap by more than OVERLAP_EPS_M along every axis (the separating
+    axis test of `corners_overlap`, from the centres: no corners to compute)."""
+    gap = np.abs(axes[..., 0] * d[:, None, 0] + axes[..., 1] * d[:, None, 1])  # [N, 4] m
+    return (extents - gap > OVERLAP_EPS_M).all(1)
 
 
 def corners_overlap(ci: np.ndarray, cj: np.ndarray, yi: np.ndarray, yj: np.ndarray) -> np.ndarray:

@@ -1,7 +1,7 @@
 import numpy as np
 
 from bridge.network import load_map
-from bridge.observe import Observer
+from bridge.observe import Frame, Observer
 from bridge.scenario import load_scenario
 from bridge.session import SessionOptions, SumoSession
 
@@ -24,3 +24,15 @@ def test_the_signal_history_holds_the_last_steps_states_oldest_first(grid_cfg, t
                 np.testing.assert_array_equal(obs.signal_history(), np.stack(window, axis=1))  # [S, T_h]
                 checked += 1
     assert checked > 20  # the lights switched while it ran
+
+
+def test_a_frame_finds_its_vehicles_rows_and_speeds_by_id():
+    frame = Frame(time_s=0.0, ids=("a", "b", "c"), slot=np.arange(3), xy=np.zeros((3, 2)), yaw=np.zeros(3),
+                  speed=np.array([1.5, 0.0, 7.25]), signal_state=np.zeros(0, np.int64))  # fmt: skip
+    assert frame.rows_of(["c", "x", "a"]).tolist() == [2, -1, 0]
+    assert frame.speed_of(["c", "x", "a"]).tolist() == [7.25, 0.0, 1.5]  # 0 where not in the frame
+    assert frame.speed_of([]).shape == (0,)
+    assert frame.id_set == {"a", "b", "c"}
+    empty = Frame(time_s=0.0, ids=(), slot=np.zeros(0, np.int64), xy=np.zeros((0, 2)), yaw=np.zeros(0),
+                  speed=np.zeros(0), signal_state=np.zeros(0, np.int64))  # fmt: skip
+    assert empty.speed_of(["a"]).tolist() == [0.0]

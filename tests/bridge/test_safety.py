@@ -234,7 +234,7 @@ def test_the_short_leader_search_finds_every_binding_leader_or_leaves_it_to_sumo
             return np.zeros(0, dtype=bool)
         loc = Actuator(api).locate(ids, Loop._traci_errors())
         top = np.minimum(t.max_speed[slot], frame.speed + t.accel[slot] * 0.1)
-        env = safety.read_surroundings(api.vehicle, ids, dict(zip(ids, frame.speed.tolist())), frame.speed, t.decel[slot],
+        env = safety.read_surroundings(api.vehicle, ids, frame.speed_of, frame.speed, t.decel[slot],
                                        loc.to_end, top, t.tau[slot], min_gap=t.min_gap[slot],
                                        longest=float(t.length[slot].max()))  # fmt: skip
         bind = safety.stopping_gap(top + safety.TOLERANCE_MPS, t.decel[slot], t.tau[slot])

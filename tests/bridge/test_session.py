@@ -3,7 +3,7 @@ import types
 import libsumo
 
 from bridge.scenario import load_scenario
-from bridge.session import HOT_VEHICLE_CALLS, SessionOptions, SumoSession, VehicleCalls
+from bridge.session import HOT_VEHICLE_CALLS, BoundCalls, SessionOptions, SumoSession, VehicleCalls
 
 
 def test_vehicle_calls_under_libsumo_are_the_compiled_functions_and_read_the_same(grid_cfg):
@@ -29,6 +29,12 @@ def test_vehicle_calls_under_libsumo_are_the_compiled_functions_and_read_the_sam
             found, wrapped = calls.getLeader(vid, 50.0), v.getLeader(vid, 50.0)
             assert found == wrapped or (found == ("", -1.0) and wrapped is None)  # libsumo's legacy None
         assert calls.getRoute(ids[0]) == v.getRoute(ids[0])  # not a hot call: the domain's
+        lights = BoundCalls(sim.api, "trafficlight", ("getRedYellowGreenState",))
+        assert lights.getRedYellowGreenState is libsumo._libsumo.trafficlight_getRedYellowGreenState
+        tls = sim.api.trafficlight.getIDList()
+        assert tls
+        for t in tls:
+            assert lights.getRedYellowGreenState(t) == sim.api.trafficlight.getRedYellowGreenState(t)
 
 
 def test_vehicle_calls_without_libsumo_use_the_domains_own():

@@ -189,6 +189,27 @@ def test_box_overlaps_runs_on_2000_random_boxes():
     assert (pairs[:, 0] < pairs[:, 1]).all()
 
 
+def test_the_centre_test_of_box_pairs_agrees_with_the_corner_test():
+    """`centres_overlap` (axes and extents once per pair, then centres only) decides as `corners_overlap`
+    on 20,000 random pairs, touching pairs 1 cm apart and a box inside another."""
+    rng = np.random.default_rng(1)
+    n = 20000
+    xi, xj = rng.uniform(-5, 5, (n, 2)), rng.uniform(-5, 5, (n, 2))
+    yi, yj = rng.uniform(-4, 4, n), rng.uniform(-4, 4, n)
+    si = np.stack([rng.uniform(1, 8, n), rng.uniform(0.5, 3, n)], 1)
+    sj = np.stack([rng.uniform(1, 8, n), rng.uniform(0.5, 3, n)], 1)
+    # a pair 1 cm apart end to end, and a small box inside a large one
+    xi[:2], xj[:2], yi[:2], yj[:2] = [[0, 0], [0, 0]], [[4.51, 0], [0.5, 0]], [0.3, 0.0], [0.3, 0.1]
+    si[:2], sj[:2] = [[4.5, 1.8], [12.0, 2.5]], [[4.5, 1.8], [1.0, 0.5]]
+    xj[0] = xi[0] + 4.51 * np.array([np.cos(0.3), np.sin(0.3)])
+    corner = M.corners_overlap(M.box_corners(xi, yi, si), M.box_corners(xj, yj, sj), yi, yj)
+    axes = M.pair_axes(yi, yj)
+    centre = M.centres_overlap(xj - xi, axes, M.pair_extents(axes, si, sj))
+    assert 0.2 < corner.mean() < 0.4
+    assert not centre[0] and centre[1]
+    np.testing.assert_array_equal(centre, corner)
+
+
 def test_distance_to_nearest_object_is_boundary_gap_or_negative_overlap():
     xy = [[0.0, 0.0], [6.0, 0.0], [0.0, 1.5]]
     d = M.distance_to_nearest_object(xy, [0.0, 0.0, 0.0], [[4.0, 2.0]] * 3)
