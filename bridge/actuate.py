@@ -146,6 +146,9 @@ class Actuator:
         self._row_info: list[LaneInfo | None] = [None]
         self._columns: tuple[np.ndarray, ...] = ()
         self._lanes_to: dict[tuple[str, str], tuple[int, ...]] = {}
+        # the speed each taken vehicle was last commanded: SUMO keeps a `setSpeed` until the next, so a
+        # command equal to the last is not sent again (standing vehicles: most of a jammed grid)
+        self._commanded: dict[str, float] = {}
 
     # ---- ownership ---------------------------------------------------------------------------
     def take(self, vid: str) -> None:
@@ -158,16 +161,16 @@ class Actuator:
     def release(self, vid: str) -> None:
         """Hand the vehicle back to SUMO's car-following and lane changing."""
         v = self.api.vehicle
-        self._routes.pop(vid, None)
-        self._route_len.pop(vid, None)
+        self.forget(vid)
         v.setSpeed(vid, -1)
         v.setSpeedMode(vid, SPEED_MODE_DEFAULT)
         v.setLaneChangeMode(vid, LANE_CHANGE_MODE_DEFAULT)
 
     def forget(self, vid: str) -> None:
-        """The vehicle left the simulation."""
+        """The vehicle left the simulation (or is handed back)."""
         self._routes.pop(vid, None)
         self._route_len.pop(vid, None)
+        self._commanded.pop(vid, None)
 
     # ---- topology caches ---------------------------------------------------------------------
     def lane_info(self, lane: str) -> LaneInfo | None:
@@ -295,23 +298,32 @@ class Actuator:
     def move(self, vid: str, edge: str, lane: int, front_xy: list[float], speed: float) -> None:
         """Place the vehicle's front bumper at `front_xy` (network coordinates) in the next step."""
         v = self.api.vehicle
-        v.setSpeed(vid, speed if speed > 0.0 else 0.0)
+        speed = speed if speed > 0.0 else 0.0
+        self._commanded.pop(vid, None)  # (kept only once both calls went through)
+        v.setSpeed(vid, speed)
         v.moveToXY(vid, edge, lane, front_xy[0], front_xy[1], self.invalid_angle, 1)
+        self._commanded[vid] = speed
 
     def advance_all(self, vids: list[str], speeds: np.ndarray, errors: tuple[type[BaseException], ...]) -> list[int]:
         """Drive each vehicle `speeds` [n] (m/s, negative or NaN: 0) times dt along its lane and route in
         the next step (Euler update); returns the positions in `vids` of the vehicles that raised one
-        of `errors` (gone)."""
-        set_speed = self.vehicle.setSpeed
-        speeds = np.where(speeds > 0.0, speeds, 0.0).tolist()
+        of `errors` (gone). Only the commands that differ from a vehicle's last are sent."""
+        set_speed, commanded = self.vehicle.setSpeed, self._commanded
+        speeds = np.where(speeds > 0.0, speeds, 0.0)  # [n]
+        last = np.fromiter(map(commanded.get, vids, itertools.repeat(np.nan)), np.float64, len(vids))  # [n]
+        rows = np.flatnonzero(speeds != last).tolist()  # [k] the new commands
+        ids, values = [vids[j] for j in rows], speeds[rows].tolist()
         try:
-            list(map(set_speed, vids, speeds))  # a C-level loop: no frame per call
+            list(map(set_speed, ids, values))  # a C-level loop: no frame per call
+            commanded.update(zip(ids, values))
             return []
         except errors:  # some vehicle left since the read: one by one, to find which
             failed = []
-            for j, (vid, speed) in enumerate(zip(vids, speeds)):
+            for j, vid, speed in zip(rows, ids, values):
                 try:
                     set_speed(vid, speed)
+                    commanded[vid] = speed
                 except errors:
+                    commanded.pop(vid, None)
                     failed.append(j)
             return failed
