@@ -232,8 +232,11 @@ class VehicleTable:
 
     def history(self, slot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Chronological history of `slot` [A]: state [A, T_h, 4] f32 and valid [A, T_h] (last = now)."""
-        cols = (self.head + 1 + np.arange(self.t_history)) % self.t_history  # [T_h] oldest first
-        return self.hist[slot[:, None], cols[None, :]], self.hist_valid[slot[:, None], cols[None, :]]
+        state, valid = self.hist[slot], self.hist_valid[slot]  # [A, T_h, 4], [A, T_h]: ring order
+        k = (self.head + 1) % self.t_history  # the ring column of the oldest step
+        if k:  # (rows first, then the time axis rotated: two contiguous copies, no 2-D gather)
+            state, valid = np.concatenate([state[:, k:], state[:, :k]], 1), np.concatenate([valid[:, k:], valid[:, :k]], 1)
+        return state, valid
 
 
 class Observer:
