@@ -257,7 +257,7 @@ class Loop:
             frame = obs.read()
             ids = frame.ids
             current = frame.id_set
-            # (set operations first: at most steps nobody came or went)
+            # (set operations first: on most steps nobody came or went)
             if not taken <= current:
                 for vid in [v for v in taken if v not in current]:
                     taken.discard(vid)
