@@ -129,3 +129,13 @@ def test_same_seed_gives_identical_outputs(grid_cfg, tmp_path, seed):
     # SUMO's header comment holds the wall-clock time and the output paths; everything after it must match
     body = lambda run: (tmp_path / run / "fcd.xml").read_bytes().split(b"-->", 1)[1]  # noqa: E731
     assert body("a") == body("b") and len(body("a")) > 10_000
+
+
+def test_what_exists_before_the_run_is_kept_from_the_garbage_collector_only_while_it_runs(grid_cfg, tmp_path):
+    import gc
+
+    frozen = []
+    cfg = RunConfig(scenario=str(grid_cfg), out=str(tmp_path), progress=False, policy="cv", steps=5).validate()
+    Loop(cfg, on_step=lambda k, st: frozen.append(gc.get_freeze_count())).run()
+    assert len(frozen) == 5 and min(frozen) > 1000  # the policy, the map, the modules
+    assert gc.get_freeze_count() == 0
