@@ -5,6 +5,10 @@ One step of `run`:
   plan     every `replan_every` steps: SceneTensors -> policy.plan()     (bridge/policies.py)
   write    the next pose of each learned vehicle from its plan          (bridge/actuate.py)
   sumo     simulationStep(); collisions, teleports, arrivals are collected
+Every moment of a step is timed into one phase (`summary.json`'s `timing_ms_per_step`, the bench's
+phases): `read` (with the loop's bookkeeping, the safety layer's survey and the events read after
+the step), `tensorize` (the SceneTensors), `infer` (the policy), `write` (from the plan's rows to the
+last move command) and `sumo` (simulationStep alone); an optional monitor is timed on its own.
 Every vehicle the policy cannot serve at a step is handed back to SUMO for that step, and each
 hand-back is counted by cause in `summary.json`.
 """
@@ -144,6 +148,26 @@ class RunStats:
     monitor_s: float = 0.0
 
 
+class _Laps:
+    """The loop's stopwatch: each `lap(phase)` adds the time since the last lap to that phase, so every
+    moment of a step between `restart()` and its last lap lands in exactly one phase."""
+
+    def __init__(self, phase_s: dict[str, float]):
+        self.phase_s = phase_s
+        self.mark = time.perf_counter()
+
+    def restart(self) -> None:
+        self.mark = time.perf_counter()
+
+    def lap(self, phase: str | None) -> float:
+        """Add the seconds since the last lap to `phase` (None: to no phase) and return them."""
+        now = time.perf_counter()
+        elapsed, self.mark = now - self.mark, now
+        if phase is not None:
+            self.phase_s[phase] += elapsed
+        return elapsed
+
+
 class _Stop:
     """Set by SIGTERM: the loop finishes the step, writes everything and exits 143."""
 
@@ -263,12 +287,13 @@ class Loop:
         teleported: dict[str, int] = {}  # vehicle id -> step until which it is SUMO's (just teleported)
         show = sys.stderr.isatty() if cfg.progress is None else cfg.progress
         bar = tqdm(total=n_steps, disable=not show, unit="step", desc=self.scenario.config.stem)
+        laps = _Laps(st.phase_s)
         k = 0
         while n_steps is None or k < n_steps:
             if n_steps is None and api.simulation.getMinExpectedNumber() <= 0:
                 break
-            t_read = time.perf_counter()
             before = dict(st.phase_s)
+            laps.restart()
             frame = obs.read()
             ids = frame.ids
             current = frame.id_set
@@ -311,8 +336,6 @@ class Loop:
             st.speed_sum += float(speeds.sum())
             st.vehicle_steps += len(ids)
             st.vehicle_m += float(speeds.sum()) * self.dt
-            now = time.perf_counter()
-            st.phase_s["read"] += now - t_read
 
             # ---- plan ----
             learned_now = np.fromiter(map(chosen.__getitem__, ids), dtype=bool, count=len(ids))
@@ -324,48 +347,42 @@ class Loop:
                 self._hand_back_rows(act, taken, frame, handed, "recorded")
                 learned_now &= ~sumo_drives
             if self.monitor is not None:
-                t_mon = time.perf_counter()
+                laps.lap("read")
                 self.monitor.update(frame, table.length[frame.slot], table.width[frame.slot], learned_now)
-                st.monitor_s += time.perf_counter() - t_mon
+                st.monitor_s += laps.lap(None)  # (an optional check, timed on its own)
             replan = self.policy.drives and k % cfg.replan_every == 0 and learned_now.any()
             survey = None
             if replan or (plan is not None and plan_of):
-                t_survey = time.perf_counter()
                 if replan:
                     moving = learned_now  # [A]
                 else:
                     plan_row = _plan_rows(plan_of, ids)  # [A] (the plan stays the same until a replan)
                     moving = learned_now & (plan_row >= 0)
                 survey = self._survey(act, api, frame, np.flatnonzero(moving), taken)
-                st.phase_s["read"] += time.perf_counter() - t_survey
+            laps.lap("read")
             if replan:
-                t = time.perf_counter()
                 scene = obs.scene(frame, learned_now)
-                t2 = time.perf_counter()
+                laps.lap("tensorize")
                 # one seed for the whole run: the model's noise per agent slot stays the same from replan
                 # to replan, so a driver keeps its sampled "intent" instead of redrawing it every step
                 plan = self.policy.plan(scene, seed=cfg.seed)
-                t3 = time.perf_counter()
-                st.phase_s["tensorize"] += t2 - t
-                st.phase_s["infer"] += t3 - t2
+                laps.lap("infer")
                 st.replans += 1
-                plan_of = {ids[r]: i for i, r in enumerate(plan.rows)}
+                plan_of = dict(zip(_pick(ids, plan.rows.tolist()), range(len(plan.rows))))
                 plan_row = np.full(len(ids), -1, dtype=np.int64)  # [A]
                 plan_row[plan.rows] = np.arange(len(plan.rows))
                 plan_step = k
 
             # ---- write back ----
-            t_write = time.perf_counter()
             last_ids, last_xy = [], last_xy[:0]
             if plan is not None and plan_of:
                 last_ids, last_xy = self._write(act, frame, plan, plan_row, k - plan_step, learned_now, taken, finished,
                                                 survey)  # fmt: skip
-            t_step = time.perf_counter()
-            st.phase_s["write"] += t_step - t_write
+            laps.lap("write")
 
             # ---- SUMO step and events ----
             sim.step()
-            st.phase_s["sumo"] += time.perf_counter() - t_step
+            laps.lap("sumo")
             for vid in api.simulation.getDepartedIDList():
                 st.depart[vid] = api.simulation.getTime() - self.dt
             for vid in api.simulation.getArrivedIDList():
@@ -378,6 +395,7 @@ class Loop:
             pairs = {(c.collider, c.victim) for c in api.simulation.getCollisions()}
             st.collisions += len(pairs - active_collisions)  # a pair counts once while in contact
             active_collisions = pairs
+            laps.lap("read")  # (the step's events, read from SUMO)
             row = st.ring[k % RING_STEPS]
             row[: len(PHASES)] = [st.phase_s[p] - before[p] for p in PHASES]
             row[-1] = row[: len(PHASES)].sum()
