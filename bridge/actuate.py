@@ -149,6 +149,13 @@ class Actuator:
         # the speed each taken vehicle was last commanded: SUMO keeps a `setSpeed` until the next, so a
         # command equal to the last is not sent again (standing vehicles: most of a jammed grid)
         self._commanded: dict[str, float] = {}
+        # each taken vehicle's route index and the edge it was read on: SUMO's index moves only when the
+        # vehicle's edge changes, so it is asked again only then
+        self._edge_ids: dict[str, int] = {}  # edge -> id (1, 2, ...)
+        self._row_edge: list[int] = [0]  # each lane row's edge id (0: not on a lane)
+        self._row_edge_array = np.zeros(1, dtype=np.int64)
+        self._index_edge: dict[str, int] = {}  # vehicle -> edge id at its last route index read
+        self._index: dict[str, int] = {}  # vehicle -> that route index
 
     # ---- ownership ---------------------------------------------------------------------------
     def take(self, vid: str) -> None:
@@ -171,6 +178,8 @@ class Actuator:
         self._routes.pop(vid, None)
         self._route_len.pop(vid, None)
         self._commanded.pop(vid, None)
+        self._index_edge.pop(vid, None)
+        self._index.pop(vid, None)
 
     # ---- topology caches ---------------------------------------------------------------------
     def lane_info(self, lane: str) -> LaneInfo | None:
@@ -190,6 +199,7 @@ class Actuator:
         row = self._lane_row[lane] = len(self._row_info) if info is not None else 0
         if info is not None:
             self._row_info.append(info)
+            self._row_edge.append(self._edge_ids.setdefault(edge, len(self._edge_ids) + 1))
         return row
 
     def lanes_to(self, edge: str, next_edge: str) -> tuple[int, ...]:
@@ -215,11 +225,11 @@ class Actuator:
         (removed since the read) is marked absent."""
         v = self.vehicle
         n = len(vids)
+        ri = None  # the route indices: from the cache below, unless read here
         try:  # the common case, no vehicle gone: one bound getter per column
             lane_ids = list(map(v.getLaneID, vids))
             pos = np.fromiter(map(v.getLanePosition, vids), np.float64, n)
             lat = np.fromiter(map(v.getLateralLanePosition, vids), np.float64, n) if self.lateral else np.zeros(n)
-            ri = np.fromiter(map(v.getRouteIndex, vids), np.int64, n)
             present = np.ones(n, dtype=bool)
         except errors:  # some vehicle left since the read: find which, one by one
             lane_ids, pos, lat = [""] * n, np.zeros(n), np.zeros(n)
@@ -236,9 +246,35 @@ class Actuator:
                 self._add_row(lane)
         rows = np.fromiter(map(row_of.__getitem__, lane_ids), np.int64, n)
         rows[~present] = 0
+        if len(self._row_edge_array) != len(self._row_edge):
+            self._row_edge_array = np.asarray(self._row_edge, dtype=np.int64)
+        edge = self._row_edge_array[rows]  # [n] edge ids
+        ri = self._route_indices(vids, edge) if ri is None else self._keep_route_indices(vids, edge, ri, present)
         lanes = list(map(self._row_info.__getitem__, rows.tolist()))
         rl = np.fromiter(map(self._route_len.get, vids, itertools.repeat(0)), np.int64, n)
         return Located.of(present, lanes, rows, self.lane_columns(), pos, lat, ri, rl)
+
+    def _route_indices(self, vids: list[str], edge: np.ndarray) -> np.ndarray:
+        """Route index [n] of each vehicle (all present), on the edges `edge` [n] (ids): SUMO is asked
+        only for the vehicles whose edge changed since their last index was read (measured at 500
+        vehicles: a few a step instead of 500 calls)."""
+        n = len(vids)
+        last_edge = np.fromiter(map(self._index_edge.get, vids, itertools.repeat(-1)), np.int64, n)
+        ri = np.fromiter(map(self._index.get, vids, itertools.repeat(-1)), np.int64, n)
+        ask = np.flatnonzero(last_edge != edge)
+        if len(ask):
+            ids = [vids[j] for j in ask.tolist()]
+            ri[ask] = np.fromiter(map(self.vehicle.getRouteIndex, ids), np.int64, len(ids))
+            self._keep_route_indices(ids, edge[ask], ri[ask], np.ones(len(ids), dtype=bool))
+        return ri
+
+    def _keep_route_indices(self, vids: list[str], edge: np.ndarray, ri: np.ndarray, present: np.ndarray) -> np.ndarray:
+        """Remember the route indices `ri` [n] read on the edges `edge` [n] of the `present` [n] vehicles."""
+        rows = np.flatnonzero(present).tolist()
+        ids = [vids[j] for j in rows]
+        self._index_edge.update(zip(ids, edge[rows].tolist()))
+        self._index.update(zip(ids, ri[rows].tolist()))
+        return ri
 
     def lane_columns(self) -> tuple[np.ndarray, ...]:
         """Per-lane arrays [rows] of every lane met so far (row 0: not on a lane): on a lane, internal,

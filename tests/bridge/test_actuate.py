@@ -7,14 +7,14 @@ from bridge.session import SessionOptions, SumoSession
 
 
 class _Counting:
-    """A `setSpeed` that counts the commands it passes on."""
+    """A SUMO call that records the arguments of every call it passes on."""
 
     def __init__(self, fn):
         self.fn, self.sent = fn, []
 
-    def __call__(self, vid, speed):
-        self.sent.append((vid, speed))
-        return self.fn(vid, speed)
+    def __call__(self, *args):
+        self.sent.append(args)
+        return self.fn(*args)
 
 
 def test_a_speed_command_equal_to_the_last_is_not_sent_again_and_still_holds(grid_cfg):
@@ -49,3 +49,26 @@ def test_a_speed_command_equal_to_the_last_is_not_sent_again_and_still_holds(gri
         act.take(ids[0])
         act.advance_all(ids, speeds, errors)
         assert counting.sent[6:] == [(ids[0], 0.0)]
+
+
+def test_route_indices_are_asked_of_sumo_only_when_a_vehicles_edge_changes_and_always_match(grid_cfg):
+    """Over 300 steps of the grid (SUMO's drivers, vehicles coming and going), the located route index
+    of every vehicle is SUMO's at every step, while SUMO is asked only for vehicles whose edge
+    changed (a junction's internal edge counts as an edge)."""
+    scenario = load_scenario(grid_cfg)
+    with SumoSession(SessionOptions(config=scenario.config, out_dir=None)) as sim:
+        api = sim.api
+        act = Actuator(api)
+        asked = act.vehicle.getRouteIndex = _Counting(act.vehicle.getRouteIndex)
+        errors, located, known = Loop._traci_errors(), 0, set()
+        for _ in range(300):
+            sim.step()
+            ids = list(api.vehicle.getIDList())
+            for vid in known - set(ids):
+                act.forget(vid)
+            known = set(ids)
+            loc = act.locate(ids, errors)
+            assert loc.route_index.tolist() == [api.vehicle.getRouteIndex(v) for v in ids]
+            located += len(ids)
+        assert located > 2000
+        assert len(asked.sent) < 0.1 * located
