@@ -30,10 +30,11 @@ class Plan:
 
     Attributes:
         rows: [A_p] i64, index of each planned agent in the scene's agent axis.
-        xy: [A_p, T, 2] f64, box centre (m), steps 1..T after now.
-        yaw: [A_p, T] f64, rad.
-        speed: [A_p, T] f64, m/s.
+        xy: [A_p, T, 2] f32 or f64, box centre (m), steps 1..T after now.
+        yaw: [A_p, T] f32 or f64, rad.
+        speed: [A_p, T] f32 or f64, m/s.
         valid: [A_p, T] bool, finite and usable.
+    (The model's plans stay in its f32; the loop reads the rows it needs as f64.)
     """
 
     rows: np.ndarray
@@ -103,12 +104,12 @@ class TSDiTPolicy(Policy):
         rows = torch.nonzero(scene.predicted).flatten()
         gen = torch.Generator().manual_seed(seed)
         traj = self.model.generate(scene, num_samples=1, generator=gen)
-        xy = traj.xy[0, rows].double().numpy()  # [A_p, T_f, 2]
+        xy = traj.xy[0, rows].numpy()  # [A_p, T_f, 2] f32
         return Plan(
             rows.numpy(),
             xy,
-            traj.yaw[0, rows].double().numpy(),
-            traj.speed[0, rows].double().numpy(),
+            traj.yaw[0, rows].numpy(),
+            traj.speed[0, rows].numpy(),
             traj.valid[0, rows].numpy() & np.isfinite(xy).all(-1),
         )
 
