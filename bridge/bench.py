@@ -8,10 +8,15 @@ reports medians and spreads in milliseconds per step (`native_ms` pools both nat
 `native_before_ms` and `native_after_ms` show how far the host drifted). The JSON keys are stable
 from commit to commit:
 
-{"machine", "torch_threads", "model": {...}, "cases": [{"vehicles", "lanes", "replan_every",
- "native_ms", "learned_ms": {"read", "tensorize", "infer", "write", "sumo", "total"},
- "spread_ms": {...}, "realtime_factor", "rss_mb", ...}], "generate": [{"agents", "sampling_steps",
- "ms"}], "world_vs_agent_centric": {"agents", "world_ms", "agent_ms", "speedup"}}
+{"machine", "torch_threads", "host_probe_ms": {"start", "end"}, "model": {...}, "cases": [{"vehicles",
+ "lanes", "replan_every", "native_ms", "learned_ms": {"read", "tensorize", "infer", "write", "sumo",
+ "total"}, "spread_ms": {...}, "realtime_factor", "rss_mb", "host_probe_ms", ...}], "generate":
+ [{"agents", "sampling_steps", "ms"}], "world_vs_agent_centric": {"agents", "world_ms", "agent_ms",
+ "speedup"}}
+
+`host_probe_ms` ({"cpu", "memory"}) times fixed work that does not depend on the code under test
+(`host_probe_ms()`): on a quiet host it stays put, so a case beside higher figures ran on a slowed
+host.
 """
 
 from __future__ import annotations
@@ -170,6 +175,21 @@ def time_call(fn, repeats: int) -> float:
     return float(np.median(times) * 1e3)
 
 
+def host_probe_ms(repeats: int = 9) -> dict[str, float]:
+    """Median times (ms) of two fixed pieces of work that do not depend on the code under test: `cpu`,
+    Python and numpy on data that fits the caches, and `memory`, a random gather from 16 MB. On a
+    quiet host they stay put from run to run; beside a case, higher figures say the host was slowed
+    (other tenants) while it ran, and how much (measured: SUMO's native step slows with `memory`)."""
+    g = np.random.default_rng(0)
+    small, big, idx = g.random(50_000), g.random(2_000_000), g.integers(0, 2_000_000, 500_000)
+
+    def cpu() -> None:
+        sum(range(100_000))
+        np.sort(small)
+
+    return {"cpu": round(time_call(cpu, repeats), 3), "memory": round(time_call(lambda: big[idx].sum(), repeats), 3)}
+
+
 def bench_generate(model, sizes: list[int], repeats: int) -> list[dict]:
     """`ms`: as the bridge calls it, on a keyed (static) map whose lane encoding is kept from the
     first call; `ms_uncached`: a scene without a map key, everything encoded on every call."""
@@ -209,11 +229,13 @@ def run_bench(quick: bool = False, checkpoint: str | None = None, threads: int |
         cases.append(BenchCase(500, safety=False))  # what the safety layer's queries cost
     result = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
               "torch_threads": torch.get_num_threads(), "quick": quick,
+              "host_probe_ms": {"start": host_probe_ms()},  # {"cpu", "memory"} each
               "model": {"checkpoint": ck, "preset_params": model.num_parameters(),
                         "sampling_steps": int(model.cfg.sampling_steps)},
               "cases": []}  # fmt: skip
     for case in cases:
         cfg = build_scenario(case)
+        probe = host_probe_ms()
         # native runs before and after the learned one, pooled: a host whose speed drifts during the
         # case moves both sides of the overhead ratio alike
         before, count, lanes = native_times(cfg, warmup, steps)
@@ -230,11 +252,13 @@ def run_bench(quick: bool = False, checkpoint: str | None = None, threads: int |
             "learned_ms": lm["median"], "spread_ms": lm["iqr"],
             "bridge_overhead_ms": round(overhead, 3), "overhead_vs_native": round(overhead / nat, 3) if nat else None,
             "realtime_factor": round(100.0 / total, 3) if total else None, "rss_mb": round(_rss_mb(), 1),
+            "host_probe_ms": probe,
         })  # fmt: skip
         log.info("case %s: %s", case, result["cases"][-1])
     reps = 3 if quick else 7
     result["generate"] = bench_generate(model, [100, 500] if quick else [100, 500, 2000], reps)
     result["world_vs_agent_centric"] = bench_world_vs_agent(model, 50 if quick else 200, reps)
+    result["host_probe_ms"]["end"] = host_probe_ms()
     return result
 
 

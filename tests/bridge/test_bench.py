@@ -25,3 +25,6 @@ def test_the_bench_reports_every_phase_under_its_stable_keys_and_plots_them(tmp_
     assert all(g["sampling_steps"] == result["model"]["sampling_steps"] and g["ms"] > 0 for g in result["generate"])
     assert {"agents", "world_ms", "agent_ms", "speedup"} <= result["world_vs_agent_centric"].keys()
     assert out.with_suffix(".png").stat().st_size > 10_000
+    # the host's state beside the figures: fixed work timed at the start, before each case and at the end
+    for probe in (result["host_probe_ms"]["start"], case["host_probe_ms"], result["host_probe_ms"]["end"]):
+        assert set(probe) == {"cpu", "memory"} and min(probe.values()) > 0
