@@ -152,8 +152,7 @@ class Actuator:
         # each taken vehicle's route index and the edge it was read on: SUMO's index moves only when the
         # vehicle's edge changes, so it is asked again only then
         self._edge_ids: dict[str, int] = {}  # edge -> id (1, 2, ...)
-        self._row_edge: list[int] = [0]  # each lane row's edge id (0: not on a lane)
-        self._row_edge_array = np.zeros(1, dtype=np.int64)
+        self._row_edge = np.zeros(1, dtype=np.int64)  # [rows] each lane row's edge id (0: not on a lane)
         self._index_edge: dict[str, int] = {}  # vehicle -> edge id at its last route index read
         self._index: dict[str, int] = {}  # vehicle -> that route index
 
@@ -199,7 +198,6 @@ class Actuator:
         row = self._lane_row[lane] = len(self._row_info) if info is not None else 0
         if info is not None:
             self._row_info.append(info)
-            self._row_edge.append(self._edge_ids.setdefault(edge, len(self._edge_ids) + 1))
         return row
 
     def lanes_to(self, edge: str, next_edge: str) -> tuple[int, ...]:
@@ -246,13 +244,16 @@ class Actuator:
                 self._add_row(lane)
         rows = np.fromiter(map(row_of.__getitem__, lane_ids), np.int64, n)
         rows[~present] = 0
-        if len(self._row_edge_array) != len(self._row_edge):
-            self._row_edge_array = np.asarray(self._row_edge, dtype=np.int64)
-        edge = self._row_edge_array[rows]  # [n] edge ids
-        ri = self._route_indices(vids, edge) if ri is None else self._keep_route_indices(vids, edge, ri, present)
+        columns = self.lane_columns()
+        edge = self._row_edge[rows]  # [n] edge ids
+        if ri is None:
+            ri = self._route_indices(vids, edge)
+        else:  # read one by one above: kept for the vehicles still there
+            here = np.flatnonzero(present)
+            self._keep_route_indices([vids[j] for j in here.tolist()], edge[here], ri[here])
         lanes = list(map(self._row_info.__getitem__, rows.tolist()))
         rl = np.fromiter(map(self._route_len.get, vids, itertools.repeat(0)), np.int64, n)
-        return Located.of(present, lanes, rows, self.lane_columns(), pos, lat, ri, rl)
+        return Located.of(present, lanes, rows, columns, pos, lat, ri, rl)
 
     def _route_indices(self, vids: list[str], edge: np.ndarray) -> np.ndarray:
         """Route index [n] of each vehicle (all present), on the edges `edge` [n] (ids): SUMO is asked
@@ -265,24 +266,23 @@ class Actuator:
         if len(ask):
             ids = [vids[j] for j in ask.tolist()]
             ri[ask] = np.fromiter(map(self.vehicle.getRouteIndex, ids), np.int64, len(ids))
-            self._keep_route_indices(ids, edge[ask], ri[ask], np.ones(len(ids), dtype=bool))
+            self._keep_route_indices(ids, edge[ask], ri[ask])
         return ri
 
-    def _keep_route_indices(self, vids: list[str], edge: np.ndarray, ri: np.ndarray, present: np.ndarray) -> np.ndarray:
-        """Remember the route indices `ri` [n] read on the edges `edge` [n] of the `present` [n] vehicles."""
-        rows = np.flatnonzero(present).tolist()
-        ids = [vids[j] for j in rows]
-        self._index_edge.update(zip(ids, edge[rows].tolist()))
-        self._index.update(zip(ids, ri[rows].tolist()))
-        return ri
+    def _keep_route_indices(self, vids: list[str], edge: np.ndarray, ri: np.ndarray) -> None:
+        """Remember the route indices `ri` [n] of the vehicles `vids`, read on the edges `edge` [n]."""
+        self._index_edge.update(zip(vids, edge.tolist()))
+        self._index.update(zip(vids, ri.tolist()))
 
     def lane_columns(self) -> tuple[np.ndarray, ...]:
         """Per-lane arrays [rows] of every lane met so far (row 0: not on a lane): on a lane, internal,
         lane index on the edge (-1), length of a normal lane (0 internal), width (3.2 m), the edge's
-        lane count (1). Rebuilt only when a new lane has been met."""
+        lane count (1). Rebuilt only when a new lane has been met, with the rows' edge ids."""
         infos = self._row_info
         if not self._columns or len(self._columns[0]) != len(infos):
             real = infos[1:]
+            ids = self._edge_ids
+            self._row_edge = np.array([0] + [ids.setdefault(i.edge, len(ids) + 1) for i in real], dtype=np.int64)
             self._columns = (
                 np.array([False] + [True] * len(real)),
                 np.array([False] + [i.internal for i in real]),

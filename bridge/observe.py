@@ -40,6 +40,8 @@ class Frame:
         speed: [A] f64, m/s.
         signal_state: [S] i64, SignalState of each controlled link.
         signal_chars: SUMO's state strings of every traffic light, concatenated (SignalLayout order).
+        id_set: the ids as a set (None when made: built from `ids`; the Observer passes the one it
+            read them into).
     """
 
     time_s: float
@@ -50,6 +52,11 @@ class Frame:
     speed: np.ndarray
     signal_state: np.ndarray
     signal_chars: str = ""
+    id_set: frozenset[str] | None = dataclasses.field(default=None, repr=False, compare=False)
+
+    def __post_init__(self):
+        if self.id_set is None:
+            object.__setattr__(self, "id_set", frozenset(self.ids))
 
     @property
     def num_vehicles(self) -> int:
@@ -59,11 +66,6 @@ class Frame:
     def row_of(self) -> dict[str, int]:
         """Each vehicle id's row in this frame (built once, on first use)."""
         return dict(zip(self.ids, range(len(self.ids))))
-
-    @functools.cached_property
-    def id_set(self) -> frozenset[str]:
-        """The ids, as a set (built once, on first use)."""
-        return frozenset(self.ids)
 
     def rows_of(self, ids: Sequence[str]) -> np.ndarray:
         """Rows [k] i64 of the vehicles `ids` [k] in this frame (-1: not in it)."""
@@ -288,7 +290,7 @@ class Observer:
         state, chars = self.signals.state(self.trafficlight)
         self._signal_head = (self._signal_head + 1) % self._signal_ring.shape[1]
         self._signal_ring[:, self._signal_head] = state
-        return Frame(now, ids, slot, xy, yaw, speed, state, chars)
+        return Frame(now, ids, slot, xy, yaw, speed, state, chars, id_set=current)
 
     def signal_history(self) -> np.ndarray:
         """SignalState [S, T_h] of every link over the history, oldest first (a new array)."""

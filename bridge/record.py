@@ -508,8 +508,7 @@ class _Holds:
         """At a window step: give back the holds due, start new ones; returns [A] bool, the vehicles
         released now that stand (the window's labels)."""
         ids, v = frame.ids, api.vehicle
-        present = set(ids)
-        self.until = {vid: end for vid, end in self.until.items() if vid in present}  # arrived: gone
+        self.until = {vid: end for vid, end in self.until.items() if vid in frame.id_set}  # arrived: gone
         due = np.fromiter((self.until.get(vid, -1) == k for vid in ids), bool, count=len(ids))  # [A]
         for j in np.flatnonzero(due).tolist():
             v.setSpeed(ids[j], -1.0)  # its own driver again from the next step
