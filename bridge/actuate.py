@@ -146,6 +146,7 @@ class Actuator:
         self._row_info: list[LaneInfo | None] = [None]
         self._columns: tuple[np.ndarray, ...] = ()
         self._lanes_to: dict[tuple[str, str], tuple[int, ...]] = {}
+        self._edge_length: dict[str, float] = {}
         # the speed each taken vehicle was last commanded: SUMO keeps a `setSpeed` until the next, so a
         # command equal to the last is not sent again (standing vehicles: most of a jammed grid)
         self._commanded: dict[str, float] = {}
@@ -212,6 +213,14 @@ class Actuator:
                     ok.append(i)
             idx = self._lanes_to[key] = tuple(ok)
         return idx
+
+    def edge_length(self, edge: str) -> float:
+        """Length (m) of the edge's shortest lane."""
+        length = self._edge_length.get(edge)
+        if length is None:
+            lane = self.api.lane.getLength
+            length = self._edge_length[edge] = min(lane(f"{edge}_{i}") for i in range(int(self.api.edge.getLaneNumber(edge))))
+        return length
 
     def route(self, vid: str) -> tuple[str, ...]:
         """The route of a vehicle taken by the bridge (empty for others)."""

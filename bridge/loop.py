@@ -435,7 +435,7 @@ class Loop:
                 got = safety.read_surroundings(
                     act.vehicle, ids, frame.speed_of, speed_now, table.decel[slot],
                     loc.to_end[on], top, table.tau[slot],
-                    lambda r: self._signals_at_end(act, frame, [ids[i] for i in r.tolist()], loc, on[r]),
+                    lambda r, within: self._signals_at_end(act, frame, [ids[i] for i in r.tolist()], loc, on[r], within),
                     min_gap=table.min_gap[slot], longest=float(table.length[frame.slot].max()),
                 )  # fmt: skip
                 env.leader_gap[on], env.leader_speed[on] = got.leader_gap, got.leader_speed
@@ -571,17 +571,30 @@ class Loop:
         st.moves["xy"] += int((moved & ~along[sel]).sum())
         return moved_ids, target[moved]
 
-    def _signals_at_end(self, act: Actuator, frame, ids: list[str], loc, sel: np.ndarray) -> list[str]:
+    def _signals_at_end(self, act: Actuator, frame, ids: list[str], loc, sel: np.ndarray,
+                        within: np.ndarray) -> list[str]:  # fmt: skip
         """State character of the signal link at the end of each vehicle's lane towards its next route
-        edge ("" where there is none, or the vehicle is on a junction)."""
-        link_char, chars, lanes = self.signals.link_char, frame.signal_chars, loc.lanes
+        edge. Where the lane has no signal at its end, or the vehicle is on a junction, the next stop
+        line on its route lies at least the rest of this lane plus the next edge's shortest lane ahead
+        (SUMO measures it along the lanes): `safety.NO_SIGNAL_WITHIN` where that is further than
+        `within` [k] m (measured on the 500-vehicle bench grid: 94 % of SUMO's `getNextTLS` calls were
+        for vehicles on a junction, their next light 179 m or more ahead). "" where none of this is
+        known: SUMO is asked."""
+        link_char, signalled = self.signals.link_char, self.signals.signalled_lanes
+        chars, lanes = frame.signal_chars, loc.lanes
+        to_end = loc.to_end[sel].tolist()
         out = []
-        for vid, j, ri in zip(ids, sel.tolist(), loc.route_index[sel].tolist()):
+        for vid, j, ri, end, reach in zip(ids, sel.tolist(), loc.route_index[sel].tolist(), to_end, within.tolist()):
             info, route = lanes[j], act.route(vid)
-            c = -1
-            if info is not None and not info.internal and ri + 1 < len(route):
-                c = link_char.get((f"{info.edge}_{info.index}", route[ri + 1]), -1)
-            out.append(chars[c] if c >= 0 else "")
+            state = ""
+            if info is not None and ri + 1 < len(route):
+                lane = "" if info.internal else f"{info.edge}_{info.index}"
+                if lane in signalled:
+                    c = link_char.get((lane, route[ri + 1]), -1)
+                    state = chars[c] if c >= 0 else ""  # (a lane with no link to the route's next edge)
+                elif end + act.edge_length(route[ri + 1]) > reach:
+                    state = safety.NO_SIGNAL_WITHIN
+            out.append(state)
         return out
 
     def _hand_back_rows(self, act: Actuator, taken: set, frame, rows, cause: str) -> None:

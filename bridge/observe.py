@@ -90,6 +90,7 @@ class SignalLayout:
         in_lane: [S] incoming lane id of each link.
         link_char: (incoming lane, outgoing edge) -> index of that link's character in the state
             string (the first such link).
+        signalled_lanes: the lanes with a signal-controlled link at their end.
     """
 
     tls_ids: tuple[str, ...]
@@ -99,6 +100,7 @@ class SignalLayout:
     stop_width: np.ndarray
     in_lane: tuple[str, ...]
     link_char: dict[tuple[str, str], int] = dataclasses.field(default_factory=dict)
+    signalled_lanes: frozenset[str] = frozenset()
 
     @property
     def num_signals(self) -> int:
@@ -137,6 +139,7 @@ class SignalLayout:
             stop_width=np.asarray(width, dtype=np.float64),
             in_lane=tuple(in_lanes),
             link_char=link_char,
+            signalled_lanes=frozenset(lane for lane, _ in link_char),
         )
 
     def state(self, trafficlight) -> tuple[np.ndarray, str]:

@@ -46,6 +46,7 @@ JUNCTION_LOOKAHEAD_M = 60.0  # look for junction foes this far ahead
 YIELD_HORIZON_S = 6.0  # yield to a foe with right of way that reaches the conflict point within this
 FOE_MOVING_MPS = 1.0  # a foe slower than this is standing, not arriving
 LOOKAHEAD_S = 6.0  # junction look-ahead: this many seconds at the current speed (at least 30 m)
+NO_SIGNAL_WITHIN = "-"  # `read_surroundings`' signal_at_end: no stop line on the route close enough to slow
 LEADER_SLACK_M = 1.0  # the leader search reaches this far beyond the longest gap that can still bind
 # every box is grown by this on each side in the overlap check: where SUMO places a vehicle after a
 # speed command on a curved junction lane differs from the plan's point by ~0.1-0.2 m (measured: the
@@ -85,7 +86,7 @@ class Surroundings:
 
 def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.ndarray], speed: np.ndarray,
                       decel: np.ndarray, to_lane_end: np.ndarray, top_speed: np.ndarray, tau: np.ndarray,
-                      signal_at_end: Callable[[np.ndarray], list[str]] | None = None, *,
+                      signal_at_end: Callable[[np.ndarray, np.ndarray], list[str]] | None = None, *,
                       min_gap: np.ndarray, longest: float) -> Surroundings:  # fmt: skip
     """One getLeader per vehicle, looking as far as a leader could slow it; SUMO's junction speed for
     those near the end of their lane; the junction's foes and signal for those that could reach its
@@ -129,9 +130,11 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
     # near a junction, also SUMO's own driver's speed for this vehicle (right of way, foes, links)
     sumo_speed[near] = np.fromiter(map(v.getSpeedWithoutTraCI, _pick(ids, np.flatnonzero(near))), np.float64,
                                    int(near.sum()))  # fmt: skip
-    binding = near & (to_lane_end - STOP_MARGIN_M <= stopping_gap(top_speed + TOLERANCE_MPS, decel, tau) + 1.0)
+    # a stop line (or conflict point) further ahead than `binds` [n] m plus the stop margin cannot slow it
+    binds = stopping_gap(top_speed + TOLERANCE_MPS, decel, tau) + 1.0
+    binding = near & (to_lane_end - STOP_MARGIN_M <= binds)
     rows = np.flatnonzero(binding)  # [k]
-    known = signal_at_end(rows) if signal_at_end is not None else [""] * len(rows)
+    known = signal_at_end(rows, binds[rows] + STOP_MARGIN_M) if signal_at_end is not None else [""] * len(rows)
     foes = [v.getJunctionFoes(ids[i], JUNCTION_LOOKAHEAD_M) for i in rows.tolist()]
     foe_speeds = iter(speed_of([foe[0] for of_one in foes for foe in of_one]).tolist())
     for i, state_at_end, of_one in zip(rows.tolist(), known, foes):
@@ -143,6 +146,8 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
             occupying = foe_dist <= 0.0 < foe_exit  # in the conflict area already, priority or not
             if ego_dist > 0.0 and (arriving or occupying):
                 stop[i] = min(stop[i], ego_dist - STOP_MARGIN_M)
+        if state_at_end == NO_SIGNAL_WITHIN:
+            continue
         tls = [(None, None, to_lane_end[i], state_at_end)] if state_at_end else v.getNextTLS(vid)
         if tls:
             _tls, _link, dist, state = tls[0]

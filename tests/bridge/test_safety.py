@@ -211,6 +211,47 @@ def test_signal_at_lane_end_from_the_frame_agrees_with_sumos_next_tls(grid_cfg, 
     assert checked > 1000
 
 
+def test_the_next_stop_line_past_an_unsignalled_lane_end_is_never_nearer_than_the_next_edges_shortest_lane(tmp_path):
+    """Where the link at a lane's end has no signal, or the vehicle is on a junction, the loop leaves out
+    SUMO's `getNextTLS` when the rest of the lane plus the next route edge's shortest lane already
+    reaches beyond any stop line that could slow the vehicle. Over 300 steps of a busy grid (signals
+    inside, none at its rim), that bound (with the located route index) is never more than SUMO's
+    distance to the next light."""
+    from bridge.actuate import Actuator
+    from bridge.bench import BenchCase, build_scenario
+    from bridge.loop import Loop
+    from bridge.network import load_map
+    from bridge.observe import Observer
+    from bridge.scenario import load_scenario
+    from bridge.session import SessionOptions, SumoSession
+
+    scenario = load_scenario(build_scenario(BenchCase(300, grid=6), cache=tmp_path))  # 300 vehicles at once
+    map_ = load_map(scenario.net_file, cache_dir=tmp_path)
+    checked = {"junction": 0, "unsignalled": 0}
+    with SumoSession(SessionOptions(config=scenario.config, out_dir=None)) as sim:
+        api = sim.api
+        obs = Observer(api, map_, 11, 0.1)
+        act = Actuator(api)
+        for _ in range(300):
+            sim.step()
+            frame = obs.read()
+            ids = list(frame.ids)
+            loc = act.locate(ids, Loop._traci_errors())
+            for j, vid in enumerate(ids):
+                info, route, ri = loc.lanes[j], api.vehicle.getRoute(vid), int(loc.route_index[j])
+                if info is None or ri + 1 >= len(route):
+                    continue
+                if not info.internal and f"{info.edge}_{info.index}" in obs.signals.signalled_lanes:
+                    continue
+                tls = api.vehicle.getNextTLS(vid)
+                if not tls:
+                    continue
+                bound = loc.to_end[j] + act.edge_length(route[ri + 1])
+                assert bound <= tls[0][2] + 1e-9, (vid, info, route[ri + 1], bound, tls[0])
+                checked["junction" if info.internal else "unsignalled"] += 1
+    assert checked["junction"] > 1000 and checked["unsignalled"] > 100, checked
+
+
 def test_the_short_leader_search_finds_every_binding_leader_or_leaves_it_to_sumos_junction_speed(tmp_path):
     """`read_surroundings` asks SUMO for a leader only as far as one could slow the vehicle (a shorter
     search is cheaper). Over 200 steps of a busy grid driven by the model, wherever SUMO's search over
