@@ -42,6 +42,10 @@ AHEAD_S = 1.0  # how far ahead (s) `lateral_ahead` looks (the loop's LOOKAHEAD_S
 AHEAD_MARGIN_M = 5.0  # ... and it counts only while that second ends this far before the lane's end
 
 
+# dtypes of `Actuator.lane_columns()`: on a lane, internal, lane index, length, width, lane count
+_COLUMN_DTYPES = (bool, bool, np.int64, np.float64, np.float64, np.int64)
+
+
 @dataclasses.dataclass(frozen=True)
 class LaneInfo:
     """What the actuator needs of one lane (read once per lane)."""
@@ -71,6 +75,8 @@ class Located:
         to_end: m to the end of the current lane (0 on a junction or off lane).
         width: m, the lane's width (3.2 off lane).
         lane_count: i64, lanes of the current edge (1 off lane).
+        next_lanes: i64, bit i set: lane i of the current edge continues to the route's next edge (0 on
+            a junction, off lane, on the route's last edge, or for a vehicle not taken).
     """
 
     present: np.ndarray
@@ -85,15 +91,16 @@ class Located:
     to_end: np.ndarray
     width: np.ndarray
     lane_count: np.ndarray
+    next_lanes: np.ndarray
 
     @staticmethod
-    def of(present, lanes, rows, columns, pos, lat, route_index, route_len) -> Located:
+    def of(present, lanes, rows, columns, pos, lat, route_index, route_len, next_lanes) -> Located:
         """Derive the per-lane arrays once (the write path reads them several times a step): `rows` [n]
         index `columns`, the per-lane arrays of `Actuator.lane_columns()`."""
         on_lane, internal, lane_index, length, width, count = (c[rows] for c in columns)
         to_end = np.where(length > 0.0, length - pos, 0.0)
         return Located(present, lanes, pos, lat, route_index, route_len, lane_index, on_lane, internal, to_end,
-                       width, count)  # fmt: skip
+                       width, count, next_lanes)  # fmt: skip
 
     def subset(self, idx: np.ndarray) -> Located:
         """The rows `idx` [m] (positions into these arrays; all of them in order: this one itself)."""
@@ -144,7 +151,7 @@ class Actuator:
         self._route_len: dict[str, int] = {}  # edges in each route of `_routes`
         self._lane_row: dict[str, int] = {"": 0}  # lane id -> row of lane_columns() (0: not on a lane)
         self._row_info: list[LaneInfo | None] = [None]
-        self._columns: tuple[np.ndarray, ...] = ()
+        self._columns: tuple[np.ndarray, ...] = tuple(np.zeros(0, d) for d in _COLUMN_DTYPES)
         self._lanes_to: dict[tuple[str, str], tuple[int, ...]] = {}
         self._edge_length: dict[str, float] = {}
         # the speed each taken vehicle was last commanded: SUMO keeps a `setSpeed` until the next, so a
@@ -153,9 +160,10 @@ class Actuator:
         # each taken vehicle's route index and the edge it was read on: SUMO's index moves only when the
         # vehicle's edge changes, so it is asked again only then
         self._edge_ids: dict[str, int] = {}  # edge -> id (1, 2, ...)
-        self._row_edge = np.zeros(1, dtype=np.int64)  # [rows] each lane row's edge id (0: not on a lane)
+        self._row_edge = np.zeros(0, dtype=np.int64)  # [rows] each lane row's edge id (0: not on a lane)
         self._index_edge: dict[str, int] = {}  # vehicle -> edge id at its last route index read
         self._index: dict[str, int] = {}  # vehicle -> that route index
+        self._next_lanes: dict[str, int] = {}  # vehicle -> `Located.next_lanes` at that index
 
     # ---- ownership ---------------------------------------------------------------------------
     def take(self, vid: str) -> None:
@@ -164,6 +172,7 @@ class Actuator:
         v.setLaneChangeMode(vid, 0)
         self._routes[vid] = tuple(v.getRoute(vid))
         self._route_len[vid] = len(self._routes[vid])
+        self._index_edge.pop(vid, None)  # (its route index is read again, now with its route known)
 
     def release(self, vid: str) -> None:
         """Hand the vehicle back to SUMO's car-following and lane changing."""
@@ -180,6 +189,7 @@ class Actuator:
         self._commanded.pop(vid, None)
         self._index_edge.pop(vid, None)
         self._index.pop(vid, None)
+        self._next_lanes.pop(vid, None)
 
     # ---- topology caches ---------------------------------------------------------------------
     def lane_info(self, lane: str) -> LaneInfo | None:
@@ -256,18 +266,20 @@ class Actuator:
         columns = self.lane_columns()
         edge = self._row_edge[rows]  # [n] edge ids
         if ri is None:
-            ri = self._route_indices(vids, edge)
+            ri = self._route_indices(vids, rows, edge)
         else:  # read one by one above: kept for the vehicles still there
             here = np.flatnonzero(present)
-            self._keep_route_indices([vids[j] for j in here.tolist()], edge[here], ri[here])
+            self._keep_route_indices([vids[j] for j in here.tolist()], rows[here], edge[here], ri[here])
         lanes = list(map(self._row_info.__getitem__, rows.tolist()))
         rl = np.fromiter(map(self._route_len.get, vids, itertools.repeat(0)), np.int64, n)
-        return Located.of(present, lanes, rows, columns, pos, lat, ri, rl)
+        nl = np.fromiter(map(self._next_lanes.get, vids, itertools.repeat(0)), np.int64, n)
+        nl[~present] = 0
+        return Located.of(present, lanes, rows, columns, pos, lat, ri, rl, nl)
 
-    def _route_indices(self, vids: list[str], edge: np.ndarray) -> np.ndarray:
-        """Route index [n] of each vehicle (all present), on the edges `edge` [n] (ids): SUMO is asked
-        only for the vehicles whose edge changed since their last index was read (measured at 500
-        vehicles: a few a step instead of 500 calls)."""
+    def _route_indices(self, vids: list[str], rows: np.ndarray, edge: np.ndarray) -> np.ndarray:
+        """Route index [n] of each vehicle (all present), on the lanes at `rows` [n] of lane_columns(),
+        of the edges `edge` [n] (ids): SUMO is asked only for the vehicles whose edge changed since
+        their last index was read (measured at 500 vehicles: a few a step instead of 500 calls)."""
         n = len(vids)
         last_edge = np.fromiter(map(self._index_edge.get, vids, itertools.repeat(-1)), np.int64, n)
         ri = np.fromiter(map(self._index.get, vids, itertools.repeat(-1)), np.int64, n)
@@ -275,31 +287,38 @@ class Actuator:
         if len(ask):
             ids = [vids[j] for j in ask.tolist()]
             ri[ask] = np.fromiter(map(self.vehicle.getRouteIndex, ids), np.int64, len(ids))
-            self._keep_route_indices(ids, edge[ask], ri[ask])
+            self._keep_route_indices(ids, rows[ask], edge[ask], ri[ask])
         return ri
 
-    def _keep_route_indices(self, vids: list[str], edge: np.ndarray, ri: np.ndarray) -> None:
-        """Remember the route indices `ri` [n] of the vehicles `vids`, read on the edges `edge` [n]."""
+    def _keep_route_indices(self, vids: list[str], rows: np.ndarray, edge: np.ndarray, ri: np.ndarray) -> None:
+        """Remember the route indices `ri` [n] of the vehicles `vids`, read on the lanes at `rows` [n] of
+        the edges `edge` [n] (ids), and which lanes of those edges continue their routes."""
         self._index_edge.update(zip(vids, edge.tolist()))
         self._index.update(zip(vids, ri.tolist()))
+        for vid, row, i in zip(vids, rows.tolist(), ri.tolist()):
+            info, route = self._row_info[row], self._routes.get(vid, ())
+            ok = self.lanes_to(info.edge, route[i + 1]) if info and not info.internal and i + 1 < len(route) else ()
+            self._next_lanes[vid] = sum(1 << lane for lane in ok)
 
     def lane_columns(self) -> tuple[np.ndarray, ...]:
         """Per-lane arrays [rows] of every lane met so far (row 0: not on a lane): on a lane, internal,
         lane index on the edge (-1), length of a normal lane (0 internal), width (3.2 m), the edge's
-        lane count (1). Rebuilt only when a new lane has been met, with the rows' edge ids."""
-        infos = self._row_info
-        if not self._columns or len(self._columns[0]) != len(infos):
-            real = infos[1:]
+        lane count (1). Extended by the rows of the lanes met since the last call, with their edge ids
+        (a rebuild of every row took ~0.3 ms on a slowed host, on a third of the steps at 500 vehicles)."""
+        new = self._row_info[len(self._row_edge) :]
+        if new:
             ids = self._edge_ids
-            self._row_edge = np.array([0] + [ids.setdefault(i.edge, len(ids) + 1) for i in real], dtype=np.int64)
-            self._columns = (
-                np.array([False] + [True] * len(real)),
-                np.array([False] + [i.internal for i in real]),
-                np.array([-1] + [i.index for i in real], dtype=np.int64),
-                np.array([0.0] + [0.0 if i.internal else i.length for i in real]),
-                np.array([3.2] + [i.width for i in real]),
-                np.array([1] + [i.lanes for i in real], dtype=np.int64),
+            edge = [0 if i is None else ids.setdefault(i.edge, len(ids) + 1) for i in new]
+            added = (
+                [i is not None for i in new],
+                [i is not None and i.internal for i in new],
+                [-1 if i is None else i.index for i in new],
+                [0.0 if i is None or i.internal else i.length for i in new],
+                [3.2 if i is None else i.width for i in new],
+                [1 if i is None else i.lanes for i in new],
             )
+            self._row_edge = np.concatenate([self._row_edge, np.array(edge, dtype=np.int64)])
+            self._columns = tuple(np.concatenate([c, np.array(a, dtype=c.dtype)]) for c, a in zip(self._columns, added))
         return self._columns
 
     def plan_lanes(self, vids: list[str], loc: Located, lateral: np.ndarray, lateral_ahead: np.ndarray,
@@ -316,18 +335,18 @@ class Actuator:
         near_end = normal & (to_end < DECISION_MIN_M + DECISION_TIME_S * speed)
         release = near_end & (loc.route_index == loc.route_len - 1) & (loc.route_len > 0)
         required = np.zeros(n, dtype=bool)
-        # a decision to make: near a lane's end, or leaving the lane (staying far from its end needs none)
-        decide = normal & (loc.route_index + 1 < loc.route_len) & (near_end | (want != lane))
-        rows = np.flatnonzero(decide).tolist()
-        lanes_to, routes, lane_l, want_l = self._lanes_to, self._routes, lane.tolist(), want.tolist()
-        for j, ri, end in zip(rows, loc.route_index[rows].tolist(), near_end[rows].tolist()):
-            key = (loc.lanes[j].edge, routes[vids[j]][ri + 1])
-            ok = lanes_to[key] if key in lanes_to else self.lanes_to(*key)
-            if not ok:
-                continue
-            required[j] = lane_l[j] not in ok
-            if end and want_l[j] not in ok:
-                want[j] = min(ok, key=lambda i, w=want_l[j]: abs(i - w))
+        # a decision to make: near a lane's end, or leaving the lane (staying far from its end needs none),
+        # where some lane of this edge continues the route
+        ok = loc.next_lanes  # [n] bit masks
+        rows = np.flatnonzero(normal & (loc.route_index + 1 < loc.route_len) & (near_end | (want != lane)) & (ok != 0))
+        ok, w = ok[rows], want[rows]
+        required[rows] = (ok >> lane[rows]) & 1 == 0
+        # near the end, a target lane that does not continue the route becomes the nearest that does
+        fix = near_end[rows] & ((ok >> w) & 1 == 0)
+        if fix.any():
+            bit = np.arange(64)
+            allowed = (ok[fix, None] >> bit) & 1 == 1  # [f, 64]
+            want[rows[fix]] = np.where(allowed, np.abs(bit - w[fix, None]), 64).argmin(axis=1)  # (ties: the lower)
         # the plan a second ahead shows a lane change in progress, as long as that second is spent on
         # this lane (further on, the lateral offset is the turn at the junction, which SUMO's internal
         # lane already drives)
