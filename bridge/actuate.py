@@ -376,7 +376,7 @@ class Actuator:
         speeds = np.where(speeds > 0.0, speeds, 0.0)  # [n]
         last = np.fromiter(map(commanded.get, vids, itertools.repeat(np.nan)), np.float64, len(vids))  # [n]
         rows = np.flatnonzero(speeds != last).tolist()  # [k] the new commands
-        ids, values = [vids[j] for j in rows], speeds[rows].tolist()
+        ids, values = list(map(vids.__getitem__, rows)), speeds[rows].tolist()
         try:
             list(map(set_speed, ids, values))  # a C-level loop: no frame per call
             commanded.update(zip(ids, values))

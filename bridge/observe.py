@@ -297,8 +297,8 @@ class Observer:
 
     def signal_history(self) -> np.ndarray:
         """SignalState [S, T_h] of every link over the history, oldest first (a new array)."""
-        t = self._signal_ring.shape[1]
-        return self._signal_ring[:, (self._signal_head + 1 + np.arange(t)) % t]
+        k = (self._signal_head + 1) % self._signal_ring.shape[1]  # the ring column of the oldest step
+        return np.concatenate([self._signal_ring[:, k:], self._signal_ring[:, :k]], 1)
 
     def scene(self, frame: Frame, predicted: np.ndarray) -> SceneTensors:
         """SceneTensors for every vehicle of `frame`; `predicted` [A] bool marks the learned ones."""
