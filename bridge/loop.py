@@ -279,7 +279,8 @@ class Loop:
         taken: set[str] = set()  # under our control right now
         finished: set[str] = set()  # released at their route's end: SUMO's for good
         plan: Plan | None = None
-        plan_of: dict[str, int] = {}  # vehicle id -> row in `plan`
+        plan_ids: tuple[str, ...] = ()  # the ids of the frame `plan` was made from (`plan.rows` index them)
+        plan_of: dict[str, int] | None = None  # vehicle id -> row in `plan`: built once a step follows the plan
         plan_row = np.zeros(0, dtype=np.int64)  # [A] this step's row of each vehicle in `plan` (-1: none)
         plan_step = 0
         last_ids: list[str] = []  # the vehicles moved at the last step ...
@@ -352,10 +353,12 @@ class Loop:
                 st.monitor_s += laps.lap(None)  # (an optional check, timed on its own)
             replan = self.policy.drives and k % cfg.replan_every == 0 and learned_now.any()
             survey = None
-            if replan or (plan is not None and plan_of):
+            if replan or (plan is not None and len(plan.rows)):
                 if replan:
                     moving = learned_now  # [A]
                 else:
+                    if plan_of is None:  # (not built at the replan: replanning every step never needs it)
+                        plan_of = dict(zip(_pick(plan_ids, plan.rows.tolist()), range(len(plan.rows))))
                     plan_row = _plan_rows(plan_of, ids)  # [A] (the plan stays the same until a replan)
                     moving = learned_now & (plan_row >= 0)
                 survey = self._survey(act, api, frame, np.flatnonzero(moving), taken)
@@ -368,14 +371,14 @@ class Loop:
                 plan = self.policy.plan(scene, seed=cfg.seed)
                 laps.lap("infer")
                 st.replans += 1
-                plan_of = dict(zip(_pick(ids, plan.rows.tolist()), range(len(plan.rows))))
+                plan_ids, plan_of = ids, None
                 plan_row = np.full(len(ids), -1, dtype=np.int64)  # [A]
                 plan_row[plan.rows] = np.arange(len(plan.rows))
                 plan_step = k
 
             # ---- write back ----
             last_ids, last_xy = [], last_xy[:0]
-            if plan is not None and plan_of:
+            if plan is not None and len(plan.rows):
                 last_ids, last_xy = self._write(act, frame, plan, plan_row, k - plan_step, learned_now, taken, finished,
                                                 survey)  # fmt: skip
             laps.lap("write")

@@ -155,10 +155,12 @@ class VehicleTable:
     """Per-vehicle rows: static properties and the history ring buffer, reused as vehicles come and go.
 
     Attributes (rows are slots; C is the capacity, grown by doubling):
-        length, width: [C] f64, m.   agent_type: [C] i64.   vclass, vtype: [C] object (str).
+        length, width: [C] f64, m.   size: [C, 2] f32, (length, width) m.   agent_type: [C] i64.
+        vclass, vtype: [C] object (str).
         max_speed, accel, decel, emergency_decel, min_gap, tau: [C] f64, the vehicle type's limits.
-        hist: [C, T_h, 4] f32, (x, y, yaw, speed), scene frame, ring over the time axis.
-        hist_valid: [C, T_h] bool.
+        hist: [C, 2 T_h, 4] f32, (x, y, yaw, speed), scene frame, ring over the time axis with every
+            step in two columns (c and c + T_h): the last T_h steps are always one contiguous window.
+        hist_valid: [C, 2 T_h] bool, the same layout.
     """
 
     def __init__(self, t_history: int, origin: np.ndarray, capacity: int = 256):
@@ -182,13 +184,14 @@ class VehicleTable:
         c, t = capacity, self.t_history
         self.length = grow(get("length"), c, np.float64, 0.0)
         self.width = grow(get("width"), c, np.float64, 0.0)
+        self.size = grow(get("size"), (c, 2), np.float32, 0.0)
         self.agent_type = grow(get("agent_type"), c, np.int64, 0)
         self.vclass = grow(get("vclass"), c, object, "")
         self.vtype = grow(get("vtype"), c, object, "")
         for name in ("max_speed", "accel", "decel", "emergency_decel", "min_gap", "tau"):
             setattr(self, name, grow(get(name), c, np.float64, 0.0))
-        self.hist = grow(get("hist"), (c, t, 4), np.float32, 0.0)
-        self.hist_valid = grow(get("hist_valid"), (c, t), bool, False)
+        self.hist = grow(get("hist"), (c, 2 * t, 4), np.float32, 0.0)
+        self.hist_valid = grow(get("hist_valid"), (c, 2 * t), bool, False)
         self._free.extend(range(capacity - 1, n_old - 1, -1))
 
     @property
@@ -204,6 +207,7 @@ class VehicleTable:
         self.slot_of[vid] = s
         self.length[s] = v.getLength(vid)
         self.width[s] = v.getWidth(vid)
+        self.size[s] = self.length[s], self.width[s]
         self.vclass[s] = v.getVehicleClass(vid)
         self.vtype[s] = v.getTypeID(vid)
         self.agent_type[s] = vclass_to_agent_type(self.vclass[s])
@@ -223,12 +227,14 @@ class VehicleTable:
 
     def push(self, slot: np.ndarray, xy: np.ndarray, yaw: np.ndarray, speed: np.ndarray) -> None:
         """Write the current step for the vehicles in `slot` [A]; everyone else is missing at this step."""
-        self.head = (self.head + 1) % self.t_history
-        self.hist_valid[:, self.head] = False
-        self.hist[slot, self.head, :2] = to_scene(xy, self.origin)
-        self.hist[slot, self.head, 2] = yaw
-        self.hist[slot, self.head, 3] = speed
-        self.hist_valid[slot, self.head] = True
+        self.head = h = (self.head + 1) % self.t_history
+        self.hist_valid[:, h] = False
+        self.hist[slot, h, :2] = to_scene(xy, self.origin)
+        self.hist[slot, h, 2] = yaw
+        self.hist[slot, h, 3] = speed
+        self.hist_valid[slot, h] = True
+        self.hist[:, h + self.t_history] = self.hist[:, h]  # (the step's second copy)
+        self.hist_valid[:, h + self.t_history] = self.hist_valid[:, h]
 
     def previous_speed(self, slot: np.ndarray) -> np.ndarray:
         """Speed [A] f32 (m/s) of `slot` [A] at the step before the current one (NaN where not seen then)."""
@@ -237,11 +243,9 @@ class VehicleTable:
 
     def history(self, slot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Chronological history of `slot` [A]: state [A, T_h, 4] f32 and valid [A, T_h] (last = now)."""
-        state, valid = self.hist[slot], self.hist_valid[slot]  # [A, T_h, 4], [A, T_h]: ring order
-        k = (self.head + 1) % self.t_history  # the ring column of the oldest step
-        if k:  # (rows first, then the time axis rotated: two contiguous copies, no 2-D gather)
-            state, valid = np.concatenate([state[:, k:], state[:, :k]], 1), np.concatenate([valid[:, k:], valid[:, :k]], 1)
-        return state, valid
+        k = (self.head + 1) % self.t_history  # the column of the oldest step: the window k .. k + T_h - 1
+        window = slice(k, k + self.t_history)
+        return self.hist[slot, window], self.hist_valid[slot, window]
 
 
 class Observer:
@@ -304,7 +308,7 @@ class Observer:
         """SceneTensors for every vehicle of `frame`; `predicted` [A] bool marks the learned ones."""
         state, valid = self.table.history(frame.slot)  # [A, T_h, 4], [A, T_h]
         t = self.table
-        size = np.stack([t.length[frame.slot], t.width[frame.slot]], axis=-1).astype(np.float32)
+        size = t.size[frame.slot]
         return SceneTensors(
             agent_state=torch.from_numpy(state),
             agent_valid=torch.from_numpy(valid),
