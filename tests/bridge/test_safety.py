@@ -176,38 +176,42 @@ def test_a_lane_change_into_a_standing_car_is_called_off_even_when_the_changer_i
     np.testing.assert_allclose(out[0], now[0], atol=1e-12)
 
 
-def test_signal_at_lane_end_from_the_frame_agrees_with_sumos_next_tls(grid_cfg, tmp_path):
-    """The safety layer reads the signal at a lane's end from the frame's state strings instead of
-    asking getNextTLS per vehicle; over 300 steps of the grid, both give the same state and distance."""
+def _frames(cfg, tmp_path, steps: int):
+    """SUMO alone on `cfg` for `steps` steps: (api, observer, actuator, frame) after each."""
     from bridge.actuate import Actuator
     from bridge.network import load_map
     from bridge.observe import Observer
     from bridge.scenario import load_scenario
     from bridge.session import SessionOptions, SumoSession
 
-    scenario = load_scenario(grid_cfg)
+    scenario = load_scenario(cfg)
     map_ = load_map(scenario.net_file, cache_dir=tmp_path)
-    checked = 0
     with SumoSession(SessionOptions(config=scenario.config, out_dir=None)) as sim:
-        api = sim.api
-        obs = Observer(api, map_, 11, 0.1)
-        act = Actuator(api)
-        for _ in range(300):
+        obs = Observer(sim.api, map_, 11, 0.1)
+        act = Actuator(sim.api)
+        for _ in range(steps):
             sim.step()
-            frame = obs.read()
-            for vid in frame.ids:
-                lane, route, ri = api.vehicle.getLaneID(vid), api.vehicle.getRoute(vid), api.vehicle.getRouteIndex(vid)
-                info = act.lane_info(lane)
-                if info is None or info.internal or ri + 1 >= len(route):
-                    continue
-                c = obs.signals.link_char.get((lane, route[ri + 1]))
-                if c is None:
-                    continue
-                tls = api.vehicle.getNextTLS(vid)
-                assert tls, vid
-                assert tls[0][3] == frame.signal_chars[c]
-                assert tls[0][2] == pytest.approx(info.length - api.vehicle.getLanePosition(vid), abs=1e-6)
-                checked += 1
+            yield sim.api, obs, act, obs.read()
+
+
+def test_signal_at_lane_end_from_the_frame_agrees_with_sumos_next_tls(grid_cfg, tmp_path):
+    """The safety layer reads the signal at a lane's end from the frame's state strings instead of
+    asking getNextTLS per vehicle; over 300 steps of the grid, both give the same state and distance."""
+    checked = 0
+    for api, obs, act, frame in _frames(grid_cfg, tmp_path, 300):
+        for vid in frame.ids:
+            lane, route, ri = api.vehicle.getLaneID(vid), api.vehicle.getRoute(vid), api.vehicle.getRouteIndex(vid)
+            info = act.lane_info(lane)
+            if info is None or info.internal or ri + 1 >= len(route):
+                continue
+            c = obs.signals.link_char.get((lane, route[ri + 1]))
+            if c is None:
+                continue
+            tls = api.vehicle.getNextTLS(vid)
+            assert tls, vid
+            assert tls[0][3] == frame.signal_chars[c]
+            assert tls[0][2] == pytest.approx(info.length - api.vehicle.getLanePosition(vid), abs=1e-6)
+            checked += 1
     assert checked > 1000
 
 
@@ -217,38 +221,25 @@ def test_the_next_stop_line_past_an_unsignalled_lane_end_is_never_nearer_than_th
     reaches beyond any stop line that could slow the vehicle. Over 300 steps of a busy grid (signals
     inside, none at its rim), that bound (with the located route index) is never more than SUMO's
     distance to the next light."""
-    from bridge.actuate import Actuator
     from bridge.bench import BenchCase, build_scenario
     from bridge.loop import Loop
-    from bridge.network import load_map
-    from bridge.observe import Observer
-    from bridge.scenario import load_scenario
-    from bridge.session import SessionOptions, SumoSession
 
-    scenario = load_scenario(build_scenario(BenchCase(300, grid=6), cache=tmp_path))  # 300 vehicles at once
-    map_ = load_map(scenario.net_file, cache_dir=tmp_path)
     checked = {"junction": 0, "unsignalled": 0}
-    with SumoSession(SessionOptions(config=scenario.config, out_dir=None)) as sim:
-        api = sim.api
-        obs = Observer(api, map_, 11, 0.1)
-        act = Actuator(api)
-        for _ in range(300):
-            sim.step()
-            frame = obs.read()
-            ids = list(frame.ids)
-            loc = act.locate(ids, Loop._traci_errors())
-            for j, vid in enumerate(ids):
-                info, route, ri = loc.lanes[j], api.vehicle.getRoute(vid), int(loc.route_index[j])
-                if info is None or ri + 1 >= len(route):
-                    continue
-                if not info.internal and f"{info.edge}_{info.index}" in obs.signals.signalled_lanes:
-                    continue
-                tls = api.vehicle.getNextTLS(vid)
-                if not tls:
-                    continue
-                bound = loc.to_end[j] + act.edge_length(route[ri + 1])
-                assert bound <= tls[0][2] + 1e-9, (vid, info, route[ri + 1], bound, tls[0])
-                checked["junction" if info.internal else "unsignalled"] += 1
+    for api, obs, act, frame in _frames(build_scenario(BenchCase(300, grid=6), cache=tmp_path), tmp_path, 300):
+        ids = list(frame.ids)
+        loc = act.locate(ids, Loop._traci_errors())
+        for j, vid in enumerate(ids):
+            info, route, ri = loc.lanes[j], api.vehicle.getRoute(vid), int(loc.route_index[j])
+            if info is None or ri + 1 >= len(route):
+                continue
+            if not info.internal and f"{info.edge}_{info.index}" in obs.signals.signalled_lanes:
+                continue
+            tls = api.vehicle.getNextTLS(vid)
+            if not tls:
+                continue
+            bound = loc.to_end[j] + act.edge_length(route[ri + 1])
+            assert bound <= tls[0][2] + 1e-9, (vid, info, route[ri + 1], bound, tls[0])
+            checked["junction" if info.internal else "unsignalled"] += 1
     assert checked["junction"] > 1000 and checked["unsignalled"] > 100, checked
 
 
