@@ -228,8 +228,8 @@ class Actuator:
         """Length (m) of the edge's shortest lane."""
         length = self._edge_length.get(edge)
         if length is None:
-            lane = self.api.lane.getLength
-            length = self._edge_length[edge] = min(lane(f"{edge}_{i}") for i in range(int(self.api.edge.getLaneNumber(edge))))
+            lanes = range(int(self.api.edge.getLaneNumber(edge)))
+            length = self._edge_length[edge] = min(self.api.lane.getLength(f"{edge}_{i}") for i in lanes)
         return length
 
     def route(self, vid: str) -> tuple[str, ...]:
