@@ -135,7 +135,10 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
     binding = near & (to_lane_end - STOP_MARGIN_M <= binds)
     rows = np.flatnonzero(binding)  # [k]
     known = signal_at_end(rows, binds[rows] + STOP_MARGIN_M) if signal_at_end is not None else [""] * len(rows)
-    foes = [v.getJunctionFoes(ids[i], JUNCTION_LOOKAHEAD_M) for i in rows.tolist()]
+    # at a red stop line at its lane's end the vehicle stops before every conflict point of the junction
+    # (they lie beyond it): its foes are not asked
+    foes = [() if len(s) == 1 and s in "rRu" else v.getJunctionFoes(ids[i], JUNCTION_LOOKAHEAD_M)
+            for i, s in zip(rows.tolist(), known)]  # fmt: skip
     foe_speeds = iter(speed_of([foe[0] for of_one in foes for foe in of_one]).tolist())
     for i, state_at_end, of_one in zip(rows.tolist(), known, foes):
         vid = ids[i]

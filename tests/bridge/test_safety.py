@@ -243,6 +243,30 @@ def test_the_next_stop_line_past_an_unsignalled_lane_end_is_never_nearer_than_th
     assert checked["junction"] > 1000 and checked["unsignalled"] > 100, checked
 
 
+def test_every_junction_foe_of_a_vehicle_at_a_red_stop_line_lies_beyond_the_stop_line(tmp_path):
+    """`read_surroundings` leaves out SUMO's `getJunctionFoes` for a vehicle whose lane ends at a red
+    signal on its route: the red stop line binds first. Over 300 steps of a busy grid, every foe of
+    such a vehicle has its conflict point at or beyond the end of the vehicle's lane."""
+    from bridge.bench import BenchCase, build_scenario
+    from bridge.loop import Loop
+
+    checked = 0
+    for api, obs, act, frame in _frames(build_scenario(BenchCase(300, grid=6), cache=tmp_path), tmp_path, 300):
+        ids = list(frame.ids)
+        loc = act.locate(ids, Loop._traci_errors())
+        for j, vid in enumerate(ids):
+            info, route, ri = loc.lanes[j], api.vehicle.getRoute(vid), int(loc.route_index[j])
+            if info is None or info.internal or ri + 1 >= len(route):
+                continue
+            c = obs.signals.link_char.get((f"{info.edge}_{info.index}", route[ri + 1]))
+            if c is None or frame.signal_chars[c] not in "rRu":
+                continue
+            for foe in api.vehicle.getJunctionFoes(vid, safety.JUNCTION_LOOKAHEAD_M):
+                assert foe[1] >= loc.to_end[j] - 1e-9, (vid, info, foe)
+                checked += 1
+    assert checked > 1000, checked
+
+
 def test_the_short_leader_search_finds_every_binding_leader_or_leaves_it_to_sumos_junction_speed(tmp_path):
     """`read_surroundings` asks SUMO for a leader only as far as one could slow the vehicle (a shorter
     search is cheaper). Over 200 steps of a busy grid driven by the model, wherever SUMO's search over
