@@ -321,11 +321,10 @@ class Actuator:
             self._columns = tuple(np.concatenate([c, np.array(a, dtype=c.dtype)]) for c, a in zip(self._columns, added))
         return self._columns
 
-    def plan_lanes(self, vids: list[str], loc: Located, lateral: np.ndarray, lateral_ahead: np.ndarray,
-                   speed: np.ndarray) -> LanePlan:  # fmt: skip
+    def plan_lanes(self, loc: Located, lateral: np.ndarray, lateral_ahead: np.ndarray, speed: np.ndarray) -> LanePlan:
         """The lane decision for moves whose targets lie `lateral` [n] m left of each vehicle now, and
         whose plans lie `lateral_ahead` [n] m left a second later."""
-        n = len(vids)
+        n = len(loc.present)
         internal, on_lane, to_end = loc.internal, loc.on_lane, loc.to_end
         lane = loc.lane_index
         width, count = loc.width, loc.lane_count

@@ -46,6 +46,7 @@ JUNCTION_LOOKAHEAD_M = 60.0  # look for junction foes this far ahead
 YIELD_HORIZON_S = 6.0  # yield to a foe with right of way that reaches the conflict point within this
 FOE_MOVING_MPS = 1.0  # a foe slower than this is standing, not arriving
 LOOKAHEAD_S = 6.0  # junction look-ahead: this many seconds at the current speed (at least 30 m)
+RED = "rRu"  # SUMO's signal state characters that mean stop: red ('r', 'R') and red-yellow ('u')
 NO_SIGNAL_WITHIN = "-"  # `read_surroundings`' signal_at_end: no stop line on the route close enough to slow
 LEADER_SLACK_M = 1.0  # the leader search reaches this far beyond the longest gap that can still bind
 # every box is grown by this on each side in the overlap check: where SUMO places a vehicle after a
@@ -137,7 +138,7 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
     known = signal_at_end(rows, binds[rows] + STOP_MARGIN_M) if signal_at_end is not None else [""] * len(rows)
     # at a red stop line at its lane's end the vehicle stops before every conflict point of the junction
     # (they lie beyond it): its foes are not asked
-    foes = [() if len(s) == 1 and s in "rRu" else v.getJunctionFoes(ids[i], JUNCTION_LOOKAHEAD_M)
+    foes = [() if len(s) == 1 and s in RED else v.getJunctionFoes(ids[i], JUNCTION_LOOKAHEAD_M)
             for i, s in zip(rows.tolist(), known)]  # fmt: skip
     foe_speeds = iter(speed_of([foe[0] for of_one in foes for foe in of_one]).tolist())
     for i, state_at_end, of_one in zip(rows.tolist(), known, foes):
@@ -154,7 +155,7 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
         tls = [(None, None, to_lane_end[i], state_at_end)] if state_at_end else v.getNextTLS(vid)
         if tls:
             _tls, _link, dist, state = tls[0]
-            if state in "rRu" or (state in "yY" and speed[i] ** 2 / (2.0 * decel[i]) < dist - STOP_MARGIN_M):
+            if state in RED or (state in "yY" and speed[i] ** 2 / (2.0 * decel[i]) < dist - STOP_MARGIN_M):
                 stop[i] = min(stop[i], dist - STOP_MARGIN_M)
     return Surroundings(gap, lspeed, stop, sumo_speed)
 

@@ -259,7 +259,7 @@ def test_every_junction_foe_of_a_vehicle_at_a_red_stop_line_lies_beyond_the_stop
             if info is None or info.internal or ri + 1 >= len(route):
                 continue
             c = obs.signals.link_char.get((f"{info.edge}_{info.index}", route[ri + 1]))
-            if c is None or frame.signal_chars[c] not in "rRu":
+            if c is None or frame.signal_chars[c] not in safety.RED:
                 continue
             for foe in api.vehicle.getJunctionFoes(vid, safety.JUNCTION_LOOKAHEAD_M):
                 assert foe[1] >= loc.to_end[j] - 1e-9, (vid, info, foe)
