@@ -65,6 +65,7 @@ class Located:
     Attributes:
         present: the vehicle is still in the simulation (False: removed since the read).
         lanes: each vehicle's LaneInfo (None where absent or not on a lane).
+        lane_row: i64, each vehicle's lane as its row of `Actuator.lane_columns()` (0: absent or off lane).
         pos: m, position on the lane (front bumper).
         lat: m, lateral offset from the lane's centre line, left positive.
         route_index: index of the current edge in the route.
@@ -81,6 +82,7 @@ class Located:
 
     present: np.ndarray
     lanes: list[LaneInfo | None]
+    lane_row: np.ndarray
     pos: np.ndarray
     lat: np.ndarray
     route_index: np.ndarray
@@ -99,8 +101,8 @@ class Located:
         index `columns`, the per-lane arrays of `Actuator.lane_columns()`."""
         on_lane, internal, lane_index, length, width, count = (c[rows] for c in columns)
         to_end = np.where(length > 0.0, length - pos, 0.0)
-        return Located(present, lanes, pos, lat, route_index, route_len, lane_index, on_lane, internal, to_end,
-                       width, count, next_lanes)  # fmt: skip
+        return Located(present, lanes, rows, pos, lat, route_index, route_len, lane_index, on_lane, internal,
+                       to_end, width, count, next_lanes)  # fmt: skip
 
     def subset(self, idx: np.ndarray) -> Located:
         """The rows `idx` [m] (positions into these arrays; all of them in order: this one itself)."""
@@ -257,11 +259,7 @@ class Actuator:
                     pos[j], lat[j], ri[j] = v.getLanePosition(vid), v.getLateralLanePosition(vid), v.getRouteIndex(vid)
                 except errors:
                     present[j] = False
-        row_of = self._lane_row
-        if not row_of.keys() >= set(lane_ids):  # (a set operation first: most steps meet no new lane)
-            for lane in dict.fromkeys(lane for lane in lane_ids if lane not in row_of):  # first met, in order
-                self._add_row(lane)
-        rows = np.fromiter(map(row_of.__getitem__, lane_ids), np.int64, n)
+        rows = self.lane_rows(lane_ids)
         rows[~present] = 0
         columns = self.lane_columns()
         edge = self._row_edge[rows]  # [n] edge ids
@@ -299,6 +297,14 @@ class Actuator:
             info, route = self._row_info[row], self._routes.get(vid, ())
             ok = self.lanes_to(info.edge, route[i + 1]) if info and not info.internal and i + 1 < len(route) else ()
             self._next_lanes[vid] = sum(1 << lane for lane in ok)
+
+    def lane_rows(self, lane_ids: list[str]) -> np.ndarray:
+        """Each lane's row [n] of lane_columns() (0: "", not on a lane); lanes met for the first time are read."""
+        row_of = self._lane_row
+        if not row_of.keys() >= set(lane_ids):  # (a set operation first: most steps meet no new lane)
+            for lane in dict.fromkeys(lane for lane in lane_ids if lane not in row_of):  # first met, in order
+                self._add_row(lane)
+        return np.fromiter(map(row_of.__getitem__, lane_ids), np.int64, len(lane_ids))
 
     def lane_columns(self) -> tuple[np.ndarray, ...]:
         """Per-lane arrays [rows] of every lane met so far (row 0: not on a lane): on a lane, internal,

@@ -440,10 +440,34 @@ class Loop:
                     loc.to_end[on], top, table.tau[slot],
                     lambda r, within: self._signals_at_end(act, frame, [ids[i] for i in r.tolist()], loc, on[r], within),
                     min_gap=table.min_gap[slot], longest=float(table.length[frame.slot].max()),
+                    free_ahead=self._free_ahead(act, frame, rows, loc, on, errors),
                 )  # fmt: skip
                 env.leader_gap[on], env.leader_speed[on] = got.leader_gap, got.leader_speed
                 env.stop_dist[on], env.sumo_speed[on] = got.stop_dist, got.sumo_speed
         return _Survey(vids, pos_of, loc, env)
+
+    def _free_ahead(self, act: Actuator, frame, rows: np.ndarray, loc, on: np.ndarray,
+                    errors) -> np.ndarray | None:  # fmt: skip
+        """`safety.free_ahead` [m'] of the vehicles at positions `on` [m'] of the surveyed frame `rows`,
+        from every vehicle's lane and position: the others' are read here when they are no more than
+        the surveyed ones (each read costs about what a leader search it saves does). None where
+        that is not known: more others, one gone, or vehicles that can stand beside each other on a
+        lane (sublanes), whose leaders are not simply the next ones along it."""
+        others = np.ones(frame.num_vehicles, dtype=bool)
+        others[rows] = False
+        o = np.flatnonzero(others)
+        if act.lateral or len(o) > len(rows):
+            return None
+        lane, pos = np.zeros(frame.num_vehicles, dtype=np.int64), np.zeros(frame.num_vehicles)
+        lane[rows], pos[rows] = loc.lane_row, loc.pos
+        if len(o):
+            ids = _pick(frame.ids, o.tolist())
+            try:
+                lane[o] = act.lane_rows(list(map(act.vehicle.getLaneID, ids)))
+                pos[o] = np.fromiter(map(act.vehicle.getLanePosition, ids), np.float64, len(ids))
+            except errors:
+                return None
+        return safety.free_ahead(lane, pos, self.table.length[frame.slot])[rows[on]]
 
     def _write(self, act, frame, plan, plan_row, age, learned_now, taken, finished,
                survey: _Survey) -> tuple[list[str], np.ndarray]:  # fmt: skip

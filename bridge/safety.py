@@ -88,7 +88,7 @@ class Surroundings:
 def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.ndarray], speed: np.ndarray,
                       decel: np.ndarray, to_lane_end: np.ndarray, top_speed: np.ndarray, tau: np.ndarray,
                       signal_at_end: Callable[[np.ndarray, np.ndarray], list[str]] | None = None, *,
-                      min_gap: np.ndarray, longest: float) -> Surroundings:  # fmt: skip
+                      min_gap: np.ndarray, longest: float, free_ahead: np.ndarray | None = None) -> Surroundings:  # fmt: skip
     """One getLeader per vehicle, looking as far as a leader could slow it; SUMO's junction speed for
     those near the end of their lane; the junction's foes and signal for those that could reach its
     stop line too fast to stop. `v` is SUMO's vehicle domain (`api.vehicle`, or the
@@ -104,6 +104,12 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
     one's lane on its route, known from the frame ("" where there is none: SUMO's `getNextTLS` is
     asked, ~9 us a call). `min_gap` [n] (m): the vehicle types' minGap (SUMO's leader gaps exclude it,
     its look-ahead does not); `longest` (m): the longest vehicle in the simulation.
+
+    `free_ahead` [n] (m, `free_ahead` below; None: not known, every vehicle asks SUMO): SUMO's leader
+    search returns the next vehicle on the lane whenever there is one, however far, and searches past
+    the lane's end only when there is none. So a vehicle whose every lane-mate ahead is too far to
+    bind, or that has none and is too far from its lane's end for anything past it to bind, is not
+    asked: whatever SUMO would report cannot slow it.
     """
     n = len(ids)
     gap = np.full(n, np.inf)
@@ -118,15 +124,20 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
     # a leader whose front has left the lane while its back is still on it is found only by a search
     # past the lane's end (measured: missed otherwise); on a junction (to_lane_end 0) as far as before
     past_end = to_lane_end - longest < look
+    if free_ahead is None:
+        ask = np.arange(n)  # [k] the vehicles whose leader SUMO is asked for
+    else:  # (a lane-mate's gap is at least `free_ahead` - min_gap; binding ones are below look - min_gap)
+        clear = np.where(np.isinf(free_ahead), ~past_end, free_ahead > look)
+        ask = np.flatnonzero(~((to_lane_end > 0.0) & clear))
     look = np.where(to_lane_end > 0.0, np.where(past_end, np.maximum(look, to_lane_end + LEADER_SLACK_M), look), reach)
-    found = list(map(v.getLeader, ids, look.tolist()))  # (leader id, gap), or ("", -1) / None: no leader
-    if n:
+    found = list(map(v.getLeader, _pick(ids, ask), look[ask].tolist()))  # (leader id, gap), or ("", -1) / None
+    if len(found):
         if None in found:  # libsumo's wrapper and TraCI say None where the compiled call says ("", -1)
             found = [f or ("", -1.0) for f in found]
         leader, leader_gap = zip(*found)
-        hit = np.fromiter(map(bool, leader), bool, n)  # [n] a leader in range
-        gap[hit] = np.asarray(leader_gap, dtype=np.float64)[hit]
-        lspeed[hit] = speed_of(_pick(leader, np.flatnonzero(hit)))
+        hit = np.fromiter(map(bool, leader), bool, len(found))  # [k] a leader in range
+        gap[ask[hit]] = np.asarray(leader_gap, dtype=np.float64)[hit]
+        lspeed[ask[hit]] = speed_of(_pick(leader, np.flatnonzero(hit)))
     near = to_lane_end <= np.maximum(reach, JUNCTION_LOOKAHEAD_M)  # [n] near a junction
     # near a junction, also SUMO's own driver's speed for this vehicle (right of way, foes, links)
     sumo_speed[near] = np.fromiter(map(v.getSpeedWithoutTraCI, _pick(ids, np.flatnonzero(near))), np.float64,
@@ -158,6 +169,37 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
             if state in RED or (state in "yY" and speed[i] ** 2 / (2.0 * decel[i]) < dist - STOP_MARGIN_M):
                 stop[i] = min(stop[i], dist - STOP_MARGIN_M)
     return Surroundings(gap, lspeed, stop, sumo_speed)
+
+
+def free_ahead(lane: np.ndarray, pos: np.ndarray, length: np.ndarray) -> np.ndarray:
+    """For vehicles on lanes `lane` [N] (ids, 0: on none) at `pos` [N] (m, front bumper on the lane), with
+    lengths `length` [N] (m): the distance [N] (m) from each front to the nearest back of any other
+    vehicle on its lane at the same position or ahead (inf: none; -inf for vehicles level with another,
+    whose order on the lane is SUMO's to decide, and off lanes). Vectorised: one sort by lane and
+    position and a running minimum from each lane's far end."""
+    n = len(lane)
+    out = np.full(n, -np.inf)
+    if n == 0:
+        return out
+    order = np.lexsort((pos, lane))  # [N] by lane, then position
+    ln, ps = lane[order], pos[order]
+    back = ps - length[order]
+    # running minimum of the backs from each lane's far end: offsetting each lane's backs by its id times
+    # a span wider than all of them keeps one lane's minimum from reaching into the next
+    span = 2.0 * float(np.abs(back).max()) + 1.0
+    key = back + ln * span
+    suffix = np.minimum.accumulate(key[::-1])[::-1] - ln * span  # [N] the nearest back from here on
+    nearest = np.full(n, np.inf)
+    same_next = ln[1:] == ln[:-1]
+    nearest[:-1] = np.where(same_next, suffix[1:], np.inf)
+    gap = nearest - ps
+    level = np.zeros(n, dtype=bool)
+    tie = same_next & (ps[1:] == ps[:-1])
+    level[1:] |= tie
+    level[:-1] |= tie
+    gap[level | (ln == 0)] = -np.inf
+    out[order] = gap
+    return out
 
 
 def _pick(seq: Sequence, rows: np.ndarray) -> list:

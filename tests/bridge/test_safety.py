@@ -319,3 +319,57 @@ def test_the_short_leader_search_finds_every_binding_leader_or_leaves_it_to_sumo
                     progress=False, monitor=False, threads=1)  # fmt: skip
     Loop(cfg, tap=check).run()
     assert seen["binding"] > 1000 and seen["beyond_lane"] > 10 and seen["same"] > 0.95 * seen["binding"], seen
+
+
+def test_free_ahead_is_the_gap_to_the_nearest_back_ahead_on_the_same_lane_only():
+    lane = np.array([2, 1, 2, 2, 1, 0, 3, 3])
+    pos = np.array([10.0, 5.0, 30.0, 50.0, 40.0, 7.0, 12.0, 12.0])
+    length = np.array([5.0, 5.0, 5.0, 30.0, 5.0, 5.0, 5.0, 5.0])
+    free = safety.free_ahead(lane, pos, length)
+    # lane 2: the long vehicle at 50 m reaches back to 20 m, over the one at 30 m: both behind it count it
+    assert free[:5].tolist() == [10.0, 30.0, -10.0, np.inf, np.inf]
+    assert free[5] == -np.inf  # off lane
+    assert free[6:].tolist() == [-np.inf, -np.inf]  # level with each other: SUMO's order decides
+
+
+def test_a_leader_search_left_out_for_lane_mates_out_of_reach_never_misses_a_leader_that_binds(tmp_path):
+    """`read_surroundings` does not ask SUMO for the leader of a vehicle whose lane-mates ahead are all
+    too far to bind, or that has none and is far from its lane's end. Over 200 steps of a busy grid
+    driven by the model, with the safety layer, the leaders it reads that way bind exactly where those
+    of a search for every vehicle do, at the same gap and speed; most searches are left out."""
+    from bridge.actuate import Actuator
+    from bridge.bench import BenchCase, build_scenario
+    from bridge.config import RunConfig
+    from bridge.loop import Loop
+
+    scenario = build_scenario(BenchCase(300, grid=6), cache=tmp_path)  # 300 vehicles inserted at once
+    seen = {"vehicles": 0, "binding": 0, "left_out": 0}
+
+    def check(k, obs, frame, learned):
+        api, t, slot, ids = obs.api, obs.table, frame.slot, list(frame.ids)
+        if not ids:
+            return np.zeros(0, dtype=bool)
+        loc = Actuator(api, lateral=False).locate(ids, Loop._traci_errors())
+        on = np.flatnonzero(loc.on_lane)
+        ids, slot = [ids[i] for i in on.tolist()], slot[on]
+        speed = frame.speed[on]
+        top = np.minimum(t.max_speed[slot], speed + t.accel[slot] * 0.1)
+        free = safety.free_ahead(loc.lane_row, loc.pos, t.length[frame.slot])[on]
+        args = (api.vehicle, ids, frame.speed_of, speed, t.decel[slot], loc.to_end[on], top, t.tau[slot])
+        kw = dict(min_gap=t.min_gap[slot], longest=float(t.length[frame.slot].max()))
+        every = safety.read_surroundings(*args, **kw)
+        short = safety.read_surroundings(*args, **kw, free_ahead=free)
+        bind = safety.stopping_gap(top + safety.TOLERANCE_MPS, t.decel[slot], t.tau[slot])
+        binding = every.leader_gap <= bind
+        np.testing.assert_array_equal(short.leader_gap <= bind, binding)
+        np.testing.assert_array_equal(short.leader_gap[binding], every.leader_gap[binding])
+        np.testing.assert_array_equal(short.leader_speed[binding], every.leader_speed[binding])
+        seen["vehicles"] += len(ids)
+        seen["binding"] += int(binding.sum())
+        seen["left_out"] += int((np.isinf(short.leader_gap) & np.isfinite(every.leader_gap)).sum())
+        return np.zeros(frame.num_vehicles, dtype=bool)
+
+    cfg = RunConfig(scenario=str(scenario), steps=200, replan_every=5, out=str(tmp_path / "run"), fcd=False,
+                    progress=False, monitor=False, threads=1)  # fmt: skip
+    Loop(cfg, tap=check).run()
+    assert seen["binding"] > 1000 and seen["left_out"] > 1000, seen
