@@ -3,10 +3,11 @@
 Scenarios are built with SUMO's own tools (netgenerate, randomTrips.py), seeded, and cached:
 a signalised grid with about 100, 500 and 2,000 vehicles inserted at once at random positions, so
 the count holds steady while the bench measures. For each case the bench runs the native SUMO
-step alone, then the learned loop (read, tensorize, infer, write, sumo), then native again, and
-reports medians and spreads in milliseconds per step (`native_ms` pools both native runs;
-`native_before_ms` and `native_after_ms` show how far the host drifted). The JSON keys are stable
-from commit to commit:
+step alone and the learned loop (read, tensorize, infer, write, sumo) in turns, `rounds` learned
+runs between `rounds + 1` native ones, and reports medians and spreads in milliseconds per step
+over the pooled steps of each side (`native_before_ms` and `native_after_ms`, the first and last
+native runs, show how far the host drifted; turns spread the drift of a shared host over both
+sides). The JSON keys are stable from commit to commit:
 
 {"machine", "torch_threads", "host_probe_ms": {"start", "end"}, "model": {...}, "cases": [{"vehicles",
  "lanes", "replan_every", "native_ms", "learned_ms": {"read", "tensorize", "infer", "write", "sumo",
@@ -104,23 +105,30 @@ def native_times(cfg: Path, warmup: int, steps: int) -> tuple[np.ndarray, int, i
     return np.asarray(times) * 1e3, int(np.mean(counts)), int(lanes)
 
 
-def learned_ms(cfg: Path, policy, replan_every: int, warmup: int, steps: int, seed: int = 0,
-               safety: bool = True) -> dict:  # fmt: skip
-    """Per-phase medians (ms per step) of the learned loop, measured after `warmup` steps."""
+def learned_steps(cfg: Path, policy, replan_every: int, warmup: int, steps: int, seed: int = 0,
+                  safety: bool = True) -> tuple[np.ndarray, int]:  # fmt: skip
+    """The learned loop's phase times [steps, phases + 1] (ms; last column the step's total) after
+    `warmup` steps, and its learned vehicle-steps."""
     from bridge.config import RunConfig
-    from bridge.loop import PHASES, Loop
+    from bridge.loop import Loop
 
     run_cfg = RunConfig(scenario=str(cfg), policy=policy.name, learned="all", steps=warmup + steps,
                         replan_every=replan_every, out=str(cfg.parent / "out"), fcd=False, progress=False,
                         seed=seed, monitor=False, safety=safety)  # fmt: skip
     loop = Loop(run_cfg, policy=policy)
     loop.run()
-    ring = loop.stats.ring[warmup : warmup + steps] * 1e3  # [steps, phases + 1]
+    return loop.stats.ring[warmup : warmup + steps] * 1e3, loop.stats.learned_vehicle_steps
+
+
+def _summary(ring: np.ndarray, learned_vehicle_steps: int) -> dict:
+    """Medians and interquartile ranges per phase of `ring` [steps, phases + 1] (ms)."""
+    from bridge.loop import PHASES
+
     med = np.median(ring, axis=0)
     iqr = np.percentile(ring, 75, axis=0) - np.percentile(ring, 25, axis=0)
     names = (*PHASES, "total")
     return {"median": dict(zip(names, np.round(med, 3).tolist())), "iqr": dict(zip(names, np.round(iqr, 3).tolist())),
-            "learned_vehicle_steps": loop.stats.learned_vehicle_steps}  # fmt: skip
+            "learned_vehicle_steps": learned_vehicle_steps}  # fmt: skip
 
 
 def _model_and_policy(checkpoint: str | None):
@@ -215,12 +223,16 @@ def bench_world_vs_agent(model, agents: int, repeats: int) -> dict:
 
 
 def run_bench(quick: bool = False, checkpoint: str | None = None, threads: int | None = None,
-              cases: list[BenchCase] | None = None) -> dict:  # fmt: skip
+              cases: list[BenchCase] | None = None, rounds: int | None = None) -> dict:  # fmt: skip
+    """Every case's native and learned figures, `generate` alone and the world- against agent-centric
+    comparison. `rounds`: learned runs per case, each between two native ones (default 3; 1 with
+    `quick`)."""
     if threads:
         torch.set_num_threads(threads)
     policy, ck = _model_and_policy(checkpoint)
     model = policy.model
     warmup, steps = (10, 20) if quick else (30, 100)
+    rounds = rounds or (1 if quick else 3)
     if cases is None:
         sizes = (100, 500) if quick else (100, 500, 2000)
         cases = [BenchCase(v) for v in sizes] + [BenchCase(500, replan_every=5)]
@@ -230,18 +242,24 @@ def run_bench(quick: bool = False, checkpoint: str | None = None, threads: int |
     result = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
               "torch_threads": torch.get_num_threads(), "quick": quick,
               "host_probe_ms": {"start": host_probe_ms()},  # {"cpu", "memory"} each
+              "rounds": rounds,
               "model": {"checkpoint": ck, "preset_params": model.num_parameters(),
                         "sampling_steps": int(model.cfg.sampling_steps)},
               "cases": []}  # fmt: skip
     for case in cases:
         cfg = build_scenario(case)
         probe = host_probe_ms()
-        # native runs before and after the learned one, pooled: a host whose speed drifts during the
-        # case moves both sides of the overhead ratio alike
-        before, count, lanes = native_times(cfg, warmup, steps)
-        lm = learned_ms(cfg, policy, case.replan_every, warmup, steps, safety=case.safety)
-        after, _, _ = native_times(cfg, warmup, steps)
-        q = np.percentile(np.concatenate([before, after]), [25, 50, 75])
+        # native and learned runs in turns, each side pooled: a host whose speed drifts during the case
+        # moves both sides of the overhead ratio alike
+        native, count, lanes = native_times(cfg, warmup, steps)
+        natives, rings, vehicle_steps = [native], [], 0
+        for _ in range(rounds):
+            ring, vehicle_steps = learned_steps(cfg, policy, case.replan_every, warmup, steps, safety=case.safety)
+            rings.append(ring)
+            natives.append(native_times(cfg, warmup, steps)[0])
+        lm = _summary(np.concatenate(rings), vehicle_steps)
+        before, after = natives[0], natives[-1]
+        q = np.percentile(np.concatenate(natives), [25, 50, 75])
         nat, nat_iqr = float(q[1]), float(q[2] - q[0])
         total = lm["median"]["total"]
         overhead = lm["median"]["read"] + lm["median"]["tensorize"] + lm["median"]["write"]
@@ -309,12 +327,13 @@ def register(sub) -> None:
     p.add_argument("--quick", action="store_true", help="small cases, under a minute")
     p.add_argument("--checkpoint", help="model checkpoint (default: the bundled one)")
     p.add_argument("--threads", type=int, help="torch threads")
+    p.add_argument("--rounds", type=int, help="learned runs per case, in turns with native ones (default 3; quick 1)")
     p.add_argument("--out", help="also write the JSON here (and a plot beside it, .png)")
     p.set_defaults(func=_cmd)
 
 
 def _cmd(args) -> int:
-    result = run_bench(args.quick, args.checkpoint, args.threads)
+    result = run_bench(args.quick, args.checkpoint, args.threads, rounds=args.rounds)
     text = json.dumps(result, indent=2)
     if args.out:
         out = Path(args.out)
