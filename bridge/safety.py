@@ -352,7 +352,10 @@ def keep_clear(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, size: np
     move[:n] = np.linalg.norm(target - xy_now, axis=1)
     half_diag = 0.5 * np.hypot(grown_all[:, 0], grown_all[:, 1])  # [n + m] m, radius of the grown box
     reach = 2.0 * float(half_diag.max() + move.max())
-    pairs = cKDTree(xy0).query_pairs(reach, output_type="ndarray").reshape(-1, 2)
+    # (an unbalanced, uncompacted tree: built faster, the same pairs; measured on the 500-vehicle
+    # bench grid, build and query 0.8x the default's)
+    tree = cKDTree(xy0, balanced_tree=False, compact_nodes=False)
+    pairs = tree.query_pairs(reach, output_type="ndarray").reshape(-1, 2)
     i, j = pairs[:, 0], pairs[:, 1]  # i < j: i is a moved vehicle whenever j is
     # ... and of those, the pairs whose circles round the grown boxes can meet somewhere on the moves
     # (the others can neither be close now nor come close: a shortcut, not a change of the result)
