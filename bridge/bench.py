@@ -222,23 +222,27 @@ def bench_world_vs_agent(model, agents: int, repeats: int) -> dict:
     return {"agents": agents, "world_ms": round(world, 3), "agent_ms": round(agent, 3), "speedup": round(agent / world, 2)}
 
 
+def default_cases(quick: bool = False) -> list[BenchCase]:
+    """The bench's cases: 100, 500 and 2,000 vehicles (not with `quick`), 500 replanning every 5 steps,
+    500 on a grid with about 10x the lanes (not with `quick`) and 500 without the safety layer."""
+    cases = [BenchCase(v) for v in ((100, 500) if quick else (100, 500, 2000))] + [BenchCase(500, replan_every=5)]
+    if not quick:
+        cases.append(BenchCase(500, grid=32))  # about 10x the lanes, same vehicles
+    return [*cases, BenchCase(500, safety=False)]  # what the safety layer's queries cost
+
+
 def run_bench(quick: bool = False, checkpoint: str | None = None, threads: int | None = None,
               cases: list[BenchCase] | None = None, rounds: int | None = None) -> dict:  # fmt: skip
-    """Every case's native and learned figures, `generate` alone and the world- against agent-centric
-    comparison. `rounds`: learned runs per case, each between two native ones (default 3; 1 with
-    `quick`)."""
+    """Every case's native and learned figures (`cases`, default `default_cases(quick)`), `generate`
+    alone and the world- against agent-centric comparison. `rounds`: learned runs per case, each
+    between two native ones (default 3; 1 with `quick`)."""
     if threads:
         torch.set_num_threads(threads)
     policy, ck = _model_and_policy(checkpoint)
     model = policy.model
     warmup, steps = (10, 20) if quick else (30, 100)
     rounds = rounds or (1 if quick else 3)
-    if cases is None:
-        sizes = (100, 500) if quick else (100, 500, 2000)
-        cases = [BenchCase(v) for v in sizes] + [BenchCase(500, replan_every=5)]
-        if not quick:
-            cases.append(BenchCase(500, grid=32))  # about 10x the lanes, same vehicles
-        cases.append(BenchCase(500, safety=False))  # what the safety layer's queries cost
+    cases = default_cases(quick) if cases is None else cases
     result = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
               "torch_threads": torch.get_num_threads(), "quick": quick,
               "host_probe_ms": {"start": host_probe_ms()},  # {"cpu", "memory"} each
@@ -328,12 +332,21 @@ def register(sub) -> None:
     p.add_argument("--checkpoint", help="model checkpoint (default: the bundled one)")
     p.add_argument("--threads", type=int, help="torch threads")
     p.add_argument("--rounds", type=int, help="learned runs per case, in turns with native ones (default 3; quick 1)")
+    p.add_argument("--vehicles", type=int, action="append",
+                   help="only the cases of this many vehicles (repeat for several)")
     p.add_argument("--out", help="also write the JSON here (and a plot beside it, .png)")
     p.set_defaults(func=_cmd)
 
 
 def _cmd(args) -> int:
-    result = run_bench(args.quick, args.checkpoint, args.threads, rounds=args.rounds)
+    cases = default_cases(args.quick)
+    if args.vehicles:
+        cases = [c for c in cases if c.vehicles in args.vehicles]
+        if not cases:
+            sizes = ", ".join(str(v) for v in sorted({c.vehicles for c in default_cases(args.quick)}))
+            sys.stderr.write(f"bench: --vehicles {args.vehicles[0]}: no such case (cases of {sizes} vehicles)\n")
+            return 2
+    result = run_bench(args.quick, args.checkpoint, args.threads, cases=cases, rounds=args.rounds)
     text = json.dumps(result, indent=2)
     if args.out:
         out = Path(args.out)

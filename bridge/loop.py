@@ -336,7 +336,7 @@ class Loop:
             # (the history keeps speeds in f32: hence the tolerance, far below any type's decel limits)
             decel = (table.previous_speed(frame.slot) - speeds.astype(np.float32)) / self.dt
             lim = table.emergency_decel[frame.slot]
-            st.emergency_brakes += int(np.sum(np.nan_to_num(decel, nan=0.0) >= lim - 1e-3))
+            st.emergency_brakes += int(np.count_nonzero(decel >= lim - 1e-3))  # (NaN, not seen before: False)
             st.speed_sum += float(speeds.sum())
             st.vehicle_steps += len(ids)
             st.vehicle_m += float(speeds.sum()) * self.dt

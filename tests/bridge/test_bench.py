@@ -17,7 +17,8 @@ def test_the_bench_reports_every_phase_under_its_stable_keys_and_plots_them(tmp_
     (case,) = result["cases"]
     assert STABLE_CASE_KEYS <= case.keys() and set(case["learned_ms"]) == PHASES
     assert case["vehicles"] > 20 and case["native_ms"] > 0 and case["learned_ms"]["infer"] > 0
-    # native is run before and after the learned loop and pooled
+    # native is run before and after the learned loop (one round with --quick) and pooled
+    assert result["rounds"] == 1
     lo, hi = sorted([case["native_before_ms"], case["native_after_ms"]])
     assert lo > 0 and lo - 1e-3 <= case["native_ms"] <= hi + 1e-3
     assert case["learned_ms"]["total"] >= case["learned_ms"]["infer"]
@@ -28,3 +29,8 @@ def test_the_bench_reports_every_phase_under_its_stable_keys_and_plots_them(tmp_
     # the host's state beside the figures: fixed work timed at the start, before each case and at the end
     for probe in (result["host_probe_ms"]["start"], case["host_probe_ms"], result["host_probe_ms"]["end"]):
         assert set(probe) == {"cpu", "memory"} and min(probe.values()) > 0
+
+
+def test_a_vehicle_count_no_case_has_is_refused_with_the_counts_there_are(capsys):
+    assert bench.main(["--vehicles", "7"]) == 2
+    assert "--vehicles 7: no such case (cases of 100, 500, 2000 vehicles)" in capsys.readouterr().err
