@@ -41,6 +41,7 @@ from bridge.monitor import ClosedLoopMonitor
 from bridge.network import load_map
 from bridge.observe import Observer
 from bridge.policies import Plan, Policy, make_policy
+from bridge.safety import pick
 from bridge.scenario import load_scenario
 from bridge.select import LearnedSelector
 from bridge.session import SessionOptions, SumoSession
@@ -55,15 +56,7 @@ LOOKAHEAD_STEPS = round(AHEAD_S / STEP_S)  # plan steps ahead that show a lane c
 
 def _where(ids: list[str], mask: np.ndarray) -> list[str]:
     """The ids [n] where `mask` [n] is set."""
-    return _pick(ids, np.flatnonzero(mask)) if mask.any() else []
-
-
-def _pick(ids, rows: np.ndarray) -> list[str]:
-    """The ids at `rows` [k] (positions into `ids`), a new list: a plain copy where `rows` is every
-    position in order (with every vehicle learned, most picks are)."""
-    if len(rows) == len(ids) and np.array_equal(rows, np.arange(len(ids))):
-        return list(ids)
-    return list(map(ids.__getitem__, rows.tolist()))
+    return pick(ids, np.flatnonzero(mask)) if mask.any() else []
 
 
 def _plan_rows(plan_of: dict[str, int], ids) -> np.ndarray:
@@ -361,7 +354,7 @@ class Loop:
                     moving = learned_now  # [A]
                 else:
                     if plan_of is None:  # (not built at the replan: replanning every step never needs it)
-                        plan_of = dict(zip(_pick(plan_ids, plan.rows), range(len(plan.rows))))
+                        plan_of = dict(zip(pick(plan_ids, plan.rows), range(len(plan.rows))))
                     plan_row = _plan_rows(plan_of, ids)  # [A] (the plan stays the same until a replan)
                     moving = learned_now & (plan_row >= 0)
                 survey = self._survey(act, api, frame, np.flatnonzero(moving), taken)
@@ -418,7 +411,7 @@ class Loop:
     def _survey(self, act: Actuator, api, frame, rows: np.ndarray, taken: set) -> _Survey:
         """Take the vehicles at frame `rows` [m], locate them and, with the safety layer, read what lies
         ahead of them (see `_Survey`)."""
-        vids = _pick(frame.ids, rows)
+        vids = pick(frame.ids, rows)
         errors = self._traci_errors()
         if not taken.issuperset(vids):
             for vid in [v for v in vids if v not in taken]:
@@ -436,7 +429,7 @@ class Loop:
             on = np.flatnonzero(loc.present & loc.on_lane)  # [m'] positions in rows
             if len(on):
                 table, fr = self.table, rows[on]
-                slot, ids, speed_now = frame.slot[fr], _pick(vids, on), frame.speed[fr]
+                slot, ids, speed_now = frame.slot[fr], pick(vids, on), frame.speed[fr]
                 top = np.minimum(table.max_speed[slot], speed_now + table.accel[slot] * self.dt)  # [m'] m/s
                 got = safety.read_surroundings(
                     act.vehicle, ids, frame.speed_of, speed_now, table.decel[slot],
@@ -464,7 +457,7 @@ class Loop:
         lane, pos = np.zeros(frame.num_vehicles, dtype=np.int64), np.zeros(frame.num_vehicles)
         lane[rows], pos[rows] = loc.lane_row, loc.pos
         if len(o):
-            ids = _pick(frame.ids, o)
+            ids = pick(frame.ids, o)
             try:
                 lane[o] = act.lane_rows(list(map(act.vehicle.getLaneID, ids)))
                 pos[o] = np.fromiter(map(act.vehicle.getLanePosition, ids), np.float64, len(ids))
@@ -493,7 +486,7 @@ class Loop:
         pos = survey.pos_of[fr]  # [n] positions in the survey (every vehicle with a plan was surveyed)
         if len(pos) and pos.min() < 0:  # a -1 would silently index the survey's last vehicle
             raise RuntimeError("bridge: a vehicle to be moved was not surveyed")
-        vids = _pick(survey.vids, pos)
+        vids = pick(survey.vids, pos)
         errors = self._traci_errors()
         loc = survey.loc.subset(pos)
         gone = ~loc.present  # removed between read and write (a TraCI client, a teleport)
@@ -533,7 +526,7 @@ class Loop:
         if not len(sel):
             return nothing
         fr, pr, target, yaw, xy = fr[sel], pr[sel], target[sel], yaw[sel], xy[sel]
-        ids = _pick(vids, sel)
+        ids = pick(vids, sel)
         speed = plan.speed[pr, age].astype(np.float64)  # [n]
         # The box is turned by the vehicle's current heading, not the plan's: the plan's heading of a
         # (nearly) standing vehicle is the direction of a millimetre of noise, and turning the box by it
@@ -572,7 +565,7 @@ class Loop:
         advance = np.maximum(((target - xy) * np.stack([np.cos(yaw), np.sin(yaw)], -1)).sum(1), 0.0) / self.dt
         along_sel = along[sel]
         rows = np.flatnonzero(along_sel)
-        failed = act.advance_all(_pick(ids, rows), advance[along_sel], errors)
+        failed = act.advance_all(pick(ids, rows), advance[along_sel], errors)
         failed = rows[failed].tolist()
         xy_moves = np.flatnonzero(~along_sel)  # [n_xy] the moves written with moveToXY
         front = centre_to_front(target[xy_moves], yaw[xy_moves], table.length[slot[xy_moves]]).tolist()  # [n_xy, 2]
@@ -630,7 +623,7 @@ class Loop:
     def _hand_back_rows(self, act: Actuator, taken: set, frame, rows, cause: str) -> None:
         """Hand the vehicles at frame `rows` back to SUMO for this step and log why."""
         rows = np.asarray(rows, dtype=np.int64)
-        vids = _pick(frame.ids, rows)
+        vids = pick(frame.ids, rows)
         self.events.add("handback", cause, frame.time_s, vids, frame.xy[rows])
         for vid in vids:
             self._hand_back(act, taken, vid)

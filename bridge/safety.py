@@ -130,17 +130,17 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
         clear = np.where(np.isinf(free_ahead), ~past_end, free_ahead > look)
         ask = np.flatnonzero(~((to_lane_end > 0.0) & clear))
     look = np.where(to_lane_end > 0.0, np.where(past_end, np.maximum(look, to_lane_end + LEADER_SLACK_M), look), reach)
-    found = list(map(v.getLeader, _pick(ids, ask), look[ask].tolist()))  # (leader id, gap), or ("", -1) / None
+    found = list(map(v.getLeader, pick(ids, ask), look[ask].tolist()))  # (leader id, gap), or ("", -1) / None
     if len(found):
         if None in found:  # libsumo's wrapper and TraCI say None where the compiled call says ("", -1)
             found = [f or ("", -1.0) for f in found]
         leader, leader_gap = zip(*found)
         hit = np.fromiter(map(bool, leader), bool, len(found))  # [k] a leader in range
         gap[ask[hit]] = np.asarray(leader_gap, dtype=np.float64)[hit]
-        lspeed[ask[hit]] = speed_of(_pick(leader, np.flatnonzero(hit)))
+        lspeed[ask[hit]] = speed_of(pick(leader, np.flatnonzero(hit)))
     near = to_lane_end <= np.maximum(reach, JUNCTION_LOOKAHEAD_M)  # [n] near a junction
     # near a junction, also SUMO's own driver's speed for this vehicle (right of way, foes, links)
-    sumo_speed[near] = np.fromiter(map(v.getSpeedWithoutTraCI, _pick(ids, np.flatnonzero(near))), np.float64,
+    sumo_speed[near] = np.fromiter(map(v.getSpeedWithoutTraCI, pick(ids, np.flatnonzero(near))), np.float64,
                                    int(near.sum()))  # fmt: skip
     # a stop line (or conflict point) further ahead than `binds` [n] m plus the stop margin cannot slow it
     binds = stopping_gap(top_speed + TOLERANCE_MPS, decel, tau) + 1.0
@@ -202,8 +202,11 @@ def free_ahead(lane: np.ndarray, pos: np.ndarray, length: np.ndarray) -> np.ndar
     return out
 
 
-def _pick(seq: Sequence, rows: np.ndarray) -> list:
-    """The items of `seq` at `rows` (positions)."""
+def pick(seq: Sequence, rows: np.ndarray) -> list:
+    """The items of `seq` at `rows` [k] (positions into `seq`), a new list: a plain copy where `rows` is
+    every position in order (with every vehicle learned, most of the loop's picks are)."""
+    if len(rows) == len(seq) and np.array_equal(rows, np.arange(len(seq))):
+        return list(seq)
     return list(map(seq.__getitem__, rows.tolist()))
 
 
