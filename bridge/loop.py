@@ -45,7 +45,7 @@ from bridge.safety import pick
 from bridge.scenario import load_scenario
 from bridge.select import LearnedSelector
 from bridge.session import SessionOptions, SumoSession
-from model.scene import STEP_S, T_HISTORY
+from model.scene import OWN_SIGNAL_UNKNOWN, STEP_S, T_HISTORY
 
 log = logging.getLogger(__name__)
 
@@ -360,7 +360,8 @@ class Loop:
                 survey = self._survey(act, api, frame, np.flatnonzero(moving), taken)
             laps.lap("read")
             if replan:
-                scene = obs.scene(frame, learned_now)
+                own = self._own_signals(act, frame, survey) if self.policy.reads_own_signal else None
+                scene = obs.scene(frame, learned_now, own)
                 laps.lap("tensorize")
                 # one seed for the whole run: the model's noise per agent slot stays the same from replan
                 # to replan, so a driver keeps its sampled "intent" instead of redrawing it every step
@@ -618,6 +619,21 @@ class Loop:
                 elif end + act.edge_length(route[ri + 1]) > reach:
                     state = safety.NO_SIGNAL_WITHIN
             out.append(state)
+        return out
+
+    def _own_signals(self, act: Actuator, frame, survey: _Survey) -> np.ndarray:
+        """`SceneTensors.agent_signal` [A] of the frame's vehicles: each surveyed one's own stop line,
+        from the lane and route its survey found (the same link `observe.read_own_signals` asks SUMO
+        for); OWN_SIGNAL_UNKNOWN for the others (SUMO's, or gone)."""
+        out = np.full(frame.num_vehicles, OWN_SIGNAL_UNKNOWN, dtype=np.int64)
+        loc = survey.loc
+        here = np.flatnonzero(loc.present)  # [m'] positions in the survey
+        lanes, next_edges = [], []
+        for j, ri in zip(here.tolist(), loc.route_index[here].tolist()):
+            info, route = loc.lanes[j], act.route(survey.vids[j])
+            lanes.append("" if info is None or info.internal else f"{info.edge}_{info.index}")
+            next_edges.append(route[ri + 1] if 0 <= ri < len(route) - 1 else "")
+        out[np.flatnonzero(survey.pos_of >= 0)[here]] = self.signals.own_rows(lanes, next_edges)
         return out
 
     def _hand_back_rows(self, act: Actuator, taken: set, frame, rows, cause: str) -> None:

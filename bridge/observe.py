@@ -24,7 +24,7 @@ from bridge.convert import (
 )
 from bridge.network import MapTensors
 from bridge.session import BoundCalls, VehicleCalls
-from model.scene import SceneTensors
+from model.scene import OWN_SIGNAL_NONE, SceneTensors
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,6 +91,8 @@ class SignalLayout:
         link_char: (incoming lane, outgoing edge) -> index of that link's character in the state
             string (the first such link).
         signalled_lanes: the lanes with a signal-controlled link at their end.
+        link_row: (incoming lane, outgoing edge) -> the row (of `stop_xy`, the scene's signals) of
+            that link's stop line (the first such link).
     """
 
     tls_ids: tuple[str, ...]
@@ -101,6 +103,7 @@ class SignalLayout:
     in_lane: tuple[str, ...]
     link_char: dict[tuple[str, str], int] = dataclasses.field(default_factory=dict)
     signalled_lanes: frozenset[str] = frozenset()
+    link_row: dict[tuple[str, str], int] = dataclasses.field(default_factory=dict)
 
     @property
     def num_signals(self) -> int:
@@ -111,6 +114,7 @@ class SignalLayout:
         lane_index = {lid: i for i, lid in enumerate(map_.lane_ids)}
         tls_ids, char_index, xy, direction, width, in_lanes = [], [], [], [], [], []
         link_char: dict[tuple[str, str], int] = {}
+        link_row: dict[tuple[str, str], int] = {}
         offset = 0
         for tls in api.trafficlight.getIDList():
             links = api.trafficlight.getControlledLinks(tls)
@@ -122,6 +126,7 @@ class SignalLayout:
                     if (in_lane, out_lane) in seen or in_lane not in lane_index:
                         continue
                     seen.add((in_lane, out_lane))
+                    link_row.setdefault((in_lane, out_lane.rpartition("_")[0]), len(char_index))
                     shape = map_.lane_shapes[lane_index[in_lane]]
                     d = shape[-1] - shape[-2]
                     char_index.append(offset + k)
@@ -140,7 +145,15 @@ class SignalLayout:
             in_lane=tuple(in_lanes),
             link_char=link_char,
             signalled_lanes=frozenset(lane for lane, _ in link_char),
+            link_row=link_row,
         )
+
+    def own_rows(self, lanes: Sequence[str], next_edges: Sequence[str]) -> np.ndarray:
+        """`SceneTensors.agent_signal` [n] of vehicles on `lanes` [n] whose routes go on to `next_edges`
+        [n] ("": the route ends here): the row of the stop line of the link between them, or
+        OWN_SIGNAL_NONE (no signal at that lane's end towards that edge, or a lane inside a junction)."""
+        return np.fromiter(map(self.link_row.get, zip(lanes, next_edges), itertools.repeat(OWN_SIGNAL_NONE)),
+                           np.int64, len(lanes))  # fmt: skip
 
     def state(self, trafficlight) -> tuple[np.ndarray, str]:
         """Current SignalState [S] of every link and the concatenated state strings: one getter per
@@ -149,6 +162,18 @@ class SignalLayout:
             return np.zeros(0, dtype=np.int64), ""
         chars = "".join(map(trafficlight.getRedYellowGreenState, self.tls_ids))
         return signal_chars_to_state(chars)[self.char_index], chars
+
+
+def read_own_signals(api, layout: SignalLayout, ids: Sequence[str]) -> np.ndarray:
+    """`SceneTensors.agent_signal` [n] of the vehicles `ids`, asked of SUMO (their lane, route and
+    route index: three calls each, for the recorder's windows; the loop finds the same from its survey)."""
+    v = api.vehicle
+    lanes, next_edges = [], []
+    for vid in ids:
+        route, ri = v.getRoute(vid), v.getRouteIndex(vid)
+        lanes.append(v.getLaneID(vid))  # (a lane inside a junction is no link's incoming lane)
+        next_edges.append(route[ri + 1] if 0 <= ri < len(route) - 1 else "")
+    return layout.own_rows(lanes, next_edges)
 
 
 class VehicleTable:
@@ -304,8 +329,9 @@ class Observer:
         k = (self._signal_head + 1) % self._signal_ring.shape[1]  # the ring column of the oldest step
         return np.concatenate([self._signal_ring[:, k:], self._signal_ring[:, :k]], 1)
 
-    def scene(self, frame: Frame, predicted: np.ndarray) -> SceneTensors:
-        """SceneTensors for every vehicle of `frame`; `predicted` [A] bool marks the learned ones."""
+    def scene(self, frame: Frame, predicted: np.ndarray, agent_signal: np.ndarray | None = None) -> SceneTensors:
+        """SceneTensors for every vehicle of `frame`; `predicted` [A] bool marks the learned ones;
+        `agent_signal` [A] i64 (optional) each one's own stop line (`SignalLayout.own_rows`)."""
         state, valid = self.table.history(frame.slot)  # [A, T_h, 4], [A, T_h]
         t = self.table
         size = t.size[frame.slot]
@@ -318,5 +344,6 @@ class Observer:
             signal_state=torch.from_numpy(self.signal_history()),
             dt=float(self.dt),
             map_key=self.map.key,
+            agent_signal=None if agent_signal is None else torch.from_numpy(np.asarray(agent_signal, dtype=np.int64)),
             **self._map_torch,
         )

@@ -51,6 +51,7 @@ class Policy:
     drives = True  # False: the policy never moves a vehicle (the native run)
     checkpoint: str | None = None
     sampling_steps: int | None = None  # the model's DDIM steps (None: no model)
+    reads_own_signal = False  # True: the loop gives each learned vehicle's own stop line (`agent_signal`)
 
     def plan(self, scene: SceneTensors, seed: int) -> Plan:
         raise NotImplementedError
@@ -99,6 +100,7 @@ class TSDiTPolicy(Policy):
         self.checkpoint = str(checkpoint)
         self.sampling_steps = int(self.model.cfg.sampling_steps)
         self.step_s = float(self.model.cfg.dt)
+        self.reads_own_signal = bool(self.model.cfg.own_signal)
 
     def plan(self, scene: SceneTensors, seed: int) -> Plan:
         rows = torch.nonzero(scene.predicted).flatten()

@@ -37,12 +37,12 @@ import numpy as np
 from bridge.convert import to_scene
 from bridge.errors import InputError
 from bridge.network import load_map
-from bridge.observe import Observer
+from bridge.observe import Observer, read_own_signals
 from bridge.policies import default_checkpoint
 from bridge.scenario import load_scenario
 from bridge.session import SessionOptions, SumoSession
 from model.data.shards import read_manifest, write_manifest, write_shard
-from model.scene import STEP_S, T_FUTURE, T_HISTORY
+from model.scene import OWN_SIGNAL_UNKNOWN, STEP_S, T_FUTURE, T_HISTORY
 
 log = logging.getLogger(__name__)
 
@@ -174,6 +174,7 @@ class _Window:
     size: np.ndarray  # [A, 2] f32
     agent_type: np.ndarray  # [A] i64
     signal_state: np.ndarray  # [S, T_h] i64
+    agent_signal: np.ndarray  # [A] i64, each vehicle's own stop line (`SceneTensors.agent_signal`)
     labelled: np.ndarray | None = None  # [A] bool, the vehicles it predicts (None: all with a future)
 
 
@@ -203,8 +204,8 @@ class _Frames:
         return state, valid
 
 
-def _pad(arrays: list[np.ndarray], a_max: int) -> np.ndarray:
-    out = np.zeros((len(arrays), a_max, *arrays[0].shape[1:]), dtype=arrays[0].dtype)
+def _pad(arrays: list[np.ndarray], a_max: int, fill=0) -> np.ndarray:
+    out = np.full((len(arrays), a_max, *arrays[0].shape[1:]), fill, dtype=arrays[0].dtype)
     for i, x in enumerate(arrays):
         out[i, : len(x)] = x
     return out
@@ -444,6 +445,7 @@ class _Cutter:
             step=k, uid=uid[order], state=hist[order], valid=hval[order],
             size=np.stack([t.length[s], t.width[s]], -1).astype(np.float32),
             agent_type=t.agent_type[s].copy(), signal_state=obs.signal_history(),
+            agent_signal=read_own_signals(obs.api, obs.signals, [frame.ids[i] for i in order.tolist()]),
             labelled=None if labelled is None else labelled[order],
         ))  # fmt: skip
 
@@ -459,7 +461,8 @@ class _Cutter:
                 continue
             self.done.append({"step": w.step, "uid": w.uid, "agent_state": w.state, "agent_valid": w.valid,
                               "agent_size": w.size, "agent_type": w.agent_type, "predicted": pred,
-                              "future_state": fut, "future_valid": fval, "signal_state": w.signal_state})  # fmt: skip
+                              "future_state": fut, "future_valid": fval, "signal_state": w.signal_state,
+                              "agent_signal": w.agent_signal})  # fmt: skip
             self.counts["windows"] += 1
             self.counts["agent_windows"] += len(w.uid)
             self.counts["predicted"] += int(pred.sum())
@@ -481,6 +484,7 @@ class _Cutter:
         for key in ("agent_state", "agent_valid", "agent_size", "agent_type", "predicted", "future_state",
                     "future_valid"):  # fmt: skip
             arrays[key] = _pad([w[key] for w in done], a_max)
+        arrays["agent_signal"] = _pad([w["agent_signal"] for w in done], a_max, OWN_SIGNAL_UNKNOWN)
         arrays["signal_state"] = np.stack([w["signal_state"] for w in done])
         path = self.out / f"{v.tag}-{self.part:03d}.npz"
         entry = write_shard(path, STEP_S, **arrays)

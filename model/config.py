@@ -39,6 +39,12 @@ class ModelConfig:
     # far (m) to either side of its heading line and no more than SIGNAL_BEHIND_M behind it (a
     # crossing road's lines are left out); 0: all k_signals nearest
     signal_corridor_m: float = 0.0
+    # True: an agent whose scene gives its own stop line (`SceneTensors.agent_signal`: the link at the
+    # end of its lane towards the next edge of its route) attends to that stop line alone, and one
+    # given none attends to no stop line; agents not given one (OWN_SIGNAL_UNKNOWN, or no field)
+    # attend to their k_signals nearest as before. No weights are added: a checkpoint trained without
+    # it can be fine-tuned with it.
+    own_signal: bool = False
     k_denoiser: int = 8  # nearest agents each agent attends to inside the denoiser (<= k_agents)
     knn_chunk: int = 1024  # queries per chunk of the neighbour search (bounds its memory)
     rel_scale_m: float = 20.0  # relative offsets are divided by this before their embedding (m)

@@ -24,7 +24,14 @@ from model.layers import (
     knn_indices,
     relative_features,
 )
-from model.scene import LANE_ATTR_DIM, LANE_ATTR_SPEED, LANE_ATTR_WIDTH, NUM_AGENT_TYPES, NUM_SIGNAL_STATES
+from model.scene import (
+    LANE_ATTR_DIM,
+    LANE_ATTR_SPEED,
+    LANE_ATTR_WIDTH,
+    NUM_AGENT_TYPES,
+    NUM_SIGNAL_STATES,
+    OWN_SIGNAL_UNKNOWN,
+)
 
 HIST_FEATS = 7  # per history step: dx, dy, dyaw, dspeed, offset x, offset y (agent frame), valid
 
@@ -127,6 +134,18 @@ def on_path(xy: torch.Tensor, yaw: torch.Tensor, key_xy: torch.Tensor, corridor_
     return (side.abs() <= corridor_m) & (along >= -SIGNAL_BEHIND_M)
 
 
+def own_signal_only(idx: torch.Tensor, mask: torch.Tensor, own: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The nearest signals (idx, mask) [B, A, Ks] with each agent's own stop line `own` [B, A] put in
+    their place: the agents given one (>= 0) see it alone, in the first place; those given
+    OWN_SIGNAL_NONE see none; those given OWN_SIGNAL_UNKNOWN keep their nearest."""
+    given = (own != OWN_SIGNAL_UNKNOWN)[..., None]  # [B, A, 1]
+    first = torch.zeros_like(mask)
+    first[..., 0] = True
+    idx = torch.where(given & first, own.clamp(min=0)[..., None], idx)
+    mask = torch.where(given, first & (own >= 0)[..., None], mask)
+    return idx, mask
+
+
 def build_neighbours(
     cfg: ModelConfig,
     agent_state: torch.Tensor,  # [B, A, T, 4] re-centred
@@ -139,8 +158,13 @@ def build_neighbours(
     signal_valid: torch.Tensor | None,  # [B, S]
     lane_knn: tuple[torch.Tensor, ...] | None = None,  # precomputed nearest lanes, see below
     signal_knn: tuple[torch.Tensor, torch.Tensor] | None = None,  # [B, A, Ks] x2, precomputed nearest signals
+    agent_signal: torch.Tensor | None = None,  # [B, A] each agent's own stop line (`SceneTensors.agent_signal`)
 ) -> Neighbours:
     """Nearest agents, lanes and signals of every agent at the current step, with their geometry.
+
+    With `cfg.own_signal` and `agent_signal` given, an agent given its own stop line attends to it
+    alone (in the first of its Ks places, the others masked), one given OWN_SIGNAL_NONE to none, and
+    one given OWN_SIGNAL_UNKNOWN to its nearest, as without it.
 
     `lane_knn`: the nearest lane pieces found already, (idx, mask) [B, A, Kl] x2, or with their
     centroids and directions gathered too, (idx, mask, xy [B, A, Kl, 2], dir [B, A, Kl, 2]) (then
@@ -174,6 +198,8 @@ def build_neighbours(
         if signal_knn is None:
             signal_knn = knn_indices(xy, valid, signal_xy, signal_valid, cfg.k_signals, cfg.knn_chunk)
         s_idx, s_mask = signal_knn
+        if cfg.own_signal and agent_signal is not None and s_idx.shape[-1]:
+            s_idx, s_mask = own_signal_only(s_idx, s_mask, agent_signal)
         s_xy = gather_rows(signal_xy, s_idx)  # [B, A, Ks, 2]
         if cfg.signal_corridor_m > 0:
             s_mask = s_mask & on_path(xy, yaw, s_xy, cfg.signal_corridor_m)  # [B, A, Ks]

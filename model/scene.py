@@ -51,6 +51,11 @@ class SignalState(enum.IntEnum):
 
 NUM_SIGNAL_STATES = len(SignalState)
 
+# `SceneTensors.agent_signal` values besides a signal row: the agent's lane ends at no signal on its
+# route (on a junction, on an unsignalled lane, at its route's end) / its own signal is not given
+OWN_SIGNAL_NONE = -1
+OWN_SIGNAL_UNKNOWN = -2
+
 # lane_attr columns: [is_normal, is_internal_junction, allows x NUM_AGENT_TYPES, speed_limit_mps, width_m]
 LANE_ATTR_DIM = 2 + NUM_AGENT_TYPES + 2
 LANE_ATTR_SPEED = 2 + NUM_AGENT_TYPES  # column of the speed limit (m/s)
@@ -70,6 +75,7 @@ def _check(name: str, t: torch.Tensor, shape: Sequence[int | None], dtype: torch
 
 
 _NOT_TENSORS = ("dt", "map_key")  # SceneTensors fields that are not tensors
+_OPTIONAL = ("agent_signal",)  # tensor fields that may be None (not given)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,6 +100,11 @@ class SceneTensors:
         map_key: identifies the map: scenes with the same non-empty key carry identical lane tensors
             (the bridge passes the network file's hash), so `generate()` may reuse what it encoded of
             the lanes. "" (the default): nothing is reused.
+        agent_signal: [A] i64 or None (not given), each agent's own stop line: the row of `signal_xy`
+            of the signal-controlled link at the end of its current lane towards the next edge of its
+            route; OWN_SIGNAL_NONE where its lane ends at none, OWN_SIGNAL_UNKNOWN where not known
+            (sources without routes, agents the bridge does not drive). Read by models with
+            `ModelConfig.own_signal`.
     """
 
     agent_state: torch.Tensor  # [A, T_h, 4] f32
@@ -110,6 +121,7 @@ class SceneTensors:
     origin: torch.Tensor  # [2] f64
     dt: float = STEP_S
     map_key: str = ""
+    agent_signal: torch.Tensor | None = None  # [A] i64
 
     # ---- sizes -------------------------------------------------------------------------------
     @property
@@ -156,6 +168,10 @@ class SceneTensors:
         _check("signal_state", self.signal_state, [*b, s, t], torch.int64)
         _check("signal_valid", self.signal_valid, [*b, s], torch.bool)
         _check("origin", self.origin, [*b, 2], torch.float64)
+        if self.agent_signal is not None:
+            _check("agent_signal", self.agent_signal, [*b, a], torch.int64)
+            if a and bool((self.agent_signal < OWN_SIGNAL_UNKNOWN).any() | (self.agent_signal >= s).any()):
+                raise ValueError(f"agent_signal: values outside {OWN_SIGNAL_UNKNOWN}..{s - 1} (rows of signal_xy)")
         if not (isinstance(self.dt, float) and self.dt > 0 and np.isfinite(self.dt)):
             raise ValueError(f"dt: {self.dt!r}, expected a positive float (s)")
         if not isinstance(self.map_key, str):
@@ -175,15 +191,22 @@ class SceneTensors:
         would copy every lane of the network, ~2 ms for a 32x32 grid's 67k lane pieces)."""
         return dataclasses.replace(
             self,
-            **{f.name: getattr(self, f.name)[None] for f in dataclasses.fields(self) if f.name not in _NOT_TENSORS},
+            **{name: t[None] for name, t in self._tensors()},
         )
 
     def to(self, device: torch.device | str) -> SceneTensors:
         """A copy with every tensor on `device` (origin stays float64)."""
         return dataclasses.replace(
             self,
-            **{f.name: getattr(self, f.name).to(device) for f in dataclasses.fields(self) if f.name not in _NOT_TENSORS},
+            **{name: t.to(device) for name, t in self._tensors()},
         )
+
+    def _tensors(self):
+        """(name, tensor) of every tensor field that is given."""
+        for f in dataclasses.fields(self):
+            t = getattr(self, f.name)
+            if f.name not in _NOT_TENSORS and t is not None:
+                yield f.name, t
 
     @staticmethod
     def from_numpy(**arrays) -> SceneTensors:
@@ -193,13 +216,14 @@ class SceneTensors:
             "agent_type": torch.int64, "predicted": torch.bool, "lane_xy": torch.float32,
             "lane_valid": torch.bool, "lane_attr": torch.float32, "signal_xy": torch.float32,
             "signal_state": torch.int64, "signal_valid": torch.bool, "origin": torch.float64,
+            "agent_signal": torch.int64,
         }  # fmt: skip
         dt = float(arrays.pop("dt", STEP_S))
         map_key = str(arrays.pop("map_key", ""))
         unknown = set(arrays) - set(dtypes)
         if unknown:
             raise ValueError(f"unknown SceneTensors fields: {sorted(unknown)}")
-        fields = {k: torch.as_tensor(np.ascontiguousarray(v)).to(dtypes[k]) for k, v in arrays.items()}
+        fields = {k: torch.as_tensor(np.ascontiguousarray(v)).to(dtypes[k]) for k, v in arrays.items() if v is not None}
         return SceneTensors(**fields, dt=dt, map_key=map_key)
 
 
@@ -258,8 +282,15 @@ def collate(scenes: Sequence[SceneTensors]) -> SceneTensors:
         if f.name in _NOT_TENSORS:
             continue
         ts = [getattr(s, f.name) for s in scenes]
+        if f.name in _OPTIONAL:
+            if all(t is None for t in ts):
+                continue
+            # (a scene without the field: every agent's is not known; padding agents neither)
+            ts = [torch.full((s.num_agents,), OWN_SIGNAL_UNKNOWN, dtype=torch.int64) if t is None else t
+                  for s, t in zip(scenes, ts)]  # fmt: skip
         shape = [max(t.shape[i] for t in ts) for i in range(ts[0].ndim)]
-        out[f.name] = torch.stack([_pad_to(t, shape) for t in ts])
+        pad = OWN_SIGNAL_UNKNOWN if f.name == "agent_signal" else 0
+        out[f.name] = torch.stack([_pad_to(t, shape, pad) for t in ts])
     return SceneTensors(**out, dt=dts.pop(), map_key=keys.pop() if len(keys) == 1 else "")
 
 

@@ -165,12 +165,12 @@ class TSDiT(nn.Module):
             signal_knn = (torch.from_numpy(s_idx)[None].to(self.device), torch.from_numpy(s_mask)[None].to(self.device))
             centroid = None  # the encoder reads the map's lanes from map_enc
             nb = build_neighbours(cfg, state, scene.agent_valid, scene.predicted, None, None, None, sig_xy,
-                                  scene.signal_valid, lane_knn, signal_knn)  # fmt: skip
+                                  scene.signal_valid, lane_knn, signal_knn, scene.agent_signal)  # fmt: skip
         elif cfg.use_map_former:
             lane_xy = (scene.lane_xy.to(torch.float64) - ref[:, None, None]).float()  # [B, L, P, 2]
             centroid, direction, piece_valid = lane_geometry(lane_xy, scene.lane_valid)  # [B, L, 2] ...
             nb = build_neighbours(cfg, state, scene.agent_valid, scene.predicted, centroid, direction,
-                                  piece_valid, sig_xy, scene.signal_valid)  # fmt: skip
+                                  piece_valid, sig_xy, scene.signal_valid, agent_signal=scene.agent_signal)  # fmt: skip
         else:
             centroid = None
             nb = build_neighbours(

@@ -77,7 +77,7 @@ def crop_window(scene: SceneTensors, future: FutureTensors, max_agents: int, rng
         agent_size=pick(scene.agent_size), agent_type=pick(scene.agent_type), predicted=pick(scene.predicted),
         lane_xy=scene.lane_xy, lane_valid=scene.lane_valid, lane_attr=scene.lane_attr,
         signal_xy=scene.signal_xy, signal_state=scene.signal_state, signal_valid=scene.signal_valid,
-        origin=scene.origin, dt=scene.dt,
+        origin=scene.origin, dt=scene.dt, agent_signal=None if scene.agent_signal is None else pick(scene.agent_signal),
     )  # fmt: skip
     return scene, FutureTensors(pick(future.state), pick(future.valid))
 

@@ -13,6 +13,8 @@ T_f future, L lane pieces, P points, S signals):
     signal_state  [W, S, T_h] i64
     num_agents    [W] i64       real agents per window (the rest of A is padding)
     dt            [] f64        step length (s)
+    agent_signal  [W, A] i64    optional (SUMO recordings): each agent's own stop line, a row of
+                                signal_xy (`SceneTensors.agent_signal`; padding OWN_SIGNAL_UNKNOWN)
 
 `manifest.json` beside the shards: {"format": SHARD_FORMAT, "source", "licence", "shards": [{"file",
 "windows", "agents", "lanes", "signals"}], "counts": {...}, "stats": {...}, ...}.
@@ -30,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model.scene import LANE_ATTR_DIM, FutureTensors, SceneTensors
+from model.scene import LANE_ATTR_DIM, OWN_SIGNAL_UNKNOWN, FutureTensors, SceneTensors
 
 SHARD_FORMAT = 1
 
@@ -42,6 +44,7 @@ _DTYPES = {
     "signal_xy": np.float32, "signal_valid": np.bool_, "agent_state": np.float32,
     "agent_valid": np.bool_, "agent_size": np.float32, "agent_type": np.int64, "predicted": np.bool_,
     "future_state": np.float32, "future_valid": np.bool_, "signal_state": np.int64, "num_agents": np.int64,
+    "agent_signal": np.int64,
 }  # fmt: skip
 
 
@@ -71,6 +74,7 @@ class Shard:
             predicted=t(a["predicted"][w, :n]), lane_xy=t(a["lane_xy"]), lane_valid=t(a["lane_valid"]),
             lane_attr=t(a["lane_attr"]), signal_xy=t(a["signal_xy"]), signal_state=t(a["signal_state"][w]),
             signal_valid=t(a["signal_valid"]), origin=t(a["origin"]), dt=self.dt,
+            agent_signal=t(a["agent_signal"][w, :n]) if "agent_signal" in a else None,
         )  # fmt: skip
         return scene, FutureTensors(t(a["future_state"][w, :n]), t(a["future_valid"][w, :n]))
 
@@ -121,6 +125,10 @@ def _check(name: str, a: dict[str, np.ndarray]) -> None:
         "predicted": (w, n_a), "future_state": (w, n_a, t_f, 4), "future_valid": (w, n_a, t_f),
         "signal_state": (w, n_s, t_h), "num_agents": (w,),
     }  # fmt: skip
+    if "agent_signal" in a:
+        want["agent_signal"] = (w, n_a)
+        if ((a["agent_signal"] < OWN_SIGNAL_UNKNOWN) | (a["agent_signal"] >= n_s)).any():
+            raise ShardError(f"{name}: 'agent_signal' has values outside {OWN_SIGNAL_UNKNOWN}..{n_s - 1}")
     for k, shape in want.items():
         if tuple(a[k].shape) != shape:
             raise ShardError(f"{name}: '{k}' has shape {list(a[k].shape)}, expected {list(shape)}")

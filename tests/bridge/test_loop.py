@@ -139,3 +139,36 @@ def test_what_exists_before_the_run_is_kept_from_the_garbage_collector_only_whil
     Loop(cfg, on_step=lambda k, st: frozen.append(gc.get_freeze_count())).run()
     assert len(frozen) == 5 and min(frozen) > 1000  # the policy, the map, the modules
     assert gc.get_freeze_count() == 0
+
+
+def test_a_policy_that_reads_own_signals_gets_each_learned_vehicles_link_as_sumo_reports_it(grid_cfg, tmp_path):
+    """The loop finds each learned vehicle's own stop line from its survey (no SUMO calls of its own):
+    at every replan it is the one `read_own_signals` asks SUMO for (the recorder's, what a model
+    reading it was trained on); SUMO's vehicles are marked not known."""
+    import libsumo
+    import numpy as np
+
+    from bridge.observe import read_own_signals
+    from bridge.policies import ConstantVelocityPolicy
+    from model.scene import OWN_SIGNAL_UNKNOWN
+
+    seen = []
+
+    class Reading(ConstantVelocityPolicy):
+        reads_own_signal = True
+
+        def plan(self, scene, seed):
+            ids = libsumo.vehicle.getIDList()  # the frame's vehicles, in its order
+            got, learned = scene.agent_signal.numpy(), scene.predicted.numpy()
+            want = read_own_signals(libsumo, loop.signals, [v for v, m in zip(ids, learned) if m])
+            assert np.array_equal(got[learned], want)
+            assert (got[~learned] == OWN_SIGNAL_UNKNOWN).all()
+            seen.append((int((want >= 0).sum()), int((~learned).sum())))
+            return super().plan(scene, seed)
+
+    cfg = RunConfig(scenario=str(grid_cfg), policy="cv", learned="ratio:0.6", steps=400, replan_every=10,
+                    out=str(tmp_path), progress=False).validate()  # fmt: skip
+    loop = Loop(cfg, policy=Reading())
+    loop.run()
+    assert len(seen) >= 30
+    assert sum(own for own, _ in seen) > 100 and sum(sumo for _, sumo in seen) > 30

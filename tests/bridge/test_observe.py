@@ -36,3 +36,41 @@ def test_a_frame_finds_its_vehicles_rows_and_speeds_by_id():
     empty = Frame(time_s=0.0, ids=(), slot=np.zeros(0, np.int64), xy=np.zeros((0, 2)), yaw=np.zeros(0),
                   speed=np.zeros(0), signal_state=np.zeros(0, np.int64))  # fmt: skip
     assert empty.speed_of(["a"]).tolist() == [0.0]
+
+
+def test_a_vehicles_own_stop_line_is_the_link_sumo_names_as_its_next_signal(grid_cfg, tmp_path):
+    """`read_own_signals` against SUMO's `getNextTLS`: where the next signal on a vehicle's route is at
+    the end of its lane, the row's link is the one SUMO names (light and link index); elsewhere (on a
+    junction, or the next signal further on) it is OWN_SIGNAL_NONE."""
+    from bridge.observe import read_own_signals
+    from model.scene import OWN_SIGNAL_NONE
+
+    scenario = load_scenario(grid_cfg)
+    map_ = load_map(scenario.net_file, cache_dir=tmp_path)
+    at_end = elsewhere = 0
+    with SumoSession(SessionOptions(config=scenario.config, out_dir=None)) as sim:
+        api = sim.api
+        obs = Observer(api, map_, 11, 0.1)
+        layout = obs.signals
+        offset = dict(zip(layout.tls_ids, np.cumsum([0] + [len(api.trafficlight.getRedYellowGreenState(t))
+                                                           for t in layout.tls_ids])))  # fmt: skip
+        for k in range(400):
+            sim.step()
+            if k % 10:
+                continue
+            ids = obs.read().ids
+            rows = read_own_signals(api, layout, ids)
+            for vid, row in zip(ids, rows.tolist()):
+                lane = api.vehicle.getLaneID(vid)
+                to_end = api.lane.getLength(lane) - api.vehicle.getLanePosition(vid)
+                nxt = api.vehicle.getNextTLS(vid)
+                if nxt and not lane.startswith(":") and abs(nxt[0][2] - to_end) < 1e-6:
+                    tls, link, _dist, state = nxt[0]
+                    assert row >= 0, vid
+                    assert layout.char_index[row] == offset[tls] + link, vid
+                    assert layout.in_lane[row] == lane
+                    at_end += 1
+                else:
+                    assert row == OWN_SIGNAL_NONE, (vid, lane, nxt)
+                    elsewhere += 1
+    assert at_end > 300 and elsewhere > 20

@@ -192,3 +192,18 @@ def test_a_hold_recording_labels_vehicles_released_standing_and_sumo_restarts_mo
                        ({"hold_share": 0.1, "closed_loop": True}, "hold-share")):  # fmt: skip
         with pytest.raises(InputError, match=match):
             record(RecordOptions(scenarios=(GRID,), out=tmp_path / "bad", **bad))
+
+
+def test_recorded_windows_give_each_vehicle_its_own_stop_line_and_pad_the_rest_as_not_known(recorded):
+    from model.scene import OWN_SIGNAL_NONE, OWN_SIGNAL_UNKNOWN
+
+    own = real = 0
+    for entry in read_manifest(recorded)["shards"]:
+        a = read_shard(recorded / entry["file"]).arrays
+        n_agents, rows = a["num_agents"], a["agent_signal"]  # [W], [W, A]
+        real_agent = np.arange(rows.shape[1])[None] < n_agents[:, None]  # [W, A]
+        assert (rows[~real_agent] == OWN_SIGNAL_UNKNOWN).all()
+        assert ((rows[real_agent] >= OWN_SIGNAL_NONE) & (rows[real_agent] < len(a["signal_xy"]))).all()
+        own += int((rows[real_agent] >= 0).sum())
+        real += int(real_agent.sum())
+    assert 0.2 * real < own < real  # on a signalised grid most lanes end at a light; junctions do not

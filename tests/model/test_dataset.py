@@ -47,3 +47,39 @@ def test_a_stride_cuts_a_window_every_stride_steps_while_a_future_step_is_left()
     assert default_currents(91, stride=10)[-1] == 80
     assert default_currents(12, stride=5) == [10]
     assert default_currents(11, stride=5) == [10]  # no future step left: the single window remains
+
+
+def test_own_stop_lines_survive_the_shard_the_crop_and_the_batch_padded_as_not_known(make_scene, tmp_path):
+    import dataclasses
+
+    import numpy as np
+
+    from model.data.dataset import crop_window
+    from model.data.shards import ShardError, read_shard, write_shard
+    from model.scene import OWN_SIGNAL_NONE, OWN_SIGNAL_UNKNOWN, collate
+
+    scene, future = make_scene(num_agents=4, num_signals=3)
+    own = np.array([2, OWN_SIGNAL_NONE, 0, OWN_SIGNAL_UNKNOWN])
+    per_window = ("agent_state", "agent_valid", "agent_size", "agent_type", "predicted", "signal_state")
+    shared = ("origin", "lane_xy", "lane_valid", "lane_attr", "signal_xy", "signal_valid")
+    arrays = {k: getattr(scene, k).numpy()[None] for k in per_window} | {k: getattr(scene, k).numpy() for k in shared}
+    arrays.update(future_state=future.state.numpy()[None], future_valid=future.valid.numpy()[None],
+                  num_agents=np.array([4]), agent_signal=own[None])  # fmt: skip
+    write_shard(tmp_path / "a.npz", scene.dt, **arrays)
+    back, _ = read_shard(tmp_path / "a.npz").window(0)
+    assert back.agent_signal.tolist() == own.tolist()
+    with pytest.raises(ShardError, match="agent_signal"):  # a row the shard's signals do not have
+        write_shard(tmp_path / "b.npz", scene.dt, **{**arrays, "agent_signal": np.array([[3, 0, 0, 0]])})
+    del arrays["agent_signal"]  # a shard from before the field (or a source without routes)
+    write_shard(tmp_path / "c.npz", scene.dt, **arrays)
+    old, _ = read_shard(tmp_path / "c.npz").window(0)
+    assert old.agent_signal is None
+
+    cropped, _ = crop_window(back, future, 2, np.random.default_rng(0))
+    kept = torch.cdist(cropped.agent_state[:, -1, :2], back.agent_state[:, -1, :2]).argmin(1)
+    assert torch.equal(cropped.agent_signal, back.agent_signal[kept])
+    batch = collate([back, dataclasses.replace(cropped, agent_signal=None)])  # agents padded to 4
+    assert batch.agent_signal.tolist() == [own.tolist(), [OWN_SIGNAL_UNKNOWN] * 4]
+    batch.validate()
+    with pytest.raises(ValueError, match="agent_signal"):
+        dataclasses.replace(back, agent_signal=torch.tensor([3, 0, 0, 0])).validate()

@@ -3,7 +3,8 @@ import math
 
 import torch
 
-from model.encoder import SIGNAL_BEHIND_M, on_path
+from model.encoder import SIGNAL_BEHIND_M, on_path, own_signal_only
+from model.scene import OWN_SIGNAL_NONE, OWN_SIGNAL_UNKNOWN
 from model.tsdit import TSDiT
 
 
@@ -38,3 +39,37 @@ def test_with_a_signal_corridor_a_stop_line_beside_the_agent_changes_nothing_and
     assert torch.equal(xy(corridor, beside), xy(corridor, None))  # off its path: not read
     assert not torch.allclose(xy(corridor, ahead), xy(corridor, None), atol=1e-4)
     assert not torch.allclose(xy(plain, beside), xy(plain, None), atol=1e-4)  # without it: the nearest are read
+
+
+def test_own_signal_only_gives_an_agent_its_own_stop_line_alone_none_no_line_and_unknown_its_nearest():
+    idx = torch.tensor([[[4, 2, 7], [1, 0, 3], [5, 6, 2]]])  # [B=1, A=3, Ks=3] nearest signals
+    mask = torch.tensor([[[True, True, False], [True, True, True], [True, True, True]]])
+    own = torch.tensor([[9, OWN_SIGNAL_NONE, OWN_SIGNAL_UNKNOWN]])
+    got_idx, got_mask = own_signal_only(idx, mask, own)
+    assert got_idx[0, 0, 0] == 9 and got_mask[0, 0].tolist() == [True, False, False]  # its own, nearest or not
+    assert got_mask[0, 1].tolist() == [False, False, False]  # its lane ends at no signal: none read
+    assert torch.equal(got_idx[0, 2], idx[0, 2]) and torch.equal(got_mask[0, 2], mask[0, 2])  # not known
+
+
+def test_with_own_signal_an_agent_reads_its_own_stop_line_and_not_the_nearer_ones(tiny_cfg, make_scene, jitter):
+    scene, _ = make_scene(num_agents=1, num_signals=3)
+    p = scene.agent_state[0, -1, :2]
+    near = torch.stack([p + 3.0, p - 4.0, p + torch.tensor([30.0, 0.0])]).float()  # the own line (2) the farthest
+    scene = dataclasses.replace(scene, signal_xy=near, signal_state=torch.full_like(scene.signal_state, 3))
+
+    def xy(model, changed: int | None, own: int | None = 2):
+        state = scene.signal_state.clone()
+        if changed is not None:
+            state[changed] = 1  # that link turns red over the whole history
+        s = dataclasses.replace(scene, signal_state=state, agent_signal=None if own is None else torch.tensor([own]))
+        return model.generate(s, num_samples=1, generator=torch.Generator().manual_seed(1)).xy
+
+    torch.manual_seed(0)
+    plain = jitter(TSDiT(tiny_cfg)).eval()
+    own = TSDiT(tiny_cfg.replace(own_signal=True)).eval()
+    own.load_state_dict(plain.state_dict())  # (the option adds no weights)
+    assert torch.equal(xy(own, 0), xy(own, None)) and torch.equal(xy(own, 1), xy(own, None))  # nearer: not read
+    assert not torch.allclose(xy(own, 2), xy(own, None), atol=1e-4)  # its own is
+    assert torch.equal(xy(own, 0, own=OWN_SIGNAL_UNKNOWN), xy(plain, 0))  # not known: the nearest, as without it
+    assert torch.equal(xy(plain, 0, own=2), xy(plain, 0, own=None))  # a model without the option ignores it
+    assert not torch.allclose(xy(plain, 0), xy(plain, None), atol=1e-4)
