@@ -6,7 +6,11 @@ policy saw at a few replans, and for every learned vehicle standing there (speed
 the plan's displacement after 1 s and 3 s, by situation (queued behind a leader, free at a red or
 green stop line, free with no stop line ahead). For the free-standing ones it then asks the model
 again with one input changed at a time: every other agent hidden, the car's own past hidden, the
-signals hidden, and a made-up history of driving at 2 m/s. JSON to stdout and `--out`:
+signals hidden, a made-up history of driving at 2 m/s, and, for a car whose lane ends at a light on
+its route, that link red / green over the whole history (every scene carries each car's own stop
+line, `SceneTensors.agent_signal`; a model without `own_signal` reads the link among its nearest
+stop lines). A car is free at a light when its own stop line is within STOP_LINE_M. JSON to stdout
+and `--out`:
 
     python tools/standing.py [--network grid] [--checkpoint PATH] [--at 600 900 1200] [--out FILE]
 """
@@ -35,10 +39,13 @@ STOP_LINE_M = 15.0  # a stop line up to this far ahead, within 2.5 m of the head
 
 
 class _Keeper(TSDiTPolicy):
-    """The bundled policy, keeping the scenes of the chosen replans."""
+    """The checkpoint's policy, keeping the scenes of the chosen replans (with each car's own stop line)."""
+
+    reads_own_signal = True
 
     def __init__(self, checkpoint: Path, at: set[int]):
         super().__init__(checkpoint, threads=1)
+        self.reads_own_signal = True  # (a model without `own_signal` does not read it)
         self.at, self.calls, self.scenes = at, 0, []
 
     def plan(self, scene: SceneTensors, seed: int):
@@ -67,12 +74,10 @@ def _situation(scene: SceneTensors, i: int) -> str:
     if ahead.any():
         j = np.flatnonzero(ahead)[np.argmin((d @ heading)[ahead])]
         return "queued, leader standing" if speed[j] < STANDING_MPS else "queued, leader moving"
-    ds = scene.signal_xy.numpy() - xy[i]
-    lon, lat = ds @ heading, ds @ left
-    mine = scene.signal_valid.numpy() & (lon > -1.0) & (lon < STOP_LINE_M) & (np.abs(lat) < 2.5)
-    if not mine.any():
+    own = int(scene.agent_signal[i])
+    if own < 0 or float((scene.signal_xy[own].numpy() - xy[i]) @ heading) > STOP_LINE_M:
         return "free, no stop line ahead"
-    state = int(scene.signal_state[:, -1].numpy()[mine][np.argmin(lon[mine])])
+    state = int(scene.signal_state[own, -1])
     return {SignalState.RED: "free at red", SignalState.YELLOW: "free at yellow",
             SignalState.GREEN: "free at green"}.get(state, "free, signal off")  # fmt: skip
 
@@ -92,12 +97,20 @@ def _variants(scene: SceneTensors, i: int) -> dict[str, SceneTensors]:
     state[i, :, 2], state[i, :, 3] = yaw, 2.0
     moving_valid = scene.agent_valid.clone()
     moving_valid[i] = True
+    own = int(scene.agent_signal[i])
+    lights = {}
+    for name, colour in (("own light red", SignalState.RED), ("own light green", SignalState.GREEN)):
+        if own >= 0:
+            signal_state = scene.signal_state.clone()
+            signal_state[own] = int(colour)
+            lights[name] = dataclasses.replace(scene, signal_state=signal_state)
     return {
         "others hidden": dataclasses.replace(scene, agent_valid=scene.agent_valid & alone[:, None],
                                              predicted=scene.predicted & alone),  # fmt: skip
         "own past hidden": dataclasses.replace(scene, agent_valid=no_past),
         "signals hidden": dataclasses.replace(scene, signal_valid=torch.zeros_like(scene.signal_valid)),
         "history driving at 2 m/s": dataclasses.replace(scene, agent_state=state, agent_valid=moving_valid),
+        **lights,
     }
 
 
@@ -118,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     Loop(cfg, policy=policy).run()
     model = policy.model
     by_situation: dict[str, list[tuple[float, float]]] = {}
-    changed: dict[str, list[float]] = {"as driven": []}
+    changed: dict[str, list[tuple[float, float]]] = {"as driven": []}  # plan after 1 s and 3 s
     for scene in policy.scenes:
         speed = scene.agent_state[:, -1, 3].numpy()
         rows = np.flatnonzero(scene.predicted.numpy() & scene.agent_valid[:, -1].numpy() & (speed < STANDING_MPS))
@@ -129,15 +142,16 @@ def main(argv: list[str] | None = None) -> int:
             kind = _situation(scene, i)
             by_situation.setdefault(kind, []).append((a, b))
             if kind.startswith("free"):
-                changed["as driven"].append(a)
+                changed["as driven"].append((a, b))
                 for name, variant in _variants(scene, i).items():
-                    changed.setdefault(name, []).append(float(_moved(model, variant, np.array([i]), [9])[0, 0]))
+                    changed.setdefault(name, []).append(tuple(_moved(model, variant, np.array([i]), [9, 29])[0].tolist()))
     report = {
         "network": args.network, "checkpoint": str(args.checkpoint), "replans": args.at,
         "standing_by_situation": {k: {"vehicles": len(v), "plan_1s_m": round(float(np.mean([x[0] for x in v])), 3),
                                       "plan_3s_m": round(float(np.mean([x[1] for x in v])), 3)}
                                   for k, v in sorted(by_situation.items())},
-        "free_standing_plan_1s_m": {k: round(float(np.mean(v)), 3) if v else None for k, v in changed.items()},
+        **{f"free_standing_plan_{t}s_m": {k: round(float(np.mean([x[c] for x in v])), 3) if v else None
+                                          for k, v in changed.items()} for c, t in enumerate((1, 3))},
     }  # fmt: skip
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=2) + "\n")
