@@ -166,6 +166,8 @@ class Actuator:
         self._index_edge: dict[str, int] = {}  # vehicle -> edge id at its last route index read
         self._index: dict[str, int] = {}  # vehicle -> that route index
         self._next_lanes: dict[str, int] = {}  # vehicle -> `Located.next_lanes` at that index
+        self._next_edge: dict[str, str] = {}  # vehicle -> the route's edge after that index ("": none)
+        self._row_lane: list[str] = [""]  # row of lane_columns() -> lane id
 
     # ---- ownership ---------------------------------------------------------------------------
     def take(self, vid: str) -> None:
@@ -192,6 +194,7 @@ class Actuator:
         self._index_edge.pop(vid, None)
         self._index.pop(vid, None)
         self._next_lanes.pop(vid, None)
+        self._next_edge.pop(vid, None)
 
     # ---- topology caches ---------------------------------------------------------------------
     def lane_info(self, lane: str) -> LaneInfo | None:
@@ -211,6 +214,7 @@ class Actuator:
         row = self._lane_row[lane] = len(self._row_info) if info is not None else 0
         if info is not None:
             self._row_info.append(info)
+            self._row_lane.append(lane)
         return row
 
     def lanes_to(self, edge: str, next_edge: str) -> tuple[int, ...]:
@@ -297,6 +301,15 @@ class Actuator:
             info, route = self._row_info[row], self._routes.get(vid, ())
             ok = self.lanes_to(info.edge, route[i + 1]) if info and not info.internal and i + 1 < len(route) else ()
             self._next_lanes[vid] = sum(1 << lane for lane in ok)
+            self._next_edge[vid] = route[i + 1] if 0 <= i < len(route) - 1 else ""
+
+    def lane_ids(self, rows: np.ndarray) -> list[str]:
+        """The lane id of each row [n] of lane_columns() ("": not on a lane)."""
+        return list(map(self._row_lane.__getitem__, rows.tolist()))
+
+    def next_edges(self, vids: list[str]) -> list[str]:
+        """The edge after each located vehicle's route index ("": its route ends there, or not known)."""
+        return list(map(self._next_edge.get, vids, itertools.repeat("")))
 
     def lane_rows(self, lane_ids: list[str]) -> np.ndarray:
         """Each lane's row [n] of lane_columns() (0: "", not on a lane); lanes met for the first time are read."""

@@ -623,17 +623,13 @@ class Loop:
 
     def _own_signals(self, act: Actuator, frame, survey: _Survey) -> np.ndarray:
         """`SceneTensors.agent_signal` [A] of the frame's vehicles: each surveyed one's own stop line,
-        from the lane and route its survey found (the same link `observe.read_own_signals` asks SUMO
-        for); OWN_SIGNAL_UNKNOWN for the others (SUMO's, or gone)."""
+        from the lane and route index its survey found (the link `observe.read_own_signals` asks SUMO
+        for, with no calls); OWN_SIGNAL_UNKNOWN for the others (SUMO's, or gone)."""
         out = np.full(frame.num_vehicles, OWN_SIGNAL_UNKNOWN, dtype=np.int64)
         loc = survey.loc
         here = np.flatnonzero(loc.present)  # [m'] positions in the survey
-        lanes, next_edges = [], []
-        for j, ri in zip(here.tolist(), loc.route_index[here].tolist()):
-            info, route = loc.lanes[j], act.route(survey.vids[j])
-            lanes.append("" if info is None or info.internal else f"{info.edge}_{info.index}")
-            next_edges.append(route[ri + 1] if 0 <= ri < len(route) - 1 else "")
-        out[np.flatnonzero(survey.pos_of >= 0)[here]] = self.signals.own_rows(lanes, next_edges)
+        rows = self.signals.own_rows(act.lane_ids(loc.lane_row[here]), act.next_edges(pick(survey.vids, here)))
+        out[np.flatnonzero(survey.pos_of >= 0)[here]] = rows
         return out
 
     def _hand_back_rows(self, act: Actuator, taken: set, frame, rows, cause: str) -> None:
