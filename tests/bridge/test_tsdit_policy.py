@@ -39,3 +39,24 @@ def test_info_describes_the_bundled_checkpoint(capsys):
     info = json.loads(capsys.readouterr().out)
     assert info["preset"] == "tsdit-s" and info["parameters"] > 100_000
     assert info["validation"] and info["training_data"]
+
+
+def test_a_checkpoint_that_reads_own_signals_drives_the_grid_and_differs_from_one_that_does_not(grid_cfg, tmp_path):
+    """The whole path of `own_signal`: the policy asks the loop for each car's own stop line, the
+    model reads it (the same weights without the option drive otherwise), and nothing unsafe happens."""
+    from bridge.policies import TSDiTPolicy
+    from model.checkpoint import save_checkpoint
+    from model.tsdit import TSDiT
+
+    bundled, _ = load_checkpoint(default_checkpoint())
+    own = TSDiT(bundled.cfg.replace(own_signal=True), bundled.norm)
+    own.load_state_dict(bundled.state_dict())
+    path = save_checkpoint(tmp_path / "own.pt", own)
+    policy = TSDiTPolicy(path, threads=1)
+    assert policy.reads_own_signal and not TSDiTPolicy(default_checkpoint(), threads=1).reads_own_signal
+    s = _run(grid_cfg, tmp_path / "own", steps=300, seed=0, checkpoint=str(path))
+    _run(grid_cfg, tmp_path / "plain", steps=300, seed=0)  # the same weights, not reading it
+    assert s["events"]["collisions"] == 0 and s["events"]["teleports"] == 0
+    assert s["learned_vehicle_steps"] > 1000
+    body = lambda run: (tmp_path / run / "fcd.xml").read_bytes().split(b"-->", 1)[1]  # noqa: E731
+    assert body("own") != body("plain")
