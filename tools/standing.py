@@ -41,8 +41,6 @@ STOP_LINE_M = 15.0  # a stop line up to this far ahead, within 2.5 m of the head
 class _Keeper(TSDiTPolicy):
     """The checkpoint's policy, keeping the scenes of the chosen replans (with each car's own stop line)."""
 
-    reads_own_signal = True
-
     def __init__(self, checkpoint: Path, at: set[int]):
         super().__init__(checkpoint, threads=1)
         self.reads_own_signal = True  # (a model without `own_signal` does not read it)
