@@ -373,6 +373,10 @@ class Actuator:
         along = on_lane & (internal | ((want == lane) & (drift < ALONG_LAT_M))) & self.euler
         return LanePlan(want, required, release, along, normal, loc.lanes)
 
+    def commanded(self, vids: list[str]) -> np.ndarray:
+        """The last speed [n] (m/s) sent to each vehicle with `setSpeed` (NaN: none since it was taken)."""
+        return np.fromiter(map(self._commanded.get, vids, itertools.repeat(np.nan)), np.float64, len(vids))
+
     def lane_change_safe(self, vid: str, direction: int) -> bool:
         """SUMO's own safety check of a change by one lane to the left (+) or right (-)."""
         return bool(self.api.vehicle.couldChangeLane(vid, 1 if direction > 0 else -1))
@@ -392,7 +396,7 @@ class Actuator:
         of `errors` (gone). Only the commands that differ from a vehicle's last are sent."""
         set_speed, commanded = self.vehicle.setSpeed, self._commanded
         speeds = np.where(speeds > 0.0, speeds, 0.0)  # [n]
-        last = np.fromiter(map(commanded.get, vids, itertools.repeat(np.nan)), np.float64, len(vids))  # [n]
+        last = self.commanded(vids)  # [n]
         rows = np.flatnonzero(speeds != last).tolist()  # [k] the new commands
         ids, values = list(map(vids.__getitem__, rows)), speeds[rows].tolist()
         try:

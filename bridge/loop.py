@@ -438,6 +438,7 @@ class Loop:
                     lambda r, within: self._signals_at_end(act, frame, [ids[i] for i in r.tolist()], loc, on[r], within),
                     min_gap=table.min_gap[slot], longest=float(table.length[frame.slot].max()),
                     free_ahead=self._free_ahead(act, frame, rows, loc, on, errors),
+                    commanded=act.commanded(ids), dawdle=table.sigma[slot] * table.accel[slot] * self.dt,
                 )  # fmt: skip
                 env.leader_gap[on], env.leader_speed[on] = got.leader_gap, got.leader_speed
                 env.stop_dist[on], env.sumo_speed[on] = got.stop_dist, got.sumo_speed
@@ -491,6 +492,10 @@ class Loop:
         errors = self._traci_errors()
         loc = survey.loc.subset(pos)
         gone = ~loc.present  # removed between read and write (a TraCI client, a teleport)
+        if act.api.vehicle.getIDCount() != frame.num_vehicles:  # removed since the survey: a vehicle whose
+            now = set(act.api.vehicle.getIDList())  # speed command stays the same gets no call to fail
+            gone |= np.fromiter((v not in now for v in vids), bool, len(vids))
+            loc = dataclasses.replace(loc, present=~gone)
         ev.add("handback", "vanished", t_s, _where(vids, gone), frame.xy[fr[gone]])
         taken.difference_update(_where(vids, gone))
         no_lane = loc.present & ~loc.on_lane

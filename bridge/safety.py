@@ -16,7 +16,9 @@ Each learned vehicle's planned step is checked, vectorised over vehicles:
   braking within its `emergencyDecel`;
 - junctions: near a junction the plan may not exceed the speed SUMO's own driver would take there
   (`getSpeedWithoutTraCI`, which weighs links, foes and right of way) by more than a margin while
-  that driver drives on, nor at all where it brakes or waits;
+  that driver drives on, nor at all where it brakes or waits. That driver is computed with the last
+  speed command as its top speed, so for a vehicle the command holds standing, SUMO's link at the
+  lane's end says whether it may move off (`getNextLinks`' isOpen; see `read_surroundings`);
 - lane changes: a lane change SUMO's own gap check refuses (`couldChangeLane`) is not made;
 - boxes: a step whose box would come within `BOX_MARGIN_M` of another vehicle's box (or overlap it)
   is shortened to half, else the vehicle waits where it is for the step.
@@ -45,6 +47,7 @@ REVERSE_TOLERANCE_M = 0.01  # a backward component above this (per step) counts 
 JUNCTION_LOOKAHEAD_M = 60.0  # look for junction foes this far ahead
 YIELD_HORIZON_S = 6.0  # yield to a foe with right of way that reaches the conflict point within this
 FOE_MOVING_MPS = 1.0  # a foe slower than this is standing, not arriving
+MOVING_MPS = 0.1  # near a junction, a vehicle slower than this goes on only where SUMO's driver moves off
 LOOKAHEAD_S = 6.0  # junction look-ahead: this many seconds at the current speed (at least 30 m)
 RED = "rRu"  # SUMO's signal state characters that mean stop: red ('r', 'R') and red-yellow ('u')
 NO_SIGNAL_WITHIN = "-"  # `read_surroundings`' signal_at_end: no stop line on the route close enough to slow
@@ -88,7 +91,8 @@ class Surroundings:
 def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.ndarray], speed: np.ndarray,
                       decel: np.ndarray, to_lane_end: np.ndarray, top_speed: np.ndarray, tau: np.ndarray,
                       signal_at_end: Callable[[np.ndarray, np.ndarray], list[str]] | None = None, *,
-                      min_gap: np.ndarray, longest: float, free_ahead: np.ndarray | None = None) -> Surroundings:  # fmt: skip
+                      min_gap: np.ndarray, longest: float, free_ahead: np.ndarray | None = None,
+                      commanded: np.ndarray | None = None, dawdle: np.ndarray | None = None) -> Surroundings:  # fmt: skip
     """One getLeader per vehicle, looking as far as a leader could slow it; SUMO's junction speed for
     those near the end of their lane; the junction's foes and signal for those that could reach its
     stop line too fast to stop. `v` is SUMO's vehicle domain (`api.vehicle`, or the
@@ -110,6 +114,17 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
     the lane's end only when there is none. So a vehicle whose every lane-mate ahead is too far to
     bind, or that has none and is too far from its lane's end for anything past it to bind, is not
     asked: whatever SUMO would report cannot slow it.
+
+    `commanded` [n] (m/s; NaN, or None for all: not commanded since taken) is the last `setSpeed` sent
+    to each vehicle, `dawdle` [n] (m/s; None: 0) how far below it SUMO's driver may drop a step by its
+    own imperfection (sigma x accel x dt). SUMO's driver is computed with that command as its top speed:
+    `getSpeedWithoutTraCI` never exceeds it (measured on the grid: a car held at 0 at a red light read
+    0 through the whole green that followed, with no leader and no foe; commanded 10 m/s from
+    standing, it read 0.25, then 9.9). So it tells only whether that driver would go slower than the
+    command. Where it would not, beyond its dawdling, the driver goes on at least at the command
+    (`sumo_speed` is the command). Where the command holds the vehicle (nearly) standing, that says
+    nothing about moving off: SUMO's link at the lane's end does (`getNextLinks`' isOpen, which weighs
+    the signal, right of way and foes for this vehicle): open, no junction limit (inf); closed, held.
     """
     n = len(ids)
     gap = np.full(n, np.inf)
@@ -142,6 +157,13 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
     # near a junction, also SUMO's own driver's speed for this vehicle (right of way, foes, links)
     sumo_speed[near] = np.fromiter(map(v.getSpeedWithoutTraCI, pick(ids, np.flatnonzero(near))), np.float64,
                                    int(near.sum()))  # fmt: skip
+    if commanded is not None:  # (see the docstring: SUMO's answer is capped by our own command)
+        slack = TOLERANCE_MPS + (0.0 if dawdle is None else dawdle)
+        capped = near & (sumo_speed >= commanded - slack)  # [n] (NaN commanded: False, SUMO's own answer)
+        sumo_speed[capped] = np.maximum(sumo_speed[capped], commanded[capped])
+        held = np.flatnonzero(capped & (commanded < MOVING_MPS))  # [k] the command holds them standing
+        opened = [not links or bool(links[0][2]) for links in map(v.getNextLinks, pick(ids, held))]
+        sumo_speed[held[np.array(opened, dtype=bool)]] = np.inf
     # a stop line (or conflict point) further ahead than `binds` [n] m plus the stop margin cannot slow it
     binds = stopping_gap(top_speed + TOLERANCE_MPS, decel, tau) + 1.0
     binding = near & (to_lane_end - STOP_MARGIN_M <= binds)
@@ -250,7 +272,7 @@ def guard_speed(
         # that driver brakes or waits (a foe with priority, a blocked exit): with the margin there,
         # learned vehicles crept into junctions at 1 m/s. Measured over 1,500 steps of the four bundled
         # networks: SUMO collisions 17 -> 3, mean speeds lower (vehicles wait where SUMO's would).
-        goes = env.sumo_speed >= np.maximum(speed_now - TOLERANCE_MPS, 0.1)
+        goes = env.sumo_speed >= np.maximum(speed_now - TOLERANCE_MPS, MOVING_MPS)
         clamp(np.where(goes, env.sumo_speed + JUNCTION_MARGIN_MPS, env.sumo_speed), JUNCTION, strict=True)
     # the physical floor: never brake harder than the type's emergency deceleration
     clamp(np.maximum(speed_now - emergency_decel * dt, 0.0), DECEL, below=False)

@@ -108,7 +108,7 @@ def test_disk_full_gives_one_line_error_and_keeps_the_last_complete_summary(grid
 
 class _RemovesAVehicle(ConstantVelocityPolicy):
     """Constant velocity; while planning (after the read, before the write) it removes one learned
-    vehicle from SUMO for real, as another TraCI client might."""
+    vehicle it plans for from SUMO for real, as another TraCI client might."""
 
     def __init__(self):
         super().__init__()
@@ -118,10 +118,11 @@ class _RemovesAVehicle(ConstantVelocityPolicy):
         import libsumo
 
         p = super().plan(scene, seed)
-        ids = libsumo.vehicle.getIDList()
-        if len(ids) > 3 and len(self.removed) < 5:
-            libsumo.vehicle.remove(ids[1])
-            self.removed.append(ids[1])
+        ids = libsumo.vehicle.getIDList()  # (the frame's ids: nothing changed since the read)
+        if len(p.rows) > 3 and len(self.removed) < 5:
+            vid = ids[int(p.rows[1])]
+            libsumo.vehicle.remove(vid)
+            self.removed.append(vid)
         return p
 
 

@@ -373,3 +373,97 @@ def test_a_leader_search_left_out_for_lane_mates_out_of_reach_never_misses_a_lea
                     progress=False, monitor=False, threads=1)  # fmt: skip
     Loop(cfg, tap=check).run()
     assert seen["binding"] > 1000 and seen["left_out"] > 1000, seen
+
+
+def _standing_at_red(api, frame) -> str | None:
+    """A vehicle SUMO's driver has brought to a halt at a red light, with no leader (None: none yet)."""
+    for j, vid in enumerate(frame.ids):
+        tls = api.vehicle.getNextTLS(vid)
+        if frame.speed[j] < 0.01 and tls and tls[0][2] < 3.0 and tls[0][3] in safety.RED and not api.vehicle.getLeader(vid, 50.0):
+            return vid
+    return None
+
+
+def test_sumos_junction_speed_is_capped_by_the_last_command_so_a_held_car_asks_its_link_whether_to_go(grid_cfg, tmp_path):
+    """`getSpeedWithoutTraCI` is SUMO's driver computed with the last `setSpeed` as its top speed: a car
+    held at 0 at a red light reads 0 through the green that follows, with no leader and no foe. Told
+    the command, `read_surroundings` asks SUMO's link at the lane's end instead: closed at red (the
+    car stays held at SUMO's 0), open at green (no junction limit)."""
+    from bridge.loop import Loop
+
+    vid, held, seen = None, 0, {"red": 0, "green": 0}
+    for api, obs, act, frame in _frames(grid_cfg, tmp_path, 1200):
+        if vid is None:
+            vid = _standing_at_red(api, frame)
+            if vid is not None:
+                act.take(vid)
+            continue
+        act.advance_all([vid], np.zeros(1), Loop._traci_errors())  # held where it stands
+        held += 1
+        if held < 3:  # (SUMO's answer read at a step is its driver's of the step before)
+            continue
+        j = frame.ids.index(vid)
+        loc = act.locate([vid], Loop._traci_errors())
+        t, slot = obs.table, frame.slot[[j]]
+        args = (api.vehicle, [vid], frame.speed_of, frame.speed[[j]], t.decel[slot], loc.to_end, t.max_speed[slot], t.tau[slot])
+        kw = dict(min_gap=t.min_gap[slot], longest=float(t.length[frame.slot].max()))
+        raw = safety.read_surroundings(*args, **kw).sumo_speed[0]
+        told = safety.read_surroundings(*args, **kw, commanded=act.commanded([vid]), dawdle=np.zeros(1)).sumo_speed[0]
+        state = api.vehicle.getNextTLS(vid)[0][3]
+        assert raw == 0.0, (frame.time_s, state, raw)  # SUMO's driver: our 0 back, whatever the light
+        if state in safety.RED:
+            assert told == 0.0
+            seen["red"] += 1
+        elif state == "G":
+            assert told == np.inf
+            seen["green"] += 1
+            if seen["green"] >= 50:
+                break
+    assert vid is not None and seen["red"] > 10 and seen["green"] >= 50, (vid, seen)
+
+
+def test_learned_cars_that_stop_near_a_junction_drive_on_once_it_lets_them(grid_cfg, tmp_path):
+    """With the safety layer on, cars driven by a policy that always wants to speed up (to 12 m/s at
+    2 m/s^2) stop where the layer makes them (red lights, leaders, foes) and drive on again: over 1,000
+    steps of the grid, at least 80 % of those that stood for 1 s or more within 30 m of their lane's
+    end later drive at 5 m/s or more (SUMO's own drivers on this grid: 54 of 61). Before the layer
+    asked SUMO's link, none did: SUMO's junction speed echoed their own 0."""
+    import torch
+
+    from bridge.config import RunConfig
+    from bridge.loop import Loop
+    from bridge.policies import ConstantVelocityPolicy, Plan
+
+    class Eager(ConstantVelocityPolicy):
+        def plan(self, scene, seed):
+            rows = torch.nonzero(scene.predicted).flatten().numpy()
+            now = scene.agent_state[rows, -1].double().numpy()  # [A_p, 4]
+            t = np.arange(1, self.horizon + 1) * scene.dt  # [T] s
+            speed = np.minimum(now[:, 3, None] + 2.0 * t, np.maximum(now[:, 3, None], 12.0))  # [A_p, T]
+            dist = np.cumsum(speed * scene.dt, axis=1)  # [A_p, T] m
+            heading = np.stack([np.cos(now[:, 2]), np.sin(now[:, 2])], -1)
+            xy = now[:, None, :2] + dist[..., None] * heading[:, None]
+            return Plan(rows, xy, np.repeat(now[:, 2:3], self.horizon, 1), speed, np.isfinite(xy).all(-1))
+
+    stood: dict[str, int] = {}  # vehicle -> steps standing near its lane's end in a row (at least)
+    stopped, drove_on = set(), set()
+
+    def watch(k, obs, frame, learned):
+        lanes = [obs.api.vehicle.getLaneID(v) for v in frame.ids]
+        for j, vid in enumerate(frame.ids):
+            to_end = obs.api.lane.getLength(lanes[j]) - obs.api.vehicle.getLanePosition(vid)
+            if frame.speed[j] < 0.1 and to_end < 30.0:
+                stood[vid] = stood.get(vid, 0) + 1
+                if stood[vid] >= 10:
+                    stopped.add(vid)
+            else:
+                stood[vid] = 0
+                if vid in stopped and frame.speed[j] >= 5.0:
+                    drove_on.add(vid)
+        return np.zeros(frame.num_vehicles, dtype=bool)
+
+    cfg = RunConfig(scenario=str(grid_cfg), policy="cv", steps=1000, out=str(tmp_path / "run"), fcd=False,
+                    progress=False, monitor=False, threads=1)  # fmt: skip
+    summary = Loop(cfg, policy=Eager(), tap=watch).run()
+    assert summary["events"]["collisions"] == 0 and summary["events"]["teleports"] == 0, summary["events"]
+    assert len(stopped) >= 20 and len(drove_on) >= 0.8 * len(stopped), (len(stopped), len(drove_on))
