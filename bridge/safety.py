@@ -56,6 +56,8 @@ LEADER_SLACK_M = 1.0  # the leader search reaches this far beyond the longest ga
 # speed command on a curved junction lane differs from the plan's point by ~0.1-0.2 m (measured: the
 # exact check let creeping junction collisions through)
 BOX_MARGIN_M = 0.3
+CLOSE_KEEP_M = 0.05  # two boxes within the margin already keep this gap, or part towards it ...
+CLOSE_PART_M = 0.005  # ... by at least this much a step (m)
 HOLD_FRACTIONS = (0.5, 0.0)  # a move that would come too close is shortened to these parts, in turn
 
 
@@ -392,7 +394,15 @@ def keep_clear(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, size: np
     axes = pair_axes(yaw_all[i], yaw_all[j])  # [N, 4, 2]
     grown = pair_extents(axes, grown_all[i], grown_all[j])  # [N, 4] m
     close = centres_overlap(xy0[j] - xy0[i], axes, grown)  # [N] too close already where they stand
-    extents = np.where(close[:, None], pair_extents(axes, size_all[i], size_all[j]), grown)
+    # a close pair is checked without the margin, but the two must part by CLOSE_PART_M a step until they
+    # are CLOSE_KEEP_M apart: checked exactly, two cars creeping past each other on a junction touched by
+    # up to 4 mm where SUMO placed them on their curved lanes (the bundled grid and highway, 3,000 steps:
+    # 5 and 1 such onsets), and kept at their gap, a pair creeping side by side at a merge came 1 mm
+    # closer than checked, a little each step
+    exact = pair_extents(axes, size_all[i], size_all[j])  # [N, 4] m
+    apart = (np.abs(axes @ (xy0[j] - xy0[i])[:, :, None])[..., 0] - exact).max(1)  # [N] m, separation now
+    keep_apart = np.clip(apart + CLOSE_PART_M, 0.0, CLOSE_KEEP_M)[:, None]
+    extents = np.where(close[:, None], exact + keep_apart, grown)
     heading_i, heading_j = axes[:, 0], axes[:, 2]  # [N, 2]
     both = j < n  # both vehicles of the pair are moved
     level = np.zeros(n, dtype=np.int64)  # [n] index into parts

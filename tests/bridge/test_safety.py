@@ -108,6 +108,19 @@ def test_a_vehicle_held_back_holds_back_its_follower_and_close_neighbours_can_st
     assert held.tolist() == [False]
 
 
+def test_two_boxes_closer_than_the_keep_gap_may_only_part():
+    # 1 cm side by side (SUMO placing cars on curved junction lanes errs by millimetres a step): driving
+    # on alongside waits, a move that parts them by at least CLOSE_PART_M goes, and at the keep gap
+    # driving on alongside goes again
+    side = 2.0 + 0.01
+    out, held = _keep_clear([[0.0, 0.0]], [[0.5, 0.0]], [[0.0, side]])
+    assert held.tolist() == [True] and out.tolist() == [[0.0, 0.0]]
+    out, held = _keep_clear([[0.0, 0.0]], [[0.5, -safety.CLOSE_PART_M - 1e-3]], [[0.0, side]])
+    assert held.tolist() == [False]
+    out, held = _keep_clear([[0.0, 0.0]], [[0.5, 0.0]], [[0.0, 2.0 + safety.CLOSE_KEEP_M + 1e-3]])
+    assert held.tolist() == [False]
+
+
 def test_holds_travel_back_a_whole_queue_so_no_moved_box_ends_in_another():
     # twelve 5 m cars 0.4 m apart behind a standing one, each planning 1 m: the front one must wait,
     # then the one behind it, and so on; each try settles one car more (a fixed six tries left the
