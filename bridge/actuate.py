@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import logging
+import math
 
 import numpy as np
 import traci.constants as tc
@@ -42,8 +43,8 @@ AHEAD_S = 1.0  # how far ahead (s) `lateral_ahead` looks (the loop's LOOKAHEAD_S
 AHEAD_MARGIN_M = 5.0  # ... and it counts only while that second ends this far before the lane's end
 
 
-# dtypes of `Actuator.lane_columns()`: on a lane, internal, lane index, length, width, lane count
-_COLUMN_DTYPES = (bool, bool, np.int64, np.float64, np.float64, np.int64)
+# dtypes of `Actuator.lane_columns()`: on a lane, internal, lane index, length, width, lane count, speed limit
+_COLUMN_DTYPES = (bool, bool, np.int64, np.float64, np.float64, np.int64, np.float64)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,6 +57,7 @@ class LaneInfo:
     width: float  # m
     lanes: int  # lanes of the edge
     internal: bool  # a junction's internal lane
+    speed: float = math.inf  # m/s, the lane's speed limit
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,6 +80,9 @@ class Located:
         lane_count: i64, lanes of the current edge (1 off lane).
         next_lanes: i64, bit i set: lane i of the current edge continues to the route's next edge (0 on
             a junction, off lane, on the route's last edge, or for a vehicle not taken).
+        speed_limit: m/s, the speed limit of the current lane where it is a normal one (inf on a junction
+            or off lane).
+        next_speed_limit: m/s, the speed limit of the route's next edge (inf: none, or not taken).
     """
 
     present: np.ndarray
@@ -94,15 +99,17 @@ class Located:
     width: np.ndarray
     lane_count: np.ndarray
     next_lanes: np.ndarray
+    speed_limit: np.ndarray
+    next_speed_limit: np.ndarray
 
     @staticmethod
-    def of(present, lanes, rows, columns, pos, lat, route_index, route_len, next_lanes) -> Located:
+    def of(present, lanes, rows, columns, pos, lat, route_index, route_len, next_lanes, next_speed_limit) -> Located:
         """Derive the per-lane arrays once (the write path reads them several times a step): `rows` [n]
         index `columns`, the per-lane arrays of `Actuator.lane_columns()`."""
-        on_lane, internal, lane_index, length, width, count = (c[rows] for c in columns)
+        on_lane, internal, lane_index, length, width, count, limit = (c[rows] for c in columns)
         to_end = np.where(length > 0.0, length - pos, 0.0)
         return Located(present, lanes, rows, pos, lat, route_index, route_len, lane_index, on_lane, internal,
-                       to_end, width, count, next_lanes)  # fmt: skip
+                       to_end, width, count, next_lanes, limit, next_speed_limit)  # fmt: skip
 
     def subset(self, idx: np.ndarray) -> Located:
         """The rows `idx` [m] (positions into these arrays; all of them in order: this one itself)."""
@@ -167,6 +174,8 @@ class Actuator:
         self._index: dict[str, int] = {}  # vehicle -> that route index
         self._next_lanes: dict[str, int] = {}  # vehicle -> `Located.next_lanes` at that index
         self._next_edge: dict[str, str] = {}  # vehicle -> the route's edge after that index ("": none)
+        self._next_limit: dict[str, float] = {}  # vehicle -> that edge's speed limit (m/s; inf: none)
+        self._edge_speed: dict[str, float] = {}  # edge -> its first lane's speed limit (m/s)
         self._row_lane: list[str] = [""]  # row of lane_columns() -> lane id
 
     # ---- ownership ---------------------------------------------------------------------------
@@ -195,6 +204,7 @@ class Actuator:
         self._index.pop(vid, None)
         self._next_lanes.pop(vid, None)
         self._next_edge.pop(vid, None)
+        self._next_limit.pop(vid, None)
 
     # ---- topology caches ---------------------------------------------------------------------
     def lane_info(self, lane: str) -> LaneInfo | None:
@@ -210,7 +220,8 @@ class Actuator:
             internal = edge.startswith(":")
             lanes = 1 if internal else int(self.api.edge.getLaneNumber(edge))
             info = LaneInfo(edge, int(idx), float(self.api.lane.getLength(lane)),
-                            float(self.api.lane.getWidth(lane)), lanes, internal)  # fmt: skip
+                            float(self.api.lane.getWidth(lane)), lanes, internal,
+                            float(self.api.lane.getMaxSpeed(lane)))  # fmt: skip
         row = self._lane_row[lane] = len(self._row_info) if info is not None else 0
         if info is not None:
             self._row_info.append(info)
@@ -237,6 +248,13 @@ class Actuator:
             lanes = range(int(self.api.edge.getLaneNumber(edge)))
             length = self._edge_length[edge] = min(self.api.lane.getLength(f"{edge}_{i}") for i in lanes)
         return length
+
+    def edge_speed(self, edge: str) -> float:
+        """Speed limit (m/s) of the edge's first lane."""
+        speed = self._edge_speed.get(edge)
+        if speed is None:
+            speed = self._edge_speed[edge] = float(self.api.lane.getMaxSpeed(f"{edge}_0"))
+        return speed
 
     def route(self, vid: str) -> tuple[str, ...]:
         """The route of a vehicle taken by the bridge (empty for others)."""
@@ -276,7 +294,8 @@ class Actuator:
         rl = np.fromiter(map(self._route_len.get, vids, itertools.repeat(0)), np.int64, n)
         nl = np.fromiter(map(self._next_lanes.get, vids, itertools.repeat(0)), np.int64, n)
         nl[~present] = 0
-        return Located.of(present, lanes, rows, columns, pos, lat, ri, rl, nl)
+        nsl = np.fromiter(map(self._next_limit.get, vids, itertools.repeat(math.inf)), np.float64, n)
+        return Located.of(present, lanes, rows, columns, pos, lat, ri, rl, nl, nsl)
 
     def _route_indices(self, vids: list[str], rows: np.ndarray, edge: np.ndarray) -> np.ndarray:
         """Route index [n] of each vehicle (all present), on the lanes at `rows` [n] of lane_columns(),
@@ -301,7 +320,8 @@ class Actuator:
             info, route = self._row_info[row], self._routes.get(vid, ())
             ok = self.lanes_to(info.edge, route[i + 1]) if info and not info.internal and i + 1 < len(route) else ()
             self._next_lanes[vid] = sum(1 << lane for lane in ok)
-            self._next_edge[vid] = route[i + 1] if 0 <= i < len(route) - 1 else ""
+            self._next_edge[vid] = nxt = route[i + 1] if 0 <= i < len(route) - 1 else ""
+            self._next_limit[vid] = self.edge_speed(nxt) if nxt else math.inf
 
     def lane_ids(self, rows: np.ndarray) -> list[str]:
         """The lane id of each row [n] of lane_columns() ("": not on a lane)."""
@@ -322,7 +342,7 @@ class Actuator:
     def lane_columns(self) -> tuple[np.ndarray, ...]:
         """Per-lane arrays [rows] of every lane met so far (row 0: not on a lane): on a lane, internal,
         lane index on the edge (-1), length of a normal lane (0 internal), width (3.2 m), the edge's
-        lane count (1). Extended by the rows of the lanes met since the last call, with their edge ids
+        lane count (1), speed limit of a normal lane (inf internal). Extended by the rows of the lanes met since the last call, with their edge ids
         (a rebuild of every row took ~0.3 ms on a slowed host, on a third of the steps at 500 vehicles)."""
         new = self._row_info[len(self._row_edge) :]
         if new:
@@ -335,6 +355,7 @@ class Actuator:
                 [0.0 if i is None or i.internal else i.length for i in new],
                 [3.2 if i is None else i.width for i in new],
                 [1 if i is None else i.lanes for i in new],
+                [math.inf if i is None or i.internal else i.speed for i in new],
             )
             self._row_edge = np.concatenate([self._row_edge, np.array(edge, dtype=np.int64)])
             self._columns = tuple(np.concatenate([c, np.array(a, dtype=c.dtype)]) for c, a in zip(self._columns, added))

@@ -542,9 +542,13 @@ class Loop:
         if self.cfg.safety:
             speed_now = frame.speed[fr]  # [n] m/s
             env = survey.env.subset(pos[sel])
+            moved = loc.subset(sel)
+            allowed = safety.allowed_speed(moved.speed_limit, moved.next_speed_limit, moved.to_end, table.decel[slot],
+                                           table.speed_factor[slot])  # fmt: skip
             speed, cause = safety.guard_speed(
                 speed_now, speed, env, self.dt, accel=table.accel[slot], decel=table.decel[slot],
-                emergency_decel=table.emergency_decel[slot], max_speed=table.max_speed[slot], tau=table.tau[slot],
+                emergency_decel=table.emergency_decel[slot], max_speed=np.minimum(table.max_speed[slot], allowed),
+                tau=table.tau[slot],
             )  # fmt: skip
             target, backwards = safety.clamp_advance(xy, target, speed, self.dt, yaw)
             ev.add("intervention", "reverse", t_s, _where(ids, backwards), frame.xy[fr[backwards]])

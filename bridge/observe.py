@@ -184,6 +184,7 @@ class VehicleTable:
         vclass, vtype: [C] object (str).
         max_speed, accel, decel, emergency_decel, min_gap, tau: [C] f64, the vehicle type's limits.
         sigma: [C] f64, the type's driver imperfection (Krauss dawdling, 0-1).
+        speed_factor: [C] f64, the vehicle's factor on speed limits (SUMO's `speedFactor`, drawn per vehicle).
         hist: [C, 2 T_h, 4] f32, (x, y, yaw, speed), scene frame, ring over the time axis with every
             step in two columns (c and c + T_h): the last T_h steps are always one contiguous window.
         hist_valid: [C, 2 T_h] bool, the same layout.
@@ -214,7 +215,7 @@ class VehicleTable:
         self.agent_type = grow(get("agent_type"), c, np.int64, 0)
         self.vclass = grow(get("vclass"), c, object, "")
         self.vtype = grow(get("vtype"), c, object, "")
-        for name in ("max_speed", "accel", "decel", "emergency_decel", "min_gap", "tau", "sigma"):
+        for name in ("max_speed", "accel", "decel", "emergency_decel", "min_gap", "tau", "sigma", "speed_factor"):
             setattr(self, name, grow(get(name), c, np.float64, 0.0))
         self.hist = grow(get("hist"), (c, 2 * t, 4), np.float32, 0.0)
         self.hist_valid = grow(get("hist_valid"), (c, 2 * t), bool, False)
@@ -244,6 +245,7 @@ class VehicleTable:
         self.min_gap[s] = v.getMinGap(vid)
         self.tau[s] = v.getTau(vid)
         self.sigma[s] = v.getImperfection(vid)
+        self.speed_factor[s] = v.getSpeedFactor(vid)
         self.hist_valid[s] = False
         return s
 

@@ -14,6 +14,8 @@ Each learned vehicle's planned step is checked, vectorised over vehicles:
   itself on its route, into its follower);
 - physical limits: speed within [0, the type's maxSpeed], acceleration within the type's `accel`,
   braking within its `emergencyDecel`;
+- speed limits: no faster than the lane's limit times the vehicle's `speedFactor`, as SUMO's drivers,
+  braking ahead of a slower next edge on the route (`allowed_speed`);
 - junctions: near a junction the plan may not exceed the speed SUMO's own driver would take there
   (`getSpeedWithoutTraCI`, which weighs links, foes and right of way) by more than a margin while
   that driver drives on, nor at all where it brakes or waits. That driver is computed with the last
@@ -245,6 +247,16 @@ def safe_speed(gap: np.ndarray, leader_speed: np.ndarray, decel: np.ndarray, tau
     bt = decel * tau
     g = np.maximum(gap, 0.0)
     return -bt + np.sqrt(bt * bt + leader_speed * leader_speed + 2.0 * decel * g)
+
+
+def allowed_speed(limit: np.ndarray, next_limit: np.ndarray, to_end: np.ndarray, decel: np.ndarray,
+                  speed_factor: np.ndarray) -> np.ndarray:  # fmt: skip
+    """The fastest speed [n] (m/s) the traffic rules allow, as SUMO's drivers keep them: the speed limit
+    of the current lane `limit` [n] (inf on a junction) and, braking at `decel` [n] over the `to_end`
+    [n] m left of the lane, that of the route's next edge `next_limit` [n] (inf: none), each times
+    the vehicle's own `speed_factor` [n]."""
+    ahead = np.sqrt(next_limit * next_limit + 2.0 * decel * to_end)  # [n] (inf stays inf)
+    return speed_factor * np.minimum(limit, ahead)
 
 
 def guard_speed(

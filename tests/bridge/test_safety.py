@@ -388,6 +388,64 @@ def test_a_leader_search_left_out_for_lane_mates_out_of_reach_never_misses_a_lea
     assert seen["binding"] > 1000 and seen["left_out"] > 1000, seen
 
 
+def _eager(top_mps: float):
+    """A policy that always speeds up at 2 m/s^2 along its heading, to `top_mps` (or its speed now)."""
+    import torch
+
+    from bridge.policies import ConstantVelocityPolicy, Plan
+
+    class Eager(ConstantVelocityPolicy):
+        def plan(self, scene, seed):
+            rows = torch.nonzero(scene.predicted).flatten().numpy()
+            now = scene.agent_state[rows, -1].double().numpy()  # [A_p, 4]
+            t = np.arange(1, self.horizon + 1) * scene.dt  # [T] s
+            speed = np.minimum(now[:, 3, None] + 2.0 * t, np.maximum(now[:, 3, None], top_mps))  # [A_p, T]
+            dist = np.cumsum(speed * scene.dt, axis=1)  # [A_p, T] m
+            heading = np.stack([np.cos(now[:, 2]), np.sin(now[:, 2])], -1)
+            xy = now[:, None, :2] + dist[..., None] * heading[:, None]
+            return Plan(rows, xy, np.repeat(now[:, 2:3], self.horizon, 1), speed, np.isfinite(xy).all(-1))
+
+    return Eager()
+
+
+def test_the_allowed_speed_is_the_lanes_limit_and_brakes_ahead_of_a_slower_next_edge():
+    limit, nxt = np.array([13.89, 13.89, np.inf, 13.89]), np.array([np.inf, 8.33, 8.33, 8.33])
+    to_end, decel, factor = np.array([50.0, 100.0, 0.0, 0.0]), np.full(4, 4.5), np.array([1.0, 1.0, 1.0, 1.1])
+    got = safety.allowed_speed(limit, nxt, to_end, decel, factor)
+    np.testing.assert_allclose(got, [13.89, 13.89, 8.33, 8.33 * 1.1])
+    far_enough = (13.89**2 - 8.33**2) / (2 * 4.5)  # m: from here on the next edge's limit binds
+    np.testing.assert_allclose(safety.allowed_speed(limit[:1], nxt[1:2], np.array([far_enough / 2]), decel[:1], factor[:1]),
+                               [np.sqrt(8.33**2 + 4.5 * far_enough)])  # fmt: skip
+
+
+def test_learned_cars_keep_to_the_speed_limit_times_their_speed_factor(tmp_path):
+    """A policy that wants 30 m/s on the arterial (13.89 m/s lanes): over 600 steps no learned car on a
+    normal lane drives faster than its lane's limit times its speed factor (SUMO's drivers' rule), but
+    for the guard's tolerance."""
+    from bridge.config import RunConfig
+    from bridge.loop import Loop
+    from tests.conftest import NETWORKS
+
+    seen = {"checked": 0, "at_limit": 0}
+
+    def watch(k, obs, frame, learned):
+        v = obs.api.vehicle
+        for j, vid in enumerate(frame.ids):
+            lane = v.getLaneID(vid)
+            if lane.startswith(":") or k < 2:
+                continue
+            cap = obs.api.lane.getMaxSpeed(lane) * v.getSpeedFactor(vid)
+            assert frame.speed[j] <= cap + safety.TOLERANCE_MPS + 1e-6, (k, vid, lane, frame.speed[j], cap)
+            seen["checked"] += 1
+            seen["at_limit"] += frame.speed[j] > cap - 0.1
+        return np.zeros(frame.num_vehicles, dtype=bool)
+
+    cfg = RunConfig(scenario=str(NETWORKS / "arterial" / "arterial.sumocfg"), policy="cv", steps=600,
+                    out=str(tmp_path / "run"), fcd=False, progress=False, monitor=False, threads=1)  # fmt: skip
+    Loop(cfg, policy=_eager(30.0), tap=watch).run()
+    assert seen["checked"] > 5000 and seen["at_limit"] > 1000, seen
+
+
 def _standing_at_red(api, frame) -> str | None:
     """A vehicle SUMO's driver has brought to a halt at a red light, with no leader (None: none yet)."""
     for j, vid in enumerate(frame.ids):
@@ -441,22 +499,8 @@ def test_learned_cars_that_stop_near_a_junction_drive_on_once_it_lets_them(grid_
     steps of the grid, at least 80 % of those that stood for 1 s or more within 30 m of their lane's
     end later drive at 5 m/s or more (SUMO's own drivers on this grid: 54 of 61). Before the layer
     asked SUMO's link, none did: SUMO's junction speed echoed their own 0."""
-    import torch
-
     from bridge.config import RunConfig
     from bridge.loop import Loop
-    from bridge.policies import ConstantVelocityPolicy, Plan
-
-    class Eager(ConstantVelocityPolicy):
-        def plan(self, scene, seed):
-            rows = torch.nonzero(scene.predicted).flatten().numpy()
-            now = scene.agent_state[rows, -1].double().numpy()  # [A_p, 4]
-            t = np.arange(1, self.horizon + 1) * scene.dt  # [T] s
-            speed = np.minimum(now[:, 3, None] + 2.0 * t, np.maximum(now[:, 3, None], 12.0))  # [A_p, T]
-            dist = np.cumsum(speed * scene.dt, axis=1)  # [A_p, T] m
-            heading = np.stack([np.cos(now[:, 2]), np.sin(now[:, 2])], -1)
-            xy = now[:, None, :2] + dist[..., None] * heading[:, None]
-            return Plan(rows, xy, np.repeat(now[:, 2:3], self.horizon, 1), speed, np.isfinite(xy).all(-1))
 
     stood: dict[str, int] = {}  # vehicle -> steps standing near its lane's end in a row (at least)
     stopped, drove_on = set(), set()
@@ -477,6 +521,6 @@ def test_learned_cars_that_stop_near_a_junction_drive_on_once_it_lets_them(grid_
 
     cfg = RunConfig(scenario=str(grid_cfg), policy="cv", steps=1000, out=str(tmp_path / "run"), fcd=False,
                     progress=False, monitor=False, threads=1)  # fmt: skip
-    summary = Loop(cfg, policy=Eager(), tap=watch).run()
+    summary = Loop(cfg, policy=_eager(12.0), tap=watch).run()
     assert summary["events"]["collisions"] == 0 and summary["events"]["teleports"] == 0, summary["events"]
     assert len(stopped) >= 20 and len(drove_on) >= 0.8 * len(stopped), (len(stopped), len(drove_on))
