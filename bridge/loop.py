@@ -441,7 +441,7 @@ class Loop:
                     commanded=act.commanded(ids), dawdle=table.sigma[slot] * table.accel[slot] * self.dt,
                 )  # fmt: skip
                 env.leader_gap[on], env.leader_speed[on] = got.leader_gap, got.leader_speed
-                env.stop_dist[on], env.sumo_speed[on] = got.stop_dist, got.sumo_speed
+                env.stop_dist[on], env.sumo_speed[on], env.held[on] = got.stop_dist, got.sumo_speed, got.held
         return _Survey(vids, pos_of, loc, env)
 
     def _free_ahead(self, act: Actuator, frame, rows: np.ndarray, loc, on: np.ndarray,
@@ -542,9 +542,9 @@ class Loop:
         if self.cfg.safety:
             speed_now = frame.speed[fr]  # [n] m/s
             env = survey.env.subset(pos[sel])
-            moved = loc.subset(sel)
-            allowed = safety.allowed_speed(moved.speed_limit, moved.next_speed_limit, moved.to_end, table.decel[slot],
-                                           table.speed_factor[slot])  # fmt: skip
+            safety.let_go(act.vehicle, ids, env, speed)
+            allowed = safety.allowed_speed(loc.speed_limit[sel], loc.next_speed_limit[sel], loc.to_end[sel],
+                                           table.decel[slot], table.speed_factor[slot])  # fmt: skip
             speed, cause = safety.guard_speed(
                 speed_now, speed, env, self.dt, accel=table.accel[slot], decel=table.decel[slot],
                 emergency_decel=table.emergency_decel[slot], max_speed=np.minimum(table.max_speed[slot], allowed),

@@ -458,8 +458,9 @@ def _standing_at_red(api, frame) -> str | None:
 def test_sumos_junction_speed_is_capped_by_the_last_command_so_a_held_car_asks_its_link_whether_to_go(grid_cfg, tmp_path):
     """`getSpeedWithoutTraCI` is SUMO's driver computed with the last `setSpeed` as its top speed: a car
     held at 0 at a red light reads 0 through the green that follows, with no leader and no foe. Told
-    the command, `read_surroundings` asks SUMO's link at the lane's end instead: closed at red (the
-    car stays held at SUMO's 0), open at green (no junction limit)."""
+    the command, `read_surroundings` marks it held, and for a plan that moves it off `let_go` asks
+    SUMO's link at the lane's end instead: closed at red (the car stays held at SUMO's 0), open at
+    green (no junction limit)."""
     from bridge.loop import Loop
 
     vid, held, seen = None, 0, {"red": 0, "green": 0}
@@ -479,7 +480,12 @@ def test_sumos_junction_speed_is_capped_by_the_last_command_so_a_held_car_asks_i
         args = (api.vehicle, [vid], frame.speed_of, frame.speed[[j]], t.decel[slot], loc.to_end, t.max_speed[slot], t.tau[slot])
         kw = dict(min_gap=t.min_gap[slot], longest=float(t.length[frame.slot].max()))
         raw = safety.read_surroundings(*args, **kw).sumo_speed[0]
-        told = safety.read_surroundings(*args, **kw, commanded=act.commanded([vid]), dawdle=np.zeros(1)).sumo_speed[0]
+        env = safety.read_surroundings(*args, **kw, commanded=act.commanded([vid]), dawdle=np.zeros(1))
+        assert env.held.tolist() == [True]
+        safety.let_go(api.vehicle, [vid], env, np.array([0.0]))  # a plan to stand: nothing asked, held
+        assert env.sumo_speed[0] == 0.0
+        safety.let_go(api.vehicle, [vid], env, np.array([0.26]))  # a plan to move off: its link answers
+        told = env.sumo_speed[0]
         state = api.vehicle.getNextTLS(vid)[0][3]
         assert raw == 0.0, (frame.time_s, state, raw)  # SUMO's driver: our 0 back, whatever the light
         if state in safety.RED:
