@@ -342,8 +342,9 @@ class Actuator:
     def lane_columns(self) -> tuple[np.ndarray, ...]:
         """Per-lane arrays [rows] of every lane met so far (row 0: not on a lane): on a lane, internal,
         lane index on the edge (-1), length of a normal lane (0 internal), width (3.2 m), the edge's
-        lane count (1), speed limit of a normal lane (inf internal). Extended by the rows of the lanes met since the last call, with their edge ids
-        (a rebuild of every row took ~0.3 ms on a slowed host, on a third of the steps at 500 vehicles)."""
+        lane count (1), speed limit of a normal lane (inf internal). Extended by the rows of the lanes
+        met since the last call, with their edge ids (a rebuild of every row took ~0.3 ms on a slowed
+        host, on a third of the steps at 500 vehicles)."""
         new = self._row_info[len(self._row_edge) :]
         if new:
             ids = self._edge_ids
