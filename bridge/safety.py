@@ -36,7 +36,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
-from model.metrics import centres_overlap, pair_axes, pair_extents
+from model.metrics import centres_overlap, centres_separation, pair_axes, pair_extents
 
 # cause codes of a guarded step
 OK, LEADER, SIGNAL, ACCEL, DECEL, SPEED, JUNCTION = 0, 1, 2, 3, 4, 5, 6
@@ -428,10 +428,9 @@ def keep_clear(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, size: np
     # a close pair is checked without the margin, but the two must part by CLOSE_PART_M a step until they
     # are CLOSE_KEEP_M apart: checked exactly, two cars creeping past each other on a junction touched by
     # up to 4 mm where SUMO placed them on their curved lanes (the bundled grid and highway, 3,000 steps:
-    # 5 and 1 such onsets), and kept at their gap, a pair creeping side by side at a merge came 1 mm
-    # closer than checked, a little each step
+    # 5 and 1 such onsets), and kept only at their gap, a pair at the highway's merge still touched (1 mm)
     exact = pair_extents(axes, size_all[i], size_all[j])  # [N, 4] m
-    apart = (np.abs(axes @ (xy0[j] - xy0[i])[:, :, None])[..., 0] - exact).max(1)  # [N] m, separation now
+    apart = centres_separation(xy0[j] - xy0[i], axes, exact)  # [N] m, how far apart they are now
     keep_apart = np.clip(apart + CLOSE_PART_M, 0.0, CLOSE_KEEP_M)[:, None]
     extents = np.where(close[:, None], exact + keep_apart, grown)
     heading_i, heading_j = axes[:, 0], axes[:, 2]  # [N, 2]

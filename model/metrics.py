@@ -44,6 +44,7 @@ __all__ = [
     "pair_axes",
     "pair_extents",
     "centres_overlap",
+    "centres_separation",
     "collided_agents",
     "DrivableArea",
     "distance_to_road_edge",
@@ -422,12 +423,19 @@ def pair_extents(axes: np.ndarray, size_i: np.ndarray, size_j: np.ndarray) -> np
     return out
 
 
+def centres_separation(d: np.ndarray, axes: np.ndarray, extents: np.ndarray) -> np.ndarray:
+    """[N] m: how far apart the boxes of each pair are, centre j - centre i = `d` [N, 2] m, with
+    `pair_axes` [N, 4, 2] and `pair_extents` [N, 4]: the largest gap along any of their axes (negative:
+    they overlap along every axis, by at least that much)."""
+    gap = np.abs(axes[..., 0] * d[:, None, 0] + axes[..., 1] * d[:, None, 1])  # [N, 4] m
+    return (gap - extents).max(1)
+
+
 def centres_overlap(d: np.ndarray, axes: np.ndarray, extents: np.ndarray) -> np.ndarray:
     """[N] bool: the boxes of each pair, centre j - centre i = `d` [N, 2] m, with `pair_axes` [N, 4, 2]
     and `pair_extents` [N, 4], overlap by more than OVERLAP_EPS_M along every axis (the separating
     axis test of `corners_overlap`, from the centres: no corners to compute)."""
-    gap = np.abs(axes[..., 0] * d[:, None, 0] + axes[..., 1] * d[:, None, 1])  # [N, 4] m
-    return (extents - gap > OVERLAP_EPS_M).all(1)
+    return centres_separation(d, axes, extents) < -OVERLAP_EPS_M
 
 
 def corners_overlap(ci: np.ndarray, cj: np.ndarray, yi: np.ndarray, yj: np.ndarray) -> np.ndarray:
