@@ -57,7 +57,7 @@ class LaneInfo:
     width: float  # m
     lanes: int  # lanes of the edge
     internal: bool  # a junction's internal lane
-    speed: float = math.inf  # m/s, the lane's speed limit
+    speed: float  # m/s, the lane's speed limit
 
 
 @dataclasses.dataclass(frozen=True)
