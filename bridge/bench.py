@@ -7,17 +7,18 @@ step alone and the learned loop (read, tensorize, infer, write, sumo) in turns, 
 runs between `rounds + 1` native ones, and reports medians and spreads in milliseconds per step
 over the pooled steps of each side (`native_before_ms` and `native_after_ms`, the first and last
 native runs, show how far the host drifted; turns spread the drift of a shared host over both
-sides). The JSON keys are stable from commit to commit:
+sides). The cases take turns too: each round runs every case once, so the ratios between cases
+(`scaling`) see the same host. The JSON keys are stable from commit to commit:
 
 {"machine", "torch_threads", "host_probe_ms": {"start", "end"}, "model": {...}, "cases": [{"vehicles",
  "lanes", "replan_every", "native_ms", "learned_ms": {"read", "tensorize", "infer", "write", "sumo",
  "total"}, "spread_ms": {...}, "realtime_factor", "rss_mb", "host_probe_ms", ...}], "generate":
  [{"agents", "sampling_steps", "ms"}], "world_vs_agent_centric": {"agents", "world_ms", "agent_ms",
- "speedup"}}
+ "speedup"}, "scaling": {"vehicles_2000_over_500", "lanes_32_over_10"}}
 
 `host_probe_ms` ({"cpu", "memory"}) times fixed work that does not depend on the code under test
 (`host_probe_ms()`): on a quiet host it stays put, so a case beside higher figures ran on a slowed
-host.
+host (a case's figure is the median of the probes before each of its rounds).
 """
 
 from __future__ import annotations
@@ -231,6 +232,24 @@ def default_cases(quick: bool = False) -> list[BenchCase]:
     return [*cases, BenchCase(500, safety=False)]  # what the safety layer's queries cost
 
 
+def scaling(cases: list[dict]) -> dict:
+    """The issue's growth figures from the cases' totals, where both cases of a ratio ran (else None):
+    `vehicles_2000_over_500`, total(2,000) / total(500) on the 10x10 grid replanning every step, and
+    `lanes_32_over_10`, total on the 32x32 grid over the 10x10 with the same 500 vehicles."""
+
+    def total(vehicles: int, grid: int) -> float | None:
+        for c in cases:
+            if c["inserted"] == vehicles and c["grid"] == grid and c["replan_every"] == 1 and c["safety"]:
+                return c["learned_ms"]["total"]
+        return None
+
+    def ratio(a: float | None, b: float | None) -> float | None:
+        return round(a / b, 3) if a and b else None
+
+    base = total(500, 10)
+    return {"vehicles_2000_over_500": ratio(total(2000, 10), base), "lanes_32_over_10": ratio(total(500, 32), base)}
+
+
 def run_bench(quick: bool = False, checkpoint: str | None = None, threads: int | None = None,
               cases: list[BenchCase] | None = None, rounds: int | None = None) -> dict:  # fmt: skip
     """Every case's native and learned figures (`cases`, default `default_cases(quick)`), `generate`
@@ -250,33 +269,45 @@ def run_bench(quick: bool = False, checkpoint: str | None = None, threads: int |
               "model": {"checkpoint": ck, "preset_params": model.num_parameters(),
                         "sampling_steps": int(model.cfg.sampling_steps)},
               "cases": []}  # fmt: skip
-    for case in cases:
-        cfg = build_scenario(case)
-        probe = host_probe_ms()
-        # native and learned runs in turns, each side pooled: a host whose speed drifts during the case
-        # moves both sides of the overhead ratio alike
+    # Every case takes its turn in every round (a native run, then a learned one), after one native run
+    # of each: a host whose speed drifts during the bench moves every case alike, so the ratios between
+    # cases (2,000 against 500 vehicles, 32x32 against 10x10) are as fair as each case's own overhead.
+    cfgs = [build_scenario(case) for case in cases]
+    probes = [[host_probe_ms()] for _ in cases]
+    natives, rings, vehicle_steps, counts, lanes_of, rss = [], [[] for _ in cases], [0] * len(cases), [], [], []
+    for cfg in cfgs:
         native, count, lanes = native_times(cfg, warmup, steps)
-        natives, rings, vehicle_steps = [native], [], 0
-        for _ in range(rounds):
-            ring, vehicle_steps = learned_steps(cfg, policy, case.replan_every, warmup, steps, safety=case.safety)
-            rings.append(ring)
-            natives.append(native_times(cfg, warmup, steps)[0])
-        lm = _summary(np.concatenate(rings), vehicle_steps)
-        before, after = natives[0], natives[-1]
-        q = np.percentile(np.concatenate(natives), [25, 50, 75])
+        natives.append([native])
+        counts.append(count)
+        lanes_of.append(lanes)
+    for r in range(rounds):
+        for c, (case, cfg) in enumerate(zip(cases, cfgs)):
+            if r:
+                probes[c].append(host_probe_ms())
+            ring, vehicle_steps[c] = learned_steps(cfg, policy, case.replan_every, warmup, steps, safety=case.safety)
+            rings[c].append(ring)
+            if r == 0:  # the process's peak after the case's first learned run (cases run in order)
+                rss.append(_rss_mb())
+            natives[c].append(native_times(cfg, warmup, steps)[0])
+    for c, case in enumerate(cases):
+        lm = _summary(np.concatenate(rings[c]), vehicle_steps[c])
+        before, after = natives[c][0], natives[c][-1]
+        q = np.percentile(np.concatenate(natives[c]), [25, 50, 75])
         nat, nat_iqr = float(q[1]), float(q[2] - q[0])
         total = lm["median"]["total"]
         overhead = lm["median"]["read"] + lm["median"]["tensorize"] + lm["median"]["write"]
+        probe = {k: round(float(np.median([p[k] for p in probes[c]])), 3) for k in ("cpu", "memory")}
         result["cases"].append({
-            "vehicles": count, "inserted": case.vehicles, "grid": case.grid, "lanes": lanes,
+            "vehicles": counts[c], "inserted": case.vehicles, "grid": case.grid, "lanes": lanes_of[c],
             "replan_every": case.replan_every, "safety": case.safety, "native_ms": round(nat, 3), "native_iqr_ms": round(nat_iqr, 3),
             "native_before_ms": round(float(np.median(before)), 3), "native_after_ms": round(float(np.median(after)), 3),
             "learned_ms": lm["median"], "spread_ms": lm["iqr"],
             "bridge_overhead_ms": round(overhead, 3), "overhead_vs_native": round(overhead / nat, 3) if nat else None,
-            "realtime_factor": round(100.0 / total, 3) if total else None, "rss_mb": round(_rss_mb(), 1),
+            "realtime_factor": round(100.0 / total, 3) if total else None, "rss_mb": round(rss[c], 1),
             "host_probe_ms": probe,
         })  # fmt: skip
         log.info("case %s: %s", case, result["cases"][-1])
+    result["scaling"] = scaling(result["cases"])
     reps = 3 if quick else 7
     result["generate"] = bench_generate(model, [100, 500] if quick else [100, 500, 2000], reps)
     result["world_vs_agent_centric"] = bench_world_vs_agent(model, 50 if quick else 200, reps)

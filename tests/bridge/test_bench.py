@@ -26,6 +26,8 @@ def test_the_bench_reports_every_phase_under_its_stable_keys_and_plots_them(tmp_
     assert all(g["sampling_steps"] == result["model"]["sampling_steps"] and g["ms"] > 0 for g in result["generate"])
     assert {"agents", "world_ms", "agent_ms", "speedup"} <= result["world_vs_agent_centric"].keys()
     assert out.with_suffix(".png").stat().st_size > 10_000
+    # one case: no pair of cases to compare
+    assert result["scaling"] == {"vehicles_2000_over_500": None, "lanes_32_over_10": None}
     # the host's state beside the figures: fixed work timed at the start, before each case and at the end
     for probe in (result["host_probe_ms"]["start"], case["host_probe_ms"], result["host_probe_ms"]["end"]):
         assert set(probe) == {"cpu", "memory"} and min(probe.values()) > 0
@@ -34,3 +36,13 @@ def test_the_bench_reports_every_phase_under_its_stable_keys_and_plots_them(tmp_
 def test_a_vehicle_count_no_case_has_is_refused_with_the_counts_there_are(capsys):
     assert bench.main(["--vehicles", "7"]) == 2
     assert "--vehicles 7: no such case (cases of 100, 500, 2000 vehicles)" in capsys.readouterr().err
+
+
+def test_the_scaling_ratios_compare_the_totals_of_the_matching_cases():
+    def case(vehicles, grid=10, replan_every=1, safety=True, total=1.0):
+        return {"inserted": vehicles, "grid": grid, "replan_every": replan_every, "safety": safety,
+                "learned_ms": {"total": total}}  # fmt: skip
+
+    cases = [case(500, total=50.0), case(2000, total=160.0), case(500, replan_every=5, total=10.0),
+             case(500, grid=32, total=60.0), case(500, safety=False, total=40.0)]  # fmt: skip
+    assert bench.scaling(cases) == {"vehicles_2000_over_500": 3.2, "lanes_32_over_10": 1.2}
