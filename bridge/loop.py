@@ -542,7 +542,9 @@ class Loop:
         if self.cfg.safety:
             speed_now = frame.speed[fr]  # [n] m/s
             env = survey.env.subset(pos[sel])
-            safety.let_go(act.vehicle, ids, env, speed)
+            within = np.full(len(ids), np.inf)  # (every light on the lane's end is wanted)
+            safety.let_go(act.vehicle, ids, env, speed,
+                          lambda r: self._signals_at_end(act, frame, pick(ids, r), loc, sel[r], within[r]))  # fmt: skip
             allowed = safety.allowed_speed(loc.speed_limit[sel], loc.next_speed_limit[sel], loc.to_end[sel],
                                            table.decel[slot], table.speed_factor[slot])  # fmt: skip
             speed, cause = safety.guard_speed(

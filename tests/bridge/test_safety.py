@@ -460,7 +460,7 @@ def test_sumos_junction_speed_is_capped_by_the_last_command_so_a_held_car_asks_i
     held at 0 at a red light reads 0 through the green that follows, with no leader and no foe. Told
     the command, `read_surroundings` marks it held, and for a plan that moves it off `let_go` asks
     SUMO's link at the lane's end instead: closed at red (the car stays held at SUMO's 0), open at
-    green (no junction limit)."""
+    green (no junction limit). Told the light, it asks no link at red and answers the same."""
     from bridge.loop import Loop
 
     vid, held, seen = None, 0, {"red": 0, "green": 0}
@@ -487,6 +487,10 @@ def test_sumos_junction_speed_is_capped_by_the_last_command_so_a_held_car_asks_i
         safety.let_go(api.vehicle, [vid], env, np.array([0.26]))  # a plan to move off: its link answers
         told = env.sumo_speed[0]
         state = api.vehicle.getNextTLS(vid)[0][3]
+        # told the light at the lane's end, `let_go` asks no link at red, and answers as the link does
+        again = safety.read_surroundings(*args, **kw, commanded=act.commanded([vid]), dawdle=np.zeros(1))
+        safety.let_go(api.vehicle, [vid], again, np.array([0.26]), lambda r, s=state: [s] * len(r))
+        assert again.sumo_speed[0] == told, (frame.time_s, state)
         assert raw == 0.0, (frame.time_s, state, raw)  # SUMO's driver: our 0 back, whatever the light
         if state in safety.RED:
             assert told == 0.0
