@@ -615,19 +615,16 @@ class Loop:
         `within` [k] m (measured on the 500-vehicle bench grid: 94 % of SUMO's `getNextTLS` calls were
         for vehicles on a junction, their next light 179 m or more ahead). "" where none of this is
         known: SUMO is asked."""
-        link_char, signalled = self.signals.link_char, self.signals.signalled_lanes
-        chars, lanes = frame.signal_chars, loc.lanes
-        to_end = loc.to_end[sel].tolist()
+        link_char, signalled, chars = self.signals.link_char, self.signals.signalled_lanes, frame.signal_chars
+        lanes, next_edges = act.lane_ids(loc.lane_row[sel]), act.next_edges(ids)  # ("": off lane, route's end)
         out = []
-        for vid, j, ri, end, reach in zip(ids, sel.tolist(), loc.route_index[sel].tolist(), to_end, within.tolist()):
-            info, route = lanes[j], act.route(vid)
+        for lane, nxt, end, reach in zip(lanes, next_edges, loc.to_end[sel].tolist(), within.tolist()):
             state = ""
-            if info is not None and ri + 1 < len(route):
-                lane = "" if info.internal else f"{info.edge}_{info.index}"
-                if lane in signalled:
-                    c = link_char.get((lane, route[ri + 1]), -1)
+            if lane and nxt:
+                if lane in signalled:  # (a junction's internal lane never is)
+                    c = link_char.get((lane, nxt), -1)
                     state = chars[c] if c >= 0 else ""  # (a lane with no link to the route's next edge)
-                elif end + act.edge_length(route[ri + 1]) > reach:
+                elif end + act.edge_length(nxt) > reach:
                     state = safety.NO_SIGNAL_WITHIN
             out.append(state)
         return out
