@@ -256,10 +256,6 @@ class Actuator:
             speed = self._edge_speed[edge] = float(self.api.lane.getMaxSpeed(f"{edge}_0"))
         return speed
 
-    def route(self, vid: str) -> tuple[str, ...]:
-        """The route of a vehicle taken by the bridge (empty for others)."""
-        return self._routes.get(vid, ())
-
     # ---- per step ----------------------------------------------------------------------------
     def locate(self, vids: list[str], errors: tuple[type[BaseException], ...]) -> Located:
         """Lane, position and route progress of each vehicle; a vehicle that raises one of `errors`
