@@ -9,7 +9,8 @@ Each learned vehicle's planned step is checked, vectorised over vehicles:
 - right of way: where SUMO says the vehicle must yield to a foe approaching the same junction
   (`getJunctionFoes`) and the foe reaches the conflict point within a few seconds, the conflict
   point is a standing obstacle (moved vehicles ignore junction priority otherwise); so is a conflict
-  point that a foe already occupies, whoever has priority;
+  point that a foe already occupies, whoever has priority; and a moving vehicle whose lane ends in a
+  minor link (a permissive green, a side street) stops before it while SUMO says it is closed;
 - direction: no step backwards along the current heading (SUMO would place the vehicle behind
   itself on its route, into its follower);
 - physical limits: speed within [0, the type's maxSpeed], acceleration within the type's `accel`,
@@ -70,10 +71,12 @@ class Surroundings:
     Attributes:
         leader_gap: m, gap beyond minGap to the leader's back (inf: no leader in range).
         leader_speed: m/s (0 where there is no leader).
-        stop_dist: m, distance to the next stop line that must be respected (inf: none).
+        stop_dist: m, distance to the next signal's stop line that must be respected (inf: none).
         sumo_speed: m/s, the speed SUMO's own driver would take near a junction (inf: not asked).
         held: bool, our last speed command holds the vehicle standing near a junction, so `sumo_speed`
             (0) is only that command back: `let_go` asks SUMO's link whether it may move off.
+        yield_dist: m, distance to the point before which the vehicle must wait for right of way: a
+            junction's conflict point with a foe that has it, or a closed minor link (inf: none).
     """
 
     leader_gap: np.ndarray
@@ -81,6 +84,7 @@ class Surroundings:
     stop_dist: np.ndarray
     sumo_speed: np.ndarray | None = None
     held: np.ndarray | None = None
+    yield_dist: np.ndarray | None = None
 
     def subset(self, idx: np.ndarray) -> Surroundings:
         """The rows `idx` [m] (positions into these arrays; all of them in order: this one itself)."""
@@ -88,19 +92,22 @@ class Surroundings:
             return self
         return Surroundings(self.leader_gap[idx], self.leader_speed[idx], self.stop_dist[idx],
                             None if self.sumo_speed is None else self.sumo_speed[idx],
-                            None if self.held is None else self.held[idx])  # fmt: skip
+                            None if self.held is None else self.held[idx],
+                            None if self.yield_dist is None else self.yield_dist[idx])  # fmt: skip
 
     @staticmethod
     def nothing(n: int) -> Surroundings:
         """No leader, no stop line, SUMO's driver not asked, for n vehicles."""
-        return Surroundings(np.full(n, np.inf), np.zeros(n), np.full(n, np.inf), np.full(n, np.inf), np.zeros(n, bool))
+        return Surroundings(np.full(n, np.inf), np.zeros(n), np.full(n, np.inf), np.full(n, np.inf), np.zeros(n, bool),
+                            np.full(n, np.inf))  # fmt: skip
 
 
 def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.ndarray], speed: np.ndarray,
                       decel: np.ndarray, to_lane_end: np.ndarray, top_speed: np.ndarray, tau: np.ndarray,
                       signal_at_end: Callable[[np.ndarray, np.ndarray], list[str]] | None = None, *,
                       min_gap: np.ndarray, longest: float, free_ahead: np.ndarray | None = None,
-                      commanded: np.ndarray | None = None, dawdle: np.ndarray | None = None) -> Surroundings:  # fmt: skip
+                      commanded: np.ndarray | None = None, dawdle: np.ndarray | None = None,
+                      minor_at_end: Callable[[np.ndarray], np.ndarray] | None = None) -> Surroundings:  # fmt: skip
     """One getLeader per vehicle, looking as far as a leader could slow it; SUMO's junction speed for
     those near the end of their lane; the junction's foes and signal for those that could reach its
     stop line too fast to stop. `v` is SUMO's vehicle domain (`api.vehicle`, or the
@@ -132,11 +139,22 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
     command. Where it would not, beyond its dawdling, the driver goes on at least at the command
     (`sumo_speed` is the command). Where the command holds the vehicle (nearly) standing, that says
     nothing about moving off: those are marked `held`, for `let_go`.
+
+    `minor_at_end(rows)` [k] bool (None: not checked): for the vehicles at `rows`, whether the link at the
+    end of each one's lane towards its route's next edge is a minor one (it must yield: a permissive
+    green 'g', or an unsignalised link without priority). The last command also switches off right
+    of way in SUMO's driver (speed mode 0), and `getJunctionFoes` does not report every foe (measured
+    on the arterial: a car on a side street approached its closed minor link at 13 m/s, SUMO's driver
+    kept 12.9 and reported no foe, and it hit the main road's car on the junction). So a moving vehicle
+    that can reach such a link asks it (`getNextLinks`' isOpen, ~22 us a call) and, where it is
+    closed and the vehicle can still stop at its comfortable deceleration, stops before it. Standing
+    vehicles are `held` and ask their link in `let_go`.
     """
     n = len(ids)
     gap = np.full(n, np.inf)
     lspeed = np.zeros(n)
     stop = np.full(n, np.inf)
+    yld = np.full(n, np.inf)
     sumo_speed = np.full(n, np.inf)
     reach = np.maximum(30.0, LOOKAHEAD_S * np.asarray(speed, dtype=np.float64))  # [n] m
     # SUMO's leader search costs more the further it looks (across junctions, into the next lanes): it
@@ -189,7 +207,7 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
             arriving = ego_yields and foe_speed > FOE_MOVING_MPS and foe_dist / foe_speed < YIELD_HORIZON_S
             occupying = foe_dist <= 0.0 < foe_exit  # in the conflict area already, priority or not
             if ego_dist > 0.0 and (arriving or occupying):
-                stop[i] = min(stop[i], ego_dist - STOP_MARGIN_M)
+                yld[i] = min(yld[i], ego_dist - STOP_MARGIN_M)
         if state_at_end == NO_SIGNAL_WITHIN:
             continue
         tls = [(None, None, to_lane_end[i], state_at_end)] if state_at_end else v.getNextTLS(vid)
@@ -197,7 +215,15 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
             _tls, _link, dist, state = tls[0]
             if state in RED or (state in "yY" and speed[i] ** 2 / (2.0 * decel[i]) < dist - STOP_MARGIN_M):
                 stop[i] = min(stop[i], dist - STOP_MARGIN_M)
-    return Surroundings(gap, lspeed, stop, sumo_speed, held)
+    if minor_at_end is not None and len(rows):
+        # right of way at a minor link: a moving vehicle on a normal lane yields where its link is closed
+        cand = rows[(np.asarray(speed)[rows] >= MOVING_MPS) & (to_lane_end[rows] > 0.0)]  # [k']
+        cand = cand[minor_at_end(cand)] if len(cand) else cand
+        for i, links in zip(cand.tolist(), map(v.getNextLinks, pick(ids, cand))):
+            dist = to_lane_end[i] - STOP_MARGIN_M
+            if links and not links[0][2] and speed[i] ** 2 / (2.0 * decel[i]) < dist:
+                yld[i] = min(yld[i], dist)
+    return Surroundings(gap, lspeed, stop, sumo_speed, held, yld)
 
 
 def let_go(v, ids: list[str], env: Surroundings, speed_plan: np.ndarray,
@@ -307,6 +333,8 @@ def guard_speed(
     # the leader and the stop line: both may only slow the vehicle
     clamp(safe_speed(env.leader_gap, env.leader_speed, decel, tau), LEADER, strict=True)
     clamp(safe_speed(env.stop_dist, np.zeros_like(v), decel, tau), SIGNAL, strict=True)
+    if env.yield_dist is not None:  # right of way: a conflict point or a closed minor link, a standing obstacle
+        clamp(safe_speed(env.yield_dist, np.zeros_like(v), decel, tau), JUNCTION, strict=True)
     if env.sumo_speed is not None:
         # Near a junction, never faster than SUMO's driver by more than the margin, and not at all where
         # that driver brakes or waits (a foe with priority, a blocked exit): with the margin there,

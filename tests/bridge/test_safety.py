@@ -534,3 +534,42 @@ def test_learned_cars_that_stop_near_a_junction_drive_on_once_it_lets_them(grid_
     summary = Loop(cfg, policy=_eager(12.0), tap=watch).run()
     assert summary["events"]["collisions"] == 0 and summary["events"]["teleports"] == 0, summary["events"]
     assert len(stopped) >= 20 and len(drove_on) >= 0.8 * len(stopped), (len(stopped), len(drove_on))
+
+
+def test_a_learned_car_on_a_side_street_yields_to_the_main_road_where_its_minor_link_is_closed(tmp_path):
+    """The arterial's junction J3 gives the main road priority. A car on the side street S3 driven at a
+    constant 13 m/s (never braking by itself) meets a SUMO car on the main road at about the same time.
+    Under speed mode 0 SUMO's driver for the learned car ignores right of way and `getJunctionFoes`
+    reports no foe: before the minor-link check one of these arrivals ended in a collision on the
+    junction (main road car 168 m along its edge at the start). Now the learned car stops while its
+    link is closed, and no arrival collides."""
+    from pathlib import Path
+
+    import libsumo
+
+    from bridge.config import RunConfig
+    from bridge.loop import Loop
+
+    net = Path(__file__).resolve().parents[2] / "networks" / "arterial" / "arterial.net.xml"
+    yielded = 0
+    for main_pos in (159, 165, 168, 171, 177):
+        case = tmp_path / str(main_pos)
+        case.mkdir()
+        (case / "prio.rou.xml").write_text(
+            '<routes>\n  <route id="side" edges="S3_J3 J3_J2"/>\n  <route id="main" edges="J2_J3 J3_J4"/>\n'
+            '  <vehicle id="side" route="side" depart="0" departPos="79.6" departSpeed="13" departLane="0"/>\n'
+            f'  <vehicle id="main" route="main" depart="0" departPos="{main_pos}" departSpeed="13" departLane="0"/>\n'
+            "</routes>\n"
+        )
+        (case / "prio.sumocfg").write_text(
+            f'<configuration>\n  <input><net-file value="{net}"/><route-files value="prio.rou.xml"/></input>\n'
+            '  <time><begin value="0"/><step-length value="0.1"/></time>\n</configuration>\n'
+        )
+        cfg = RunConfig(scenario=str(case / "prio.sumocfg"), policy="cv", learned="ids:^side$", steps=150,
+                        out=str(case / "out"), fcd=False, progress=False)  # fmt: skip
+        edges = set()
+        summary = Loop(cfg, on_step=lambda k, st, seen=edges: seen.add(libsumo.vehicle.getRoadID("side"))).run()
+        assert summary["events"]["collisions"] == 0, (main_pos, summary["events"])
+        yielded += summary["events"]["interventions"].get("junction_priority", 0) > 0
+        assert "J3_J2" in edges, (main_pos, edges)  # it went on once the main road was clear
+    assert yielded >= 3
