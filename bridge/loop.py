@@ -440,7 +440,7 @@ class Loop:
                     min_gap=table.min_gap[slot], longest=float(table.length[frame.slot].max()),
                     free_ahead=self._free_ahead(act, frame, rows, loc, on, errors),
                     commanded=act.commanded(ids), dawdle=table.sigma[slot] * table.accel[slot] * self.dt,
-                    minor_at_end=lambda r: self._minor_at_end(act, api, frame, pick(ids, r), loc, on[r]),
+                    minor_at_end=lambda r: self._minor_at_end(act, api, frame, pick(ids, r), loc, on[r]), dt=self.dt,
                 )  # fmt: skip
                 env.leader_gap[on], env.leader_speed[on] = got.leader_gap, got.leader_speed
                 env.stop_dist[on], env.sumo_speed[on], env.held[on] = got.stop_dist, got.sumo_speed, got.held

@@ -107,7 +107,7 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
                       signal_at_end: Callable[[np.ndarray, np.ndarray], list[str]] | None = None, *,
                       min_gap: np.ndarray, longest: float, free_ahead: np.ndarray | None = None,
                       commanded: np.ndarray | None = None, dawdle: np.ndarray | None = None,
-                      minor_at_end: Callable[[np.ndarray], np.ndarray] | None = None) -> Surroundings:  # fmt: skip
+                      minor_at_end: Callable[[np.ndarray], np.ndarray] | None = None, dt: float = 0.1) -> Surroundings:  # fmt: skip
     """One getLeader per vehicle, looking as far as a leader could slow it; SUMO's junction speed for
     those near the end of their lane; the junction's foes and signal for those that could reach its
     stop line too fast to stop. `v` is SUMO's vehicle domain (`api.vehicle`, or the
@@ -147,8 +147,8 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
     on the arterial: a car on a side street approached its closed minor link at 13 m/s, SUMO's driver
     kept 12.9 and reported no foe, and it hit the main road's car on the junction). So a moving vehicle
     that can reach such a link asks it (`getNextLinks`' isOpen, ~22 us a call) and, where it is
-    closed and the vehicle can still stop at its comfortable deceleration, stops before it. Standing
-    vehicles are `held` and ask their link in `let_go`.
+    closed and the vehicle can still stop braking at its comfortable deceleration over the step `dt`
+    (s), stops before it. Standing vehicles are `held` and ask their link in `let_go`.
     """
     n = len(ids)
     gap = np.full(n, np.inf)
@@ -219,10 +219,15 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
         # right of way at a minor link: a moving vehicle on a normal lane yields where its link is closed
         cand = rows[(np.asarray(speed)[rows] >= MOVING_MPS) & (to_lane_end[rows] > 0.0)]  # [k']
         cand = cand[minor_at_end(cand)] if len(cand) else cand
-        for i, links in zip(cand.tolist(), map(v.getNextLinks, pick(ids, cand))):
-            dist = to_lane_end[i] - STOP_MARGIN_M
-            if links and not links[0][2] and speed[i] ** 2 / (2.0 * decel[i]) < dist:
-                yld[i] = min(yld[i], dist)
+        if len(cand):
+            closed = np.fromiter((bool(links) and not links[0][2] for links in map(v.getNextLinks, pick(ids, cand))),
+                                 bool, len(cand))  # fmt: skip
+            # (a link that closes when the vehicle can no longer stop braking at its comfortable deceleration,
+            # with its reaction time, is passed, as SUMO's drivers do: braking harder counted as emergency brakes)
+            dist = to_lane_end[cand] - STOP_MARGIN_M  # [k'] m
+            calm = safe_speed(dist, np.zeros(len(cand)), decel[cand], tau[cand]) >= np.asarray(speed)[cand] - decel[cand] * dt
+            hit = closed & calm
+            yld[cand[hit]] = np.minimum(yld[cand[hit]], dist[hit])
     return Surroundings(gap, lspeed, stop, sumo_speed, held, yld)
 
 
