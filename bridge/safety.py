@@ -216,18 +216,19 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
             if state in RED or (state in "yY" and speed[i] ** 2 / (2.0 * decel[i]) < dist - STOP_MARGIN_M):
                 stop[i] = min(stop[i], dist - STOP_MARGIN_M)
     if minor_at_end is not None and len(rows):
-        # right of way at a minor link: a moving vehicle on a normal lane yields where its link is closed
+        # right of way at a minor link: a moving vehicle on a normal lane yields where its link is closed, if it
+        # can still stop braking at its comfortable deceleration, with its reaction time; a link that closes
+        # later is passed, as SUMO's drivers do (braking harder counted as emergency brakes)
         cand = rows[(np.asarray(speed)[rows] >= MOVING_MPS) & (to_lane_end[rows] > 0.0)]  # [k']
-        cand = cand[minor_at_end(cand)] if len(cand) else cand
+        dist = to_lane_end[cand] - STOP_MARGIN_M  # [k'] m
+        calm = safe_speed(dist, np.zeros(len(cand)), decel[cand], tau[cand]) >= np.asarray(speed)[cand] - decel[cand] * dt
+        cand, dist = cand[calm], dist[calm]
+        minor = minor_at_end(cand) if len(cand) else np.zeros(0, dtype=bool)
+        cand, dist = cand[minor], dist[minor]
         if len(cand):
             closed = np.fromiter((bool(links) and not links[0][2] for links in map(v.getNextLinks, pick(ids, cand))),
                                  bool, len(cand))  # fmt: skip
-            # (a link that closes when the vehicle can no longer stop braking at its comfortable deceleration,
-            # with its reaction time, is passed, as SUMO's drivers do: braking harder counted as emergency brakes)
-            dist = to_lane_end[cand] - STOP_MARGIN_M  # [k'] m
-            calm = safe_speed(dist, np.zeros(len(cand)), decel[cand], tau[cand]) >= np.asarray(speed)[cand] - decel[cand] * dt
-            hit = closed & calm
-            yld[cand[hit]] = np.minimum(yld[cand[hit]], dist[hit])
+            yld[cand[closed]] = np.minimum(yld[cand[closed]], dist[closed])
     return Surroundings(gap, lspeed, stop, sumo_speed, held, yld)
 
 
