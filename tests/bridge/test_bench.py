@@ -46,3 +46,19 @@ def test_the_scaling_ratios_compare_the_totals_of_the_matching_cases():
     cases = [case(500, total=50.0), case(2000, total=160.0), case(500, replan_every=5, total=10.0),
              case(500, grid=32, total=60.0), case(500, safety=False, total=40.0)]  # fmt: skip
     assert bench.scaling(cases) == {"vehicles_2000_over_500": 3.2, "lanes_32_over_10": 1.2}
+
+
+def test_cases_taking_turns_each_report_their_own_scenario(tmp_path, monkeypatch):
+    """Two cases run in turns over two rounds: each keeps its own vehicle count, lanes and replanning,
+    and its figures come from its own runs (the larger grid's native step is the slower one, and the
+    model runs at the median step only where it replans every step)."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    small, large = bench.BenchCase(30, grid=4), bench.BenchCase(90, grid=7, replan_every=5)
+    result = bench.run_bench(quick=True, cases=[small, large], rounds=2)
+    a, b = result["cases"]
+    assert result["rounds"] == 2
+    assert (a["grid"], a["replan_every"], b["grid"], b["replan_every"]) == (4, 1, 7, 5)
+    assert 0 < a["vehicles"] <= 30 < b["vehicles"] <= 90 and a["lanes"] < b["lanes"]
+    assert a["native_ms"] < b["native_ms"]
+    # replanning every step, the model runs at every step; every 5 steps, at most steps it does not
+    assert a["learned_ms"]["infer"] > 0 and b["learned_ms"]["infer"] == 0.0
