@@ -97,7 +97,7 @@ class Surroundings:
 
     @staticmethod
     def nothing(n: int) -> Surroundings:
-        """No leader, no stop line, SUMO's driver not asked, for n vehicles."""
+        """No leader, no stop line, nothing to yield to, SUMO's driver not asked, for n vehicles."""
         return Surroundings(np.full(n, np.inf), np.zeros(n), np.full(n, np.inf), np.full(n, np.inf), np.zeros(n, bool),
                             np.full(n, np.inf))  # fmt: skip
 
