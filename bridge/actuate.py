@@ -175,7 +175,6 @@ class Actuator:
         self._next_lanes: dict[str, int] = {}  # vehicle -> `Located.next_lanes` at that index
         self._next_edge: dict[str, str] = {}  # vehicle -> the route's edge after that index ("": none)
         self._next_limit: dict[str, float] = {}  # vehicle -> that edge's speed limit (m/s; inf: none)
-        self._edge_speed: dict[str, float] = {}  # edge -> its first lane's speed limit (m/s)
         self._row_lane: list[str] = [""]  # row of lane_columns() -> lane id
 
     # ---- ownership ---------------------------------------------------------------------------
@@ -249,13 +248,6 @@ class Actuator:
             length = self._edge_length[edge] = min(self.api.lane.getLength(f"{edge}_{i}") for i in lanes)
         return length
 
-    def edge_speed(self, edge: str) -> float:
-        """Speed limit (m/s) of the edge's first lane."""
-        speed = self._edge_speed.get(edge)
-        if speed is None:
-            speed = self._edge_speed[edge] = float(self.api.lane.getMaxSpeed(f"{edge}_0"))
-        return speed
-
     # ---- per step ----------------------------------------------------------------------------
     def locate(self, vids: list[str], errors: tuple[type[BaseException], ...]) -> Located:
         """Lane, position and route progress of each vehicle; a vehicle that raises one of `errors`
@@ -317,7 +309,7 @@ class Actuator:
             ok = self.lanes_to(info.edge, route[i + 1]) if info and not info.internal and i + 1 < len(route) else ()
             self._next_lanes[vid] = sum(1 << lane for lane in ok)
             self._next_edge[vid] = nxt = route[i + 1] if 0 <= i < len(route) - 1 else ""
-            self._next_limit[vid] = self.edge_speed(nxt) if nxt else math.inf
+            self._next_limit[vid] = self.lane_info(f"{nxt}_0").speed if nxt else math.inf  # (its first lane's)
 
     def lane_ids(self, rows: np.ndarray) -> list[str]:
         """The lane id of each row [n] of lane_columns() ("": not on a lane)."""
