@@ -440,7 +440,7 @@ class Loop:
                     min_gap=table.min_gap[slot], longest=float(table.length[frame.slot].max()),
                     free_ahead=self._free_ahead(act, frame, rows, loc, on, errors),
                     commanded=act.commanded(ids), dawdle=table.sigma[slot] * table.accel[slot] * self.dt,
-                    minor_at_end=lambda r: self._minor_at_end(act, api, frame, pick(ids, r), loc, on[r]), dt=self.dt,
+                    minor_at_end=lambda r: self._minor_at_end(act, api, pick(ids, r), loc, on[r]), dt=self.dt,
                 )  # fmt: skip
                 env.leader_gap[on], env.leader_speed[on] = got.leader_gap, got.leader_speed
                 env.stop_dist[on], env.sumo_speed[on], env.held[on] = got.stop_dist, got.sumo_speed, got.held
@@ -632,26 +632,21 @@ class Loop:
             out.append(state)
         return out
 
-    def _minor_at_end(self, act: Actuator, api, frame, ids: list[str], loc, sel: np.ndarray) -> np.ndarray:
+    def _minor_at_end(self, act: Actuator, api, ids: list[str], loc, sel: np.ndarray) -> np.ndarray:
         """Whether the link at the end of each vehicle's lane towards its route's next edge is a minor one
-        [k] (`safety.read_surroundings`' minor_at_end): on a signalised lane, where its light shows a
-        permissive green ('g') or is off and blinking ('o'); elsewhere, where the link has no priority
-        (read once per lane and next edge, `lane.getLinks`)."""
-        link_char, signalled, chars = self.signals.link_char, self.signals.signalled_lanes, frame.signal_chars
-        lanes, next_edges = act.lane_ids(loc.lane_row[sel]), act.next_edges(ids)
-        minor, out = self._minor_links, []
-        for lane, nxt in zip(lanes, next_edges):
-            if not lane or not nxt or lane.startswith(":"):
+        [k] (`safety.read_surroundings`' minor_at_end, for lanes whose light is not known from the frame):
+        on an unsignalised lane, where the link has no priority (read once per lane and next edge,
+        `lane.getLinks`); False on a signalised lane without a link to that edge."""
+        signalled, minor, out = self.signals.signalled_lanes, self._minor_links, []
+        for lane, nxt in zip(act.lane_ids(loc.lane_row[sel]), act.next_edges(ids)):
+            if not lane or not nxt or lane.startswith(":") or lane in signalled:
                 out.append(False)
-            elif lane in signalled:
-                c = link_char.get((lane, nxt), -1)
-                out.append(c >= 0 and chars[c] in "go")
-            else:
-                key = (lane, nxt)
-                if key not in minor:
-                    prio = [bool(link[1]) for link in api.lane.getLinks(lane) if str(link[0]).rpartition("_")[0] == nxt]
-                    minor[key] = bool(prio) and not prio[0]
-                out.append(minor[key])
+                continue
+            key = (lane, nxt)
+            if key not in minor:
+                prio = [bool(link[1]) for link in api.lane.getLinks(lane) if str(link[0]).rpartition("_")[0] == nxt]
+                minor[key] = bool(prio) and not prio[0]
+            out.append(minor[key])
         return np.asarray(out, dtype=bool)
 
     def _own_signals(self, act: Actuator, frame, survey: _Survey) -> np.ndarray:

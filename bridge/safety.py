@@ -140,9 +140,10 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
     (`sumo_speed` is the command). Where the command holds the vehicle (nearly) standing, that says
     nothing about moving off: those are marked `held`, for `let_go`.
 
-    `minor_at_end(rows)` [k] bool (None: not checked): for the vehicles at `rows`, whether the link at the
-    end of each one's lane towards its route's next edge is a minor one (it must yield: a permissive
-    green 'g', or an unsignalised link without priority). The last command also switches off right
+    `minor_at_end(rows)` [k] bool (None: not checked): for the vehicles at `rows`, whose lane's end shows no
+    light known from `signal_at_end`, whether the link there towards the route's next edge is a minor
+    one (it must yield: an unsignalised link without priority); at a light, a permissive green 'g' or a
+    blinking 'o' is one. The last command also switches off right
     of way in SUMO's driver (speed mode 0), and `getJunctionFoes` does not report every foe (measured
     on the arterial: a car on a side street approached its closed minor link at 13 m/s, SUMO's driver
     kept 12.9 and reported no foe, and it hit the main road's car on the junction). So a moving vehicle
@@ -219,16 +220,20 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
         # right of way at a minor link: a moving vehicle on a normal lane yields where its link is closed, if it
         # can still stop braking at its comfortable deceleration, with its reaction time; a link that closes
         # later is passed, as SUMO's drivers do (braking harder counted as emergency brakes)
-        cand = rows[(np.asarray(speed)[rows] >= MOVING_MPS) & (to_lane_end[rows] > 0.0)]  # [k']
-        dist = to_lane_end[cand] - STOP_MARGIN_M  # [k'] m
-        calm = safe_speed(dist, np.zeros(len(cand)), decel[cand], tau[cand]) >= np.asarray(speed)[cand] - decel[cand] * dt
-        cand, dist = cand[calm], dist[calm]
-        minor = minor_at_end(cand) if len(cand) else np.zeros(0, dtype=bool)
-        cand, dist = cand[minor], dist[minor]
-        if len(cand):
-            closed = np.fromiter((bool(links) and not links[0][2] for links in map(v.getNextLinks, pick(ids, cand))),
-                                 bool, len(cand))  # fmt: skip
-            yld[cand[closed]] = np.minimum(yld[cand[closed]], dist[closed])
+        sp, dist = np.asarray(speed)[rows], to_lane_end[rows] - STOP_MARGIN_M  # [k] m/s, m
+        calm = safe_speed(dist, np.zeros(len(rows)), decel[rows], tau[rows]) >= sp - decel[rows] * dt
+        at = np.flatnonzero((sp >= MOVING_MPS) & (to_lane_end[rows] > 0.0) & calm)  # [k'] positions in rows
+        # the light at the lane's end is known already (`known`); the other links are minor_at_end's
+        light = np.array([len(known[a]) == 1 and known[a] != NO_SIGNAL_WITHIN for a in at.tolist()], dtype=bool)
+        minor = np.array([known[a] in "go" for a in at.tolist()], dtype=bool) & light  # [k']
+        if (~light).any():
+            minor[~light] = minor_at_end(rows[at[~light]])
+        at = at[minor]
+        if len(at):
+            closed = np.fromiter((bool(links) and not links[0][2] for links in map(v.getNextLinks, pick(ids, rows[at]))),
+                                 bool, len(at))  # fmt: skip
+            hit = rows[at[closed]]
+            yld[hit] = np.minimum(yld[hit], dist[at[closed]])
     return Surroundings(gap, lspeed, stop, sumo_speed, held, yld)
 
 
