@@ -543,14 +543,13 @@ def test_a_learned_car_on_a_side_street_yields_to_the_main_road_where_its_minor_
     reports no foe: before the minor-link check one of these arrivals ended in a collision on the
     junction (main road car 168 m along its edge at the start). Now the learned car stops while its
     link is closed, and no arrival collides."""
-    from pathlib import Path
-
     import libsumo
 
     from bridge.config import RunConfig
     from bridge.loop import Loop
+    from tests.conftest import NETWORKS
 
-    net = Path(__file__).resolve().parents[2] / "networks" / "arterial" / "arterial.net.xml"
+    net = NETWORKS / "arterial" / "arterial.net.xml"
     yielded = 0
     for main_pos in (159, 165, 168, 171, 177):
         case = tmp_path / str(main_pos)
