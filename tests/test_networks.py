@@ -7,8 +7,10 @@ import sys
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
+import numpy as np
 import pytest
 import sumolib
+from scipy.spatial import cKDTree
 
 REPO = Path(__file__).resolve().parent.parent
 NETWORKS = REPO / "networks"
@@ -97,3 +99,43 @@ def test_regenerating_the_smallest_scenario_is_byte_identical(tmp_path):
     assert regenerated == committed
     for fname in committed:
         assert (tmp_path / SMALLEST / fname).read_bytes() == (NETWORKS / SMALLEST / fname).read_bytes(), fname
+
+
+def _lane_points(shape, step: float, margin: float) -> np.ndarray:
+    """Points every `step` m along a lane's centre line [N, 2], leaving out `margin` m at either end
+    (where the lane meets its junction and its neighbours' lanes)."""
+    xy = np.asarray(shape, dtype=np.float64)
+    seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    at = np.arange(margin, s[-1] - margin, step)
+    return np.stack([np.interp(at, s, xy[:, 0]), np.interp(at, s, xy[:, 1])], axis=1).reshape(-1, 2)
+
+
+def _crossing_lanes(net_file: Path) -> list[tuple[str, str]]:
+    """Pairs of lanes of different edges whose strips overlap (by more than 0.3 m) outside junctions."""
+    net = sumolib.net.readNet(str(net_file))
+    lanes = [lane for edge in net.getEdges() for lane in edge.getLanes()]
+    points = [_lane_points(lane.getShape(), 0.5, 1.0) for lane in lanes]
+    owner = np.concatenate([np.full(len(p), i) for i, p in enumerate(points)])
+    tree = cKDTree(np.concatenate(points))
+    half = np.array([lane.getWidth() / 2 for lane in lanes])
+    edge = [lane.getEdge().getID() for lane in lanes]
+    crossing = set()
+    for i, j in tree.query_pairs(2.0 * half.max() - 0.3):
+        a, b = owner[i], owner[j]
+        if edge[a] != edge[b] and np.linalg.norm(tree.data[i] - tree.data[j]) < half[a] + half[b] - 0.3:
+            crossing.add(tuple(sorted((lanes[a].getID(), lanes[b].getID()))))
+    return sorted(crossing)
+
+
+@pytest.mark.parametrize("name", BUNDLED)
+def test_lanes_of_different_edges_never_overlap_outside_junctions(name):
+    """Another edge's lane never runs across a lane: a vehicle drawn on one would stand in the other
+    (the highway's ramps used to cross the mainline's three lanes on their way to its right side)."""
+    assert _crossing_lanes(NETWORKS / name / f"{name}.net.xml") == []
+
+
+def test_the_training_highway_s_ramps_stay_beside_its_mainline(tmp_path):
+    subprocess.run([sys.executable, str(SCRIPT), "--training", str(tmp_path), "--only", "t_highway4"],
+                   check=True, capture_output=True)  # fmt: skip
+    assert _crossing_lanes(tmp_path / "t_highway4" / "t_highway4.net.xml") == []

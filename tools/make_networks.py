@@ -45,6 +45,7 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_OUT = REPO_ROOT / "networks"
 
 STEP_LENGTH = 0.1
+SUMO_LANE_WIDTH = 3.2  # m, netconvert's default lane width (the networks here set no other)
 
 # Every vehicle departs on the best lane at the highest possible speed.
 TRIP_ATTRIBUTES = 'type="mix" departLane="best" departSpeed="max"'
@@ -321,6 +322,9 @@ def highway_builder(
         net = PlainNet()
         ramp_dx = ramp_length * math.cos(math.radians(10))
         ramp_dy = -ramp_length * math.sin(math.radians(10))
+        # The mainline's lanes lie right of its node line (netconvert's default spread), so a ramp's line
+        # runs along their right edge: its lane then lies beside the rightmost lane, never across them.
+        side = -lanes * SUMO_LANE_WIDTH
         # (x, node id, ramp edge id or "", whether the mainline edge *ending* here is an acceleration edge)
         stops: list[tuple[float, str, str]] = [(length, "end", "")]
         accel_ends: set[str] = set()
@@ -339,14 +343,14 @@ def highway_builder(
             mainline.append(net.edge(prev, nid, lanes + 1 if nid in accel_ends else lanes, speed, 10))
             if ramp.startswith("onRamp"):
                 k = ramp.removeprefix("onRamp")
-                net.node(f"rampStart{k}", x - ramp_dx, ramp_dy)
+                net.node(f"rampStart{k}", x - ramp_dx, ramp_dy + side)
                 # the last 80 m run almost parallel to the mainline, so the merge junction stays compact
-                shape = [(x - ramp_dx, ramp_dy), (x - 80.0, -4.0), (x, 0.0)]
+                shape = [(x - ramp_dx, ramp_dy + side), (x - 80.0, side - 4.0), (x, side)]
                 net.edge(f"rampStart{k}", nid, 1, 22.22, 5, eid=ramp, shape=shape)
             elif ramp.startswith("offRamp"):
                 k = ramp.removeprefix("offRamp")
-                net.node(f"rampEnd{k}", x + ramp_dx, ramp_dy)
-                shape = [(x, 0.0), (x + 80.0, -4.0), (x + ramp_dx, ramp_dy)]
+                net.node(f"rampEnd{k}", x + ramp_dx, ramp_dy + side)
+                shape = [(x, side), (x + 80.0, side - 4.0), (x + ramp_dx, ramp_dy + side)]
                 net.edge(nid, f"rampEnd{k}", 1, 22.22, 5, eid=ramp, shape=shape)
             prev = nid
         for i, (_, nid, _) in enumerate(stops):

@@ -4,71 +4,71 @@
 
 <net version="1.20" junctionCornerDetail="5" limitTurnSpeed="5.50" xmlns:xsi="http://www.w3.org/2001/XMLSchema-instance" xsi:noNamespaceSchemaLocation="http://sumo.dlr.de/xsd/net_file.xsd">
 
-    <location netOffset="0.00,52.09" convBoundary="0.00,0.00,3000.00,52.09" origBoundary="0.00,-52.09,3000.00,0.00" projParameter="!"/>
+    <location netOffset="0.00,61.69" convBoundary="0.00,0.00,3000.00,61.69" origBoundary="0.00,-61.69,3000.00,0.00" projParameter="!"/>
 
     <edge id=":accelEnd0_0" function="internal">
-        <lane id=":accelEnd0_0_0" index="0" speed="33.33" length="8.00" shape="1246.00,44.09 1254.00,44.09"/>
-        <lane id=":accelEnd0_0_1" index="1" speed="33.33" length="8.00" shape="1246.00,47.29 1254.00,47.29"/>
-        <lane id=":accelEnd0_0_2" index="2" speed="33.33" length="8.00" shape="1246.00,50.49 1254.00,50.49"/>
+        <lane id=":accelEnd0_0_0" index="0" speed="33.33" length="8.00" shape="1246.00,53.69 1254.00,53.69"/>
+        <lane id=":accelEnd0_0_1" index="1" speed="33.33" length="8.00" shape="1246.00,56.89 1254.00,56.89"/>
+        <lane id=":accelEnd0_0_2" index="2" speed="33.33" length="8.00" shape="1246.00,60.09 1254.00,60.09"/>
     </edge>
     <edge id=":diverge0_0" function="internal">
-        <lane id=":diverge0_0_0" index="0" speed="27.77" length="10.74" shape="2195.99,44.09 2198.68,45.09 2200.02,47.28 2201.36,49.42 2204.00,50.29"/>
+        <lane id=":diverge0_0_0" index="0" speed="27.77" length="8.57" shape="2196.11,53.69 2198.48,53.19 2199.94,52.07 2201.39,50.92 2203.76,50.30"/>
     </edge>
     <edge id=":diverge0_1" function="internal">
-        <lane id=":diverge0_1_0" index="0" speed="33.33" length="7.86" shape="2195.99,44.09 2203.70,44.09"/>
-        <lane id=":diverge0_1_1" index="1" speed="33.33" length="7.86" shape="2195.99,47.29 2203.86,47.29"/>
-        <lane id=":diverge0_1_2" index="2" speed="33.33" length="7.86" shape="2195.99,50.49 2204.01,50.49"/>
+        <lane id=":diverge0_1_0" index="0" speed="33.33" length="7.98" shape="2196.11,53.69 2203.93,53.69"/>
+        <lane id=":diverge0_1_1" index="1" speed="33.33" length="7.98" shape="2196.11,56.89 2204.09,56.89"/>
+        <lane id=":diverge0_1_2" index="2" speed="33.33" length="7.98" shape="2196.11,60.09 2204.25,60.09"/>
     </edge>
     <edge id=":merge0_0" function="internal">
-        <lane id=":merge0_0_0" index="0" speed="27.77" length="9.98" shape="998.47,50.41 1001.47,40.89"/>
+        <lane id=":merge0_0_0" index="0" speed="27.77" length="3.00" shape="998.47,50.41 1001.47,50.49"/>
     </edge>
     <edge id=":merge0_1" function="internal">
-        <lane id=":merge0_1_0" index="0" speed="33.33" length="3.00" shape="998.47,44.09 1001.47,44.09"/>
-        <lane id=":merge0_1_1" index="1" speed="33.33" length="3.00" shape="998.47,47.29 1001.47,47.29"/>
-        <lane id=":merge0_1_2" index="2" speed="33.33" length="3.00" shape="998.47,50.49 1001.47,50.49"/>
+        <lane id=":merge0_1_0" index="0" speed="33.33" length="3.00" shape="998.47,53.69 1001.47,53.69"/>
+        <lane id=":merge0_1_1" index="1" speed="33.33" length="3.00" shape="998.47,56.89 1001.47,56.89"/>
+        <lane id=":merge0_1_2" index="2" speed="33.33" length="3.00" shape="998.47,60.09 1001.47,60.09"/>
     </edge>
 
     <edge id="accelEnd0_diverge0" from="accelEnd0" to="diverge0" priority="10">
-        <lane id="accelEnd0_diverge0_0" index="0" speed="33.33" length="941.99" shape="1254.00,44.09 2195.99,44.09"/>
-        <lane id="accelEnd0_diverge0_1" index="1" speed="33.33" length="941.99" shape="1254.00,47.29 2195.99,47.29"/>
-        <lane id="accelEnd0_diverge0_2" index="2" speed="33.33" length="941.99" shape="1254.00,50.49 2195.99,50.49"/>
+        <lane id="accelEnd0_diverge0_0" index="0" speed="33.33" length="942.11" shape="1254.00,53.69 2196.11,53.69"/>
+        <lane id="accelEnd0_diverge0_1" index="1" speed="33.33" length="942.11" shape="1254.00,56.89 2196.11,56.89"/>
+        <lane id="accelEnd0_diverge0_2" index="2" speed="33.33" length="942.11" shape="1254.00,60.09 2196.11,60.09"/>
     </edge>
     <edge id="diverge0_end" from="diverge0" to="end" priority="10">
-        <lane id="diverge0_end_0" index="0" speed="33.33" length="796.14" shape="2203.70,44.09 3000.00,44.09"/>
-        <lane id="diverge0_end_1" index="1" speed="33.33" length="796.14" shape="2203.86,47.29 3000.00,47.29"/>
-        <lane id="diverge0_end_2" index="2" speed="33.33" length="796.14" shape="2204.01,50.49 3000.00,50.49"/>
+        <lane id="diverge0_end_0" index="0" speed="33.33" length="795.91" shape="2203.93,53.69 3000.00,53.69"/>
+        <lane id="diverge0_end_1" index="1" speed="33.33" length="795.91" shape="2204.09,56.89 3000.00,56.89"/>
+        <lane id="diverge0_end_2" index="2" speed="33.33" length="795.91" shape="2204.25,60.09 3000.00,60.09"/>
     </edge>
     <edge id="merge0_accelEnd0" from="merge0" to="accelEnd0" priority="10">
-        <lane id="merge0_accelEnd0_0" index="0" speed="33.33" length="244.53" acceleration="1" shape="1001.47,40.89 1246.00,40.89"/>
-        <lane id="merge0_accelEnd0_1" index="1" speed="33.33" length="244.53" shape="1001.47,44.09 1246.00,44.09"/>
-        <lane id="merge0_accelEnd0_2" index="2" speed="33.33" length="244.53" shape="1001.47,47.29 1246.00,47.29"/>
-        <lane id="merge0_accelEnd0_3" index="3" speed="33.33" length="244.53" shape="1001.47,50.49 1246.00,50.49"/>
+        <lane id="merge0_accelEnd0_0" index="0" speed="33.33" length="244.53" acceleration="1" shape="1001.47,50.49 1246.00,50.49"/>
+        <lane id="merge0_accelEnd0_1" index="1" speed="33.33" length="244.53" shape="1001.47,53.69 1246.00,53.69"/>
+        <lane id="merge0_accelEnd0_2" index="2" speed="33.33" length="244.53" shape="1001.47,56.89 1246.00,56.89"/>
+        <lane id="merge0_accelEnd0_3" index="3" speed="33.33" length="244.53" shape="1001.47,60.09 1246.00,60.09"/>
     </edge>
     <edge id="offRamp0" from="diverge0" to="rampEnd0" priority="5" shape="2200.00,52.09 2280.00,48.09 2495.44,0.00">
-        <lane id="offRamp0_0" index="0" speed="22.22" length="296.48" shape="2204.00,50.29 2279.78,46.50 2495.09,-1.56"/>
+        <lane id="offRamp0_0" index="0" speed="22.22" length="296.72" shape="2203.76,50.30 2279.78,46.50 2495.09,-1.56"/>
     </edge>
     <edge id="onRamp0" from="rampStart0" to="merge0" priority="5" shape="704.56,0.00 920.00,48.09 1000.00,52.09">
         <lane id="onRamp0_0" index="0" speed="22.22" length="298.96" shape="704.91,-1.56 920.22,46.50 998.47,50.41"/>
     </edge>
     <edge id="start_merge0" from="start" to="merge0" priority="10">
-        <lane id="start_merge0_0" index="0" speed="33.33" length="998.47" shape="0.00,44.09 998.47,44.09"/>
-        <lane id="start_merge0_1" index="1" speed="33.33" length="998.47" shape="0.00,47.29 998.47,47.29"/>
-        <lane id="start_merge0_2" index="2" speed="33.33" length="998.47" shape="0.00,50.49 998.47,50.49"/>
+        <lane id="start_merge0_0" index="0" speed="33.33" length="998.47" shape="0.00,53.69 998.47,53.69"/>
+        <lane id="start_merge0_1" index="1" speed="33.33" length="998.47" shape="0.00,56.89 998.47,56.89"/>
+        <lane id="start_merge0_2" index="2" speed="33.33" length="998.47" shape="0.00,60.09 998.47,60.09"/>
     </edge>
 
-    <junction id="accelEnd0" type="priority" x="1250.00" y="52.09" incLanes="merge0_accelEnd0_0 merge0_accelEnd0_1 merge0_accelEnd0_2 merge0_accelEnd0_3" intLanes=":accelEnd0_0_0 :accelEnd0_0_1 :accelEnd0_0_2" shape="1254.00,52.09 1254.00,42.49 1250.97,41.66 1249.03,40.12 1247.79,39.53 1246.00,39.29 1246.00,52.09">
+    <junction id="accelEnd0" type="priority" x="1250.00" y="61.69" incLanes="merge0_accelEnd0_0 merge0_accelEnd0_1 merge0_accelEnd0_2 merge0_accelEnd0_3" intLanes=":accelEnd0_0_0 :accelEnd0_0_1 :accelEnd0_0_2" shape="1254.00,61.69 1254.00,52.09 1250.97,51.26 1249.03,49.72 1247.79,49.13 1246.00,48.89 1246.00,61.69">
         <request index="0" response="000" foes="000" cont="0"/>
         <request index="1" response="000" foes="000" cont="0"/>
         <request index="2" response="000" foes="000" cont="0"/>
     </junction>
-    <junction id="diverge0" type="priority" x="2200.00" y="52.09" incLanes="accelEnd0_diverge0_0 accelEnd0_diverge0_1 accelEnd0_diverge0_2" intLanes=":diverge0_0_0 :diverge0_1_0 :diverge0_1_1 :diverge0_1_2" shape="2204.09,52.09 2203.92,48.69 2201.94,48.32 2200.75,47.19 2199.96,45.68 2199.17,44.15 2197.98,42.97 2195.99,42.49 2195.99,52.09">
+    <junction id="diverge0" type="priority" x="2200.00" y="61.69" incLanes="accelEnd0_diverge0_0 accelEnd0_diverge0_1 accelEnd0_diverge0_2" intLanes=":diverge0_0_0 :diverge0_1_0 :diverge0_1_1 :diverge0_1_2" shape="2204.33,61.69 2203.68,48.70 2200.80,49.67 2199.90,50.47 2199.00,51.26 2197.82,51.85 2196.11,52.09 2196.11,61.69">
         <request index="0" response="0000" foes="0000" cont="0"/>
         <request index="1" response="0000" foes="0000" cont="0"/>
         <request index="2" response="0000" foes="0000" cont="0"/>
         <request index="3" response="0000" foes="0000" cont="0"/>
     </junction>
-    <junction id="end" type="dead_end" x="3000.00" y="52.09" incLanes="diverge0_end_0 diverge0_end_1 diverge0_end_2" intLanes="" shape="3000.00,42.49 3000.00,52.09"/>
-    <junction id="merge0" type="priority" x="1000.00" y="52.09" incLanes="onRamp0_0 start_merge0_0 start_merge0_1 start_merge0_2" intLanes=":merge0_0_0 :merge0_1_0 :merge0_1_1 :merge0_1_2" shape="1001.47,52.09 1001.47,39.29 998.47,48.81 998.47,52.09">
+    <junction id="end" type="dead_end" x="3000.00" y="61.69" incLanes="diverge0_end_0 diverge0_end_1 diverge0_end_2" intLanes="" shape="3000.00,52.09 3000.00,61.69"/>
+    <junction id="merge0" type="priority" x="1000.00" y="61.69" incLanes="onRamp0_0 start_merge0_0 start_merge0_1 start_merge0_2" intLanes=":merge0_0_0 :merge0_1_0 :merge0_1_1 :merge0_1_2" shape="1001.47,61.69 1001.47,48.89 998.47,48.81 998.47,61.69">
         <request index="0" response="0000" foes="0000" cont="0"/>
         <request index="1" response="0000" foes="0000" cont="0"/>
         <request index="2" response="0000" foes="0000" cont="0"/>
@@ -76,7 +76,7 @@
     </junction>
     <junction id="rampEnd0" type="dead_end" x="2495.44" y="0.00" incLanes="offRamp0_0" intLanes="" shape="2494.74,-3.12 2495.44,0.00"/>
     <junction id="rampStart0" type="dead_end" x="704.56" y="0.00" incLanes="" intLanes="" shape="704.56,0.00 705.26,-3.12"/>
-    <junction id="start" type="dead_end" x="0.00" y="52.09" incLanes="" intLanes="" shape="0.00,52.09 0.00,42.49"/>
+    <junction id="start" type="dead_end" x="0.00" y="61.69" incLanes="" intLanes="" shape="0.00,61.69 0.00,52.09"/>
 
     <connection from="accelEnd0_diverge0" to="offRamp0" fromLane="0" toLane="0" via=":diverge0_0_0" dir="s" state="M"/>
     <connection from="accelEnd0_diverge0" to="diverge0_end" fromLane="0" toLane="0" via=":diverge0_1_0" dir="s" state="M"/>
