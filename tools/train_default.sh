@@ -16,6 +16,9 @@
 #   networks 8 s; recording the 48 training variants on 2 processes and the validation set: 11 min
 #   (14,160 windows, 2.0 M agent-windows; 232 validation windows); training configs/train-default.yaml,
 #   3,600 steps of batch 8 at ~2 steps/s (1 torch thread + 1 loader worker): 29 min. Total: ~40 min.
+# 2026-12-18, after the highway ramps were redrawn (t_highway4's data changed): 37 min 58 s in all,
+#   8 min of it networks and recordings. That checkpoint is not the bundled file (README, "The recipe
+#   run again after the ramp fix").
 set -euo pipefail
 
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
