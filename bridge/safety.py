@@ -102,6 +102,11 @@ class Surroundings:
                             np.full(n, np.inf))  # fmt: skip
 
 
+def is_red(state: str) -> bool:
+    """Whether a signal state character means stop ("" -- not known -- and NO_SIGNAL_WITHIN do not)."""
+    return len(state) == 1 and state in RED
+
+
 def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.ndarray], speed: np.ndarray,
                       decel: np.ndarray, to_lane_end: np.ndarray, top_speed: np.ndarray, tau: np.ndarray,
                       signal_at_end: Callable[[np.ndarray, np.ndarray], list[str]] | None = None, *,
@@ -197,7 +202,7 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
     known = signal_at_end(rows, binds[rows] + STOP_MARGIN_M) if signal_at_end is not None else [""] * len(rows)
     # at a red stop line at its lane's end the vehicle stops before every conflict point of the junction
     # (they lie beyond it): its foes are not asked
-    foes = [() if len(s) == 1 and s in RED else v.getJunctionFoes(ids[i], JUNCTION_LOOKAHEAD_M)
+    foes = [() if is_red(s) else v.getJunctionFoes(ids[i], JUNCTION_LOOKAHEAD_M)
             for i, s in zip(rows.tolist(), known)]  # fmt: skip
     foe_speeds = iter(speed_of([foe[0] for of_one in foes for foe in of_one]).tolist())
     for i, state_at_end, of_one in zip(rows.tolist(), known, foes):
@@ -225,7 +230,7 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
         at = np.flatnonzero((sp >= MOVING_MPS) & (to_lane_end[rows] > 0.0) & calm)  # [k'] positions in rows
         # the light at the lane's end is known already (`known`); the other links are minor_at_end's
         light = np.array([len(known[a]) == 1 and known[a] != NO_SIGNAL_WITHIN for a in at.tolist()], dtype=bool)
-        minor = np.array([known[a] in "go" for a in at.tolist()], dtype=bool) & light  # [k']
+        minor = np.array([known[a] in ("g", "o") for a in at.tolist()], dtype=bool)  # [k'] (a light: g, o)
         if (~light).any():
             minor[~light] = minor_at_end(rows[at[~light]])
         at = at[minor]
@@ -253,7 +258,7 @@ def let_go(v, ids: list[str], env: Surroundings, speed_plan: np.ndarray,
         return
     ask = np.flatnonzero(env.held & (speed_plan > TOLERANCE_MPS))  # [k]
     if len(ask) and signal_at_end is not None:
-        ask = ask[[not (len(c) == 1 and c in RED) for c in signal_at_end(ask)]]
+        ask = ask[[not is_red(c) for c in signal_at_end(ask)]]
     if len(ask):
         opened = np.fromiter((not links or bool(links[0][2]) for links in map(v.getNextLinks, pick(ids, ask))),
                              bool, len(ask))  # fmt: skip
