@@ -420,21 +420,83 @@ def keep_clear_placed(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, s
     makes a lane change (`changing` [n]) whole or not at all, so a shortened one would still jump the
     full width: a change that conflicts is called off and every move checked again, the called-off
     ones on their own lane (`own_shift` [n] m). Returns the targets [n, 2], which moves were shortened
-    [n] and which lane changes were called off [n]."""
+    [n] and which lane changes were called off [n].
 
-    def check(shift: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        at = np.where(placed[:, None], placed_by_sumo(xy_now, target, yaw, shift), target)  # [n, 2]
-        return keep_clear(xy_now, at, yaw, size, xy_rest, yaw_rest, size_rest)
+    Both checks share one `BoxPairs`, found for the longer of each vehicle's two possible moves (a
+    second search of the same boxes cost a third of this function's time at 500 vehicles)."""
 
-    cleared, held = check(lane_shift)
-    off = placed & changing & held
+    def at(shift: np.ndarray) -> np.ndarray:  # [n, 2] where each box lands
+        return np.where(placed[:, None], placed_by_sumo(xy_now, target, yaw, shift), target)
+
+    first = at(lane_shift)
+    may_change = placed & changing
+    alt = at(np.where(may_change, own_shift, lane_shift)) if may_change.any() else first
+    move = np.maximum(np.linalg.norm(first - xy_now, axis=1), np.linalg.norm(alt - xy_now, axis=1))  # [n] m
+    pairs = BoxPairs.find(xy_now, move, yaw, size, xy_rest, yaw_rest, size_rest)
+    cleared, held = keep_clear(xy_now, first, yaw, size, xy_rest, yaw_rest, size_rest, pairs=pairs)
+    off = may_change & held
     if off.any():
-        cleared, held = check(np.where(off, own_shift, lane_shift))
+        cleared, held = keep_clear(xy_now, at(np.where(off, own_shift, lane_shift)), yaw, size, xy_rest, yaw_rest,
+                                   size_rest, pairs=pairs)  # fmt: skip
     return cleared, held, off
 
 
+@dataclasses.dataclass(frozen=True)
+class BoxPairs:
+    """The pairs of boxes `keep_clear` tests: n moved boxes (rows 0..n-1) and m standing ones (rows n..),
+    each pair (i, j) with i < j, i always a moved box, j a moved one where j < n. Only the pairs whose
+    circles round the grown boxes can meet on moves of at most `move` [n] m are kept (the others can
+    neither be close now nor come close: a shortcut, not a change of the result, so a search for
+    longer moves than a check makes gives that check the same answer)."""
+
+    n: int  # moved boxes
+    i: np.ndarray  # [N] int, the pair's moved box
+    j: np.ndarray  # [N] int, the other box (moved where j < n)
+    axes: np.ndarray  # [N, 4, 2] the pair's separating axes (`pair_axes`)
+    extents: np.ndarray  # [N, 4] m, the extents tested along them (`pair_extents`, see `find`)
+    moved: int  # moved boxes in some pair
+
+    @staticmethod
+    def find(xy_now: np.ndarray, move: np.ndarray, yaw: np.ndarray, size: np.ndarray, xy_rest: np.ndarray,
+             yaw_rest: np.ndarray, size_rest: np.ndarray) -> BoxPairs:  # fmt: skip
+        """The pairs for boxes at `xy_now` [n, 2] (heading `yaw` [n], size [n, 2] (length, width) m) that move
+        at most `move` [n] m, among the rest [m] that stand."""
+        n = len(xy_now)
+        xy0 = np.concatenate([xy_now, xy_rest])  # [n + m, 2]
+        yaw_all, size_all = np.concatenate([yaw, yaw_rest]), np.concatenate([size, size_rest])
+        grown_all = size_all + 2.0 * BOX_MARGIN_M
+        reach_of = np.zeros(len(xy0))  # [n + m] m, how far each box may move (the rest stand)
+        reach_of[:n] = move
+        half_diag = 0.5 * np.hypot(grown_all[:, 0], grown_all[:, 1])  # [n + m] m, radius of the grown box
+        reach = 2.0 * float(half_diag.max() + reach_of.max())
+        # (an unbalanced, uncompacted tree: built faster, the same pairs; measured on the 500-vehicle
+        # bench grid, build and query 0.8x the default's)
+        tree = cKDTree(xy0, balanced_tree=False, compact_nodes=False)
+        pairs = tree.query_pairs(reach, output_type="ndarray").reshape(-1, 2)
+        i, j = pairs[:, 0], pairs[:, 1]  # i < j: i is a moved vehicle whenever j is
+        keep = (i < n) & (
+            np.linalg.norm(xy0[i] - xy0[j], axis=1) <= half_diag[i] + half_diag[j] + reach_of[i] + reach_of[j] + 1e-6
+        )
+        i, j = i[keep], j[keep]
+        # the boxes only move, never turn: each pair's axes and extents hold for every try
+        axes = pair_axes(yaw_all[i], yaw_all[j])  # [N, 4, 2]
+        grown = pair_extents(axes, grown_all[i], grown_all[j])  # [N, 4] m
+        close = centres_overlap(xy0[j] - xy0[i], axes, grown)  # [N] too close already where they stand
+        # a close pair is checked without the margin, but the two must part by CLOSE_PART_M a step until they
+        # are CLOSE_KEEP_M apart: checked exactly, two cars creeping past each other on a junction touched by
+        # up to 4 mm where SUMO placed them on their curved lanes (the bundled grid and highway, 3,000 steps:
+        # 5 and 1 such onsets), and kept only at their gap, a pair at the highway's merge still touched (1 mm)
+        exact = pair_extents(axes, size_all[i], size_all[j])  # [N, 4] m
+        apart = centres_separation(xy0[j] - xy0[i], axes, exact)  # [N] m, how far apart they are now
+        keep_apart = np.clip(apart + CLOSE_PART_M, 0.0, CLOSE_KEEP_M)[:, None]
+        extents = np.where(close[:, None], exact + keep_apart, grown)
+        moved = len(np.unique(np.concatenate([i, j[j < n]]))) if len(i) else 0
+        return BoxPairs(n, i, j, axes, extents, moved)
+
+
 def keep_clear(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, size: np.ndarray, xy_rest: np.ndarray,
-               yaw_rest: np.ndarray, size_rest: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+               yaw_rest: np.ndarray, size_rest: np.ndarray,
+               pairs: BoxPairs | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """Shorten the moves [n] (boxes at `xy_now` [n, 2] going to `target` [n, 2], heading `yaw` [n], size
     [n, 2]) whose box at the target would overlap another box grown by BOX_MARGIN_M: to the parts of
     HOLD_FRACTIONS in turn, ending with no move at all. The other boxes are the rest [m] where they are
@@ -446,55 +508,29 @@ def keep_clear(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, size: np
     waits in full already: then the other gives way. Two vehicles
     that are that close already where they stand are checked without the margin, so that they never
     lock each other in place. Each try tests again only the pairs one of whose boxes moved since the
-    last (the others' results cannot change). Returns the targets [n, 2] and which moves were
-    shortened [n]."""
+    last (the others' results cannot change). `pairs`: found for these boxes and moves at least as long
+    (None: found here). Returns the targets [n, 2] and which moves were shortened [n]."""
     n = len(xy_now)
     parts = np.array([1.0, *HOLD_FRACTIONS])  # [F] the part of its move each vehicle may make, in turn
     first = xy_now + parts[0] * (target - xy_now)  # [n, 2] where the moved boxes end up at the first try
     if n == 0:
         return first, np.zeros(0, dtype=bool)
-    xy0 = np.concatenate([xy_now, xy_rest])  # [n + m, 2]
-    yaw_all, size_all = np.concatenate([yaw, yaw_rest]), np.concatenate([size, size_rest])
-    grown_all = size_all + 2.0 * BOX_MARGIN_M
-    # candidate pairs, once: boxes that could touch after moves of at most the longest one ...
-    move = np.zeros(len(xy0))  # [n + m] m, how far each box may move (the rest stand)
-    move[:n] = np.linalg.norm(target - xy_now, axis=1)
-    half_diag = 0.5 * np.hypot(grown_all[:, 0], grown_all[:, 1])  # [n + m] m, radius of the grown box
-    reach = 2.0 * float(half_diag.max() + move.max())
-    # (an unbalanced, uncompacted tree: built faster, the same pairs; measured on the 500-vehicle
-    # bench grid, build and query 0.8x the default's)
-    tree = cKDTree(xy0, balanced_tree=False, compact_nodes=False)
-    pairs = tree.query_pairs(reach, output_type="ndarray").reshape(-1, 2)
-    i, j = pairs[:, 0], pairs[:, 1]  # i < j: i is a moved vehicle whenever j is
-    # ... and of those, the pairs whose circles round the grown boxes can meet somewhere on the moves
-    # (the others can neither be close now nor come close: a shortcut, not a change of the result)
-    keep = (i < n) & (np.linalg.norm(xy0[i] - xy0[j], axis=1) <= half_diag[i] + half_diag[j] + move[i] + move[j] + 1e-6)
-    i, j = i[keep], j[keep]  # [N] the pairs: i always a moved box, j moved where j < n
+    if pairs is None:
+        move = np.linalg.norm(target - xy_now, axis=1)  # [n] m
+        pairs = BoxPairs.find(xy_now, move, yaw, size, xy_rest, yaw_rest, size_rest)
+    i, j, axes, extents = pairs.i, pairs.j, pairs.axes, pairs.extents
     if len(i) == 0:
         return first, np.zeros(n, dtype=bool)
-    # the boxes only move, never turn: each pair's axes and extents hold for every try
-    axes = pair_axes(yaw_all[i], yaw_all[j])  # [N, 4, 2]
-    grown = pair_extents(axes, grown_all[i], grown_all[j])  # [N, 4] m
-    close = centres_overlap(xy0[j] - xy0[i], axes, grown)  # [N] too close already where they stand
-    # a close pair is checked without the margin, but the two must part by CLOSE_PART_M a step until they
-    # are CLOSE_KEEP_M apart: checked exactly, two cars creeping past each other on a junction touched by
-    # up to 4 mm where SUMO placed them on their curved lanes (the bundled grid and highway, 3,000 steps:
-    # 5 and 1 such onsets), and kept only at their gap, a pair at the highway's merge still touched (1 mm)
-    exact = pair_extents(axes, size_all[i], size_all[j])  # [N, 4] m
-    apart = centres_separation(xy0[j] - xy0[i], axes, exact)  # [N] m, how far apart they are now
-    keep_apart = np.clip(apart + CLOSE_PART_M, 0.0, CLOSE_KEEP_M)[:, None]
-    extents = np.where(close[:, None], exact + keep_apart, grown)
     heading_i, heading_j = axes[:, 0], axes[:, 2]  # [N, 2]
     both = j < n  # both vehicles of the pair are moved
     level = np.zeros(n, dtype=np.int64)  # [n] index into parts
     xy_all = np.concatenate([first, xy_rest])  # [n + m, 2] where each box ends up
     bad = np.zeros(len(i), dtype=bool)  # [N]
     dirty = np.ones(len(i), dtype=bool)  # [N] pairs to test again: a box of theirs moved since
-    hit = np.zeros(len(xy0), dtype=bool)  # [n + m] the moved boxes that wait a little more at this try
-    moved = len(np.unique(np.concatenate([i, j[both]])))  # moved boxes in some pair
+    hit = np.zeros(len(xy_all), dtype=bool)  # [n + m] the moved boxes that wait a little more at this try
     # every try that holds someone takes one vehicle a part further, so this many tries settle every
     # conflict (a queue's holds travel back one car a try; a fixed six left longer ones unresolved)
-    for _ in range(moved * (len(parts) - 1) + 1):
+    for _ in range(pairs.moved * (len(parts) - 1) + 1):
         k = np.flatnonzero(dirty)
         bad[k] = centres_overlap(xy_all[j[k]] - xy_all[i[k]], axes[k], extents[k])
         hit[:] = False
