@@ -495,8 +495,11 @@ class Loop:
         errors = self._traci_errors()
         loc = survey.loc.subset(pos)
         gone = ~loc.present  # removed between read and write (a TraCI client, a teleport)
-        if act.api.vehicle.getIDCount() != frame.num_vehicles:  # removed since the survey: a vehicle whose
-            now = set(act.api.vehicle.getIDList())  # speed command stays the same gets no call to fail
+        # removed since the survey (a vehicle whose speed command stays the same gets no call to fail): only
+        # the policy, planning at this step (age 0), runs code of others between the survey and here
+        # (`getIDCount` builds SUMO's whole id list: ~60-120 us at 500 vehicles)
+        if age == 0 and act.api.vehicle.getIDCount() != frame.num_vehicles:
+            now = set(act.api.vehicle.getIDList())
             gone |= np.fromiter((v not in now for v in vids), bool, len(vids))
             loc = dataclasses.replace(loc, present=~gone)
         ev.add("handback", "vanished", t_s, _where(vids, gone), frame.xy[fr[gone]])
