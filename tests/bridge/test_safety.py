@@ -572,3 +572,25 @@ def test_a_learned_car_on_a_side_street_yields_to_the_main_road_where_its_minor_
         yielded += summary["events"]["interventions"].get("junction_priority", 0) > 0
         assert "J3_J2" in edges, (main_pos, edges)  # it went on once the main road was clear
     assert yielded >= 3
+
+
+def test_box_pairs_found_for_longer_moves_give_every_move_the_same_answer():
+    # a dense random scene (60 moved cars among 40 standing ones): the pairs found for moves up to three
+    # times as long as the real ones (keep_clear_placed finds one set for both of its checks) hold
+    # the same conflicts, so the check gives the same targets and holds as with its own pairs
+    rng = np.random.default_rng(3)
+    n, m = 60, 40
+    xy = rng.uniform(0.0, 60.0, (n + m, 2))
+    yaw = rng.uniform(-np.pi, np.pi, n + m)
+    size = np.column_stack([rng.uniform(4.0, 12.0, n + m), rng.uniform(1.7, 2.6, n + m)])
+    target = xy[:n] + rng.normal(0.0, 1.5, (n, 2))
+    kw = dict(yaw=yaw[:n], size=size[:n], xy_rest=xy[n:], yaw_rest=yaw[n:], size_rest=size[n:])
+    own, own_held = safety.keep_clear(xy[:n], target, **kw)
+    assert 0 < own_held.sum() < n  # (the scene has conflicts to settle, and moves that pass)
+    longer = 3.0 * np.linalg.norm(target - xy[:n], axis=1)
+    pairs = safety.BoxPairs.find(xy[:n], longer, kw["yaw"], kw["size"], xy[n:], yaw[n:], size[n:])
+    assert len(pairs.i) > len(safety.BoxPairs.find(xy[:n], longer / 3.0, kw["yaw"], kw["size"], xy[n:], yaw[n:],
+                                                   size[n:]).i)  # fmt: skip
+    shared, shared_held = safety.keep_clear(xy[:n], target, pairs=pairs, **kw)
+    np.testing.assert_array_equal(shared, own)
+    np.testing.assert_array_equal(shared_held, own_held)
