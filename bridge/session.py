@@ -101,6 +101,7 @@ def sumo_command(opts: SessionOptions) -> list[str]:
 HOT_VEHICLE_CALLS = (
     "getPosition", "getAngle", "getSpeed", "getLaneID", "getLanePosition", "getLateralLanePosition",
     "getRouteIndex", "getLeader", "getSpeedWithoutTraCI", "setSpeed",
+    "getJunctionFoes", "getNextLinks", "getNextTLS",  # (the survey's: a hundred or more a step)
 )  # fmt: skip
 
 

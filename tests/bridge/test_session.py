@@ -26,6 +26,9 @@ def test_vehicle_calls_under_libsumo_are_the_compiled_functions_and_read_the_sam
             assert calls.getLanePosition(vid) == v.getLanePosition(vid)
             assert calls.getRouteIndex(vid) == v.getRouteIndex(vid)
             assert calls.getSpeedWithoutTraCI(vid) == v.getSpeedWithoutTraCI(vid)
+            assert calls.getJunctionFoes(vid, 60.0) == v.getJunctionFoes(vid, 60.0)
+            assert calls.getNextLinks(vid) == v.getNextLinks(vid)
+            assert calls.getNextTLS(vid) == v.getNextTLS(vid)
             found, wrapped = calls.getLeader(vid, 50.0), v.getLeader(vid, 50.0)
             assert found == wrapped or (found == ("", -1.0) and wrapped is None)  # libsumo's legacy None
         assert calls.getRoute(ids[0]) == v.getRoute(ids[0])  # not a hot call: the domain's
