@@ -33,6 +33,8 @@ def _add_run(sub) -> argparse.ArgumentParser:
     p.add_argument("--device", help="torch device (cpu, cuda)")
     p.add_argument("--sampling-steps", type=int, dest="sampling_steps",
                    help="DDIM steps of the model's sampler (default: the checkpoint's)")
+    p.add_argument("--noise-scale", type=float, dest="noise_scale",
+                   help="the model sampler's start noise times this, 0..1 (default: the checkpoint's)")
     return p
 
 
@@ -41,7 +43,7 @@ def _cmd_run(args) -> int:
     from bridge.loop import Loop
 
     names = ("scenario", "policy", "checkpoint", "learned", "steps", "end", "seed", "replan_every",
-             "gui", "port", "out", "fcd", "safety", "threads", "device", "sampling_steps")  # fmt: skip
+             "gui", "port", "out", "fcd", "safety", "threads", "device", "sampling_steps", "noise_scale")  # fmt: skip
     cfg = run_config(args.config, {n: getattr(args, n) for n in names})
     loop = Loop(cfg)
     summary = loop.run()

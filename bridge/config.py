@@ -31,6 +31,8 @@ class RunConfig:
         threads: torch threads (None: torch's default).
         device: torch device of the model.
         sampling_steps: DDIM steps of the model's sampler (None: the checkpoint's own).
+        noise_scale: the model sampler's start noise times this, 0..1 (None: the checkpoint's own;
+            lower: colder, more alike drivers; 0: one deterministic plan per scene).
         safety: guard each planned step before it is written (off: the model's raw behaviour).
         snap_tolerance_m: a move that SUMO placed farther than this from its target is a hand-back.
         progress: show a progress bar (None: only on a terminal).
@@ -53,6 +55,7 @@ class RunConfig:
     threads: int | None = None
     device: str = "cpu"
     sampling_steps: int | None = None
+    noise_scale: float | None = None
     safety: bool = True
     snap_tolerance_m: float = 3.0
     progress: bool | None = None
@@ -69,6 +72,8 @@ class RunConfig:
             raise InputError(source, f"replan_every must be at least 1, got {self.replan_every}")
         if self.sampling_steps is not None and self.sampling_steps < 1:
             raise InputError(source, f"sampling_steps must be at least 1, got {self.sampling_steps}")
+        if self.noise_scale is not None and not 0.0 <= self.noise_scale <= 1.0:
+            raise InputError(source, f"noise_scale must be within 0..1, got {self.noise_scale}")
         if self.threads is not None and self.threads < 1:
             raise InputError(source, f"threads must be at least 1, got {self.threads}")
         if self.snap_tolerance_m <= 0:

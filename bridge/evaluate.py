@@ -207,8 +207,9 @@ def _median_bandwidth(x: np.ndarray, seed: int = 0) -> float:
     return med if med > 0 else 1.0
 
 
-def _load_model(checkpoint: str | None, sampling_steps: int | None = None):
-    """(model or None, path or None, reason when None); `sampling_steps` replaces the checkpoint's."""
+def _load_model(checkpoint: str | None, sampling_steps: int | None = None, noise_scale: float | None = None):
+    """(model or None, path or None, reason when None); `sampling_steps` and `noise_scale` replace the
+    checkpoint's."""
     from bridge.policies import default_checkpoint
 
     path = Path(checkpoint) if checkpoint else default_checkpoint()
@@ -220,7 +221,7 @@ def _load_model(checkpoint: str | None, sampling_steps: int | None = None):
         from bridge.policies import load_model
     except ImportError as e:
         raise InputError(str(path), f"cannot load checkpoints ({e})") from None
-    model, _extra = load_model(path, "cpu", sampling_steps)
+    model, _extra = load_model(path, "cpu", sampling_steps, noise_scale)
     return model, str(path), None
 
 
@@ -255,15 +256,17 @@ def evaluate_open_loop(
     seed: int = 0,
     plots: bool = True,
     sampling_steps: int | None = None,
+    noise_scale: float | None = None,
 ) -> dict:
     """Score the model (if any) and the baselines on the shards in `data`; write metrics.json and
-    plots into `out`. `sampling_steps` replaces the checkpoint's DDIM steps. Returns the metrics dict."""
+    plots into `out`. `sampling_steps` and `noise_scale` replace the checkpoint's DDIM steps and
+    start-noise scale. Returns the metrics dict."""
     data, out = Path(data), Path(out)
     if not data.is_dir():
         raise InputError(str(data), "no such folder")
     if k < 1:
         raise InputError("--k", f"must be at least 1, got {k}")
-    model, ckpt, why = _load_model(checkpoint, sampling_steps)
+    model, ckpt, why = _load_model(checkpoint, sampling_steps, noise_scale)
     if model is None:
         log.info("%s", why)
     names = (["model"] if model is not None else []) + list(BASELINES)
@@ -320,6 +323,7 @@ def evaluate_open_loop(
         "checkpoint": ckpt,
         "model": ckpt,
         "sampling_steps": None if model is None else int(model.cfg.sampling_steps),
+        "start_noise_scale": None if model is None else float(model.cfg.start_noise_scale),
         "note": why,
         "horizons_s": list(HORIZONS_S),
         "mmd": {
@@ -526,6 +530,7 @@ def evaluate_closed_loop(
     checkpoint: str | None = None,
     jobs: int = 2,
     sampling_steps: int | None = None,
+    noise_scale: float | None = None,
 ) -> dict:
     """K rollouts of `policy` and the native reference, each in its own process; writes metrics.json."""
     from bridge.config import RunConfig
@@ -537,6 +542,7 @@ def evaluate_closed_loop(
     out = Path(out)
     base = RunConfig(scenario=str(Path(scenario).resolve()), policy=policy, checkpoint=checkpoint,
                      learned=learned, steps=steps, fcd=False, progress=False, sampling_steps=sampling_steps,
+                     noise_scale=noise_scale,
                      threads=max(1, (os.cpu_count() or 1) // max(1, jobs))).validate("evaluate")  # fmt: skip
     cfgs = {f"{policy}-s{k}": dataclasses.replace(base, seed=k, out=str(out / "rollouts" / f"{policy}-s{k}"))
             for k in range(rollouts)}  # fmt: skip
@@ -594,6 +600,8 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="sampling seed (open loop)")
     p.add_argument("--sampling-steps", type=int, dest="sampling_steps",
                    help="DDIM steps of the model's sampler (default: the checkpoint's)")
+    p.add_argument("--noise-scale", type=float, dest="noise_scale",
+                   help="the model sampler's start noise times this, 0..1 (default: the checkpoint's)")
     p.add_argument("--no-plots", dest="plots", action="store_false", help="skip the PNG plots")
     p.add_argument("--policy", default="tsdit", choices=("sumo", "cv", "tsdit"), help="closed loop: policy")
     p.add_argument("--rollouts", type=int, default=4, help="closed loop: rollouts (seeds 0..K-1)")
@@ -608,7 +616,8 @@ def register(subparsers) -> argparse.ArgumentParser:
 def handler(args) -> int:
     if args.data:
         m = evaluate_open_loop(
-            args.data, args.out, args.checkpoint, args.k, args.max_windows, args.seed, args.plots, args.sampling_steps
+            args.data, args.out, args.checkpoint, args.k, args.max_windows, args.seed, args.plots, args.sampling_steps,
+            args.noise_scale,
         )
         for n, row in m["metrics"]["open_loop"].items():
             if row is None:
@@ -621,7 +630,8 @@ def handler(args) -> int:
                          start.get("sampled_share"), start.get("logged_share"))  # fmt: skip
     else:
         m = evaluate_closed_loop(args.scenario, args.policy, args.rollouts, args.steps, args.out,
-                                 args.learned, args.checkpoint, args.jobs, args.sampling_steps)  # fmt: skip
+                                 args.learned, args.checkpoint, args.jobs, args.sampling_steps,
+                                 args.noise_scale)  # fmt: skip
         meta = (m["metrics"]["closed_loop"]["realism"] or {}).get("meta")
         log.info("closed loop %s x%d: realism meta %s", args.policy, args.rollouts, meta)
     log.info("wrote %s", Path(args.out) / "metrics.json")

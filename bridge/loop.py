@@ -195,7 +195,8 @@ class Loop:
         self.tap = tap
         self.sumo_args = tuple(sumo_args)
         self.scenario = load_scenario(cfg.scenario)
-        self.policy = policy or make_policy(cfg.policy, cfg.checkpoint, cfg.device, cfg.threads, cfg.sampling_steps)
+        self.policy = policy or make_policy(cfg.policy, cfg.checkpoint, cfg.device, cfg.threads, cfg.sampling_steps,
+                                            cfg.noise_scale)  # fmt: skip
         self.selector = LearnedSelector.parse(cfg.learned if self.policy.drives else "none", cfg.seed)
         self.dt = float(getattr(self.policy, "step_s", STEP_S))
         if abs(self.dt - STEP_S) > 1e-9:
@@ -703,6 +704,7 @@ class Loop:
             "policy": self.policy.name,
             "checkpoint": self.policy.checkpoint,
             "sampling_steps": self.policy.sampling_steps,
+            "start_noise_scale": self.policy.start_noise_scale,
             "learned": self.selector.kind + (f":{self.selector.value}" if self.selector.value else ""),
             "seed": self.cfg.seed,
             "step_length_s": self.dt,

@@ -51,6 +51,7 @@ class Policy:
     drives = True  # False: the policy never moves a vehicle (the native run)
     checkpoint: str | None = None
     sampling_steps: int | None = None  # the model's DDIM steps (None: no model)
+    start_noise_scale: float | None = None  # the model's start-noise scale (None: no model)
     reads_own_signal = False  # True: the loop gives each learned vehicle's own stop line (`agent_signal`)
 
     def plan(self, scene: SceneTensors, seed: int) -> Plan:
@@ -93,12 +94,13 @@ class TSDiTPolicy(Policy):
     name = "tsdit"
 
     def __init__(self, checkpoint: Path, device: str = "cpu", threads: int | None = None,
-                 sampling_steps: int | None = None):  # fmt: skip
+                 sampling_steps: int | None = None, noise_scale: float | None = None):  # fmt: skip
         if threads:
             torch.set_num_threads(threads)
-        self.model, self.extra = load_model(checkpoint, device, sampling_steps)
+        self.model, self.extra = load_model(checkpoint, device, sampling_steps, noise_scale)
         self.checkpoint = str(checkpoint)
         self.sampling_steps = int(self.model.cfg.sampling_steps)
+        self.start_noise_scale = float(self.model.cfg.start_noise_scale)
         self.step_s = float(self.model.cfg.dt)
         self.reads_own_signal = bool(self.model.cfg.own_signal)
 
@@ -116,13 +118,18 @@ class TSDiTPolicy(Policy):
         )
 
 
-def load_model(checkpoint: Path, device: str = "cpu", sampling_steps: int | None = None):
+def load_model(checkpoint: Path, device: str = "cpu", sampling_steps: int | None = None,
+               noise_scale: float | None = None):  # fmt: skip
     """A checkpoint for inference -> (model in eval mode, extra); `sampling_steps` replaces its DDIM
-    steps. A bad file or a bad number of steps is an InputError naming the file or the flag."""
+    steps and `noise_scale` its start-noise scale. A bad file, a bad number of steps or a scale outside
+    0..1 is an InputError naming the file or the flag."""
     from model.checkpoint import CheckpointError, load_checkpoint
 
+    if noise_scale is not None and not 0.0 <= noise_scale <= 1.0:
+        raise InputError("--noise-scale", f"must be within 0..1, got {noise_scale}")
     try:
-        model, extra = load_checkpoint(checkpoint, map_location=device, sampling_steps=sampling_steps)
+        model, extra = load_checkpoint(checkpoint, map_location=device, sampling_steps=sampling_steps,
+                                       start_noise_scale=noise_scale)  # fmt: skip
     except CheckpointError as e:
         raise InputError(str(checkpoint), str(e).split(": ", 1)[-1]) from None
     except ValueError as e:  # the sampling steps asked for
@@ -136,7 +143,7 @@ def default_checkpoint() -> Path:
 
 
 def make_policy(name: str, checkpoint: str | None, device: str = "cpu", threads: int | None = None,
-                sampling_steps: int | None = None) -> Policy:  # fmt: skip
+                sampling_steps: int | None = None, noise_scale: float | None = None) -> Policy:  # fmt: skip
     if name == "sumo":
         return SumoPolicy()
     if name == "cv":
@@ -146,5 +153,5 @@ def make_policy(name: str, checkpoint: str | None, device: str = "cpu", threads:
         if not path.is_file():
             where = "--checkpoint" if checkpoint else "the bundled checkpoint"
             raise InputError(str(path), f"no checkpoint available ({where} does not exist)")
-        return TSDiTPolicy(path, device=device, threads=threads, sampling_steps=sampling_steps)
+        return TSDiTPolicy(path, device=device, threads=threads, sampling_steps=sampling_steps, noise_scale=noise_scale)
     raise InputError("--policy", f"unknown policy '{name}' (choose sumo, cv or tsdit)")

@@ -51,13 +51,15 @@ def _one_line(e: BaseException) -> str:
 
 
 def load_checkpoint(
-    path: str | os.PathLike, map_location: str | torch.device = "cpu", sampling_steps: int | None = None
+    path: str | os.PathLike, map_location: str | torch.device = "cpu", sampling_steps: int | None = None,
+    start_noise_scale: float | None = None,
 ) -> tuple[TSDiT, dict[str, Any]]:
     """Read a checkpoint -> (model in eval mode on `map_location`, extra). The config's device is
-    replaced by `map_location`, and its DDIM `sampling_steps` by `sampling_steps` where given (an
-    inference setting: the weights do not depend on it). Raises CheckpointError for a missing,
-    truncated or corrupted file, a non-checkpoint, another format version, or a config that does not
-    match the weights; ValueError for `sampling_steps` outside 1..the schedule's training steps."""
+    replaced by `map_location`, its DDIM `sampling_steps` by `sampling_steps` and its
+    `start_noise_scale` by `start_noise_scale` where given (inference settings: the weights do not
+    depend on them). Raises CheckpointError for a missing, truncated or corrupted file, a
+    non-checkpoint, another format version, or a config that does not match the weights; ValueError
+    for `sampling_steps` outside 1..the schedule's training steps or `start_noise_scale` outside 0..1."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
@@ -90,6 +92,10 @@ def load_checkpoint(
             raise ValueError(f"sampling steps {sampling_steps} outside 1..{cfg.diffusion_train_steps} "
                              f"(the diffusion steps {path.name} was trained with)")  # fmt: skip
         cfg = cfg.replace(sampling_steps=sampling_steps)
+    if start_noise_scale is not None:
+        if not 0.0 <= start_noise_scale <= 1.0:
+            raise ValueError(f"start noise scale {start_noise_scale} outside 0..1")
+        cfg = cfg.replace(start_noise_scale=float(start_noise_scale))
     model = TSDiT(cfg, stats)
     try:
         model.load_state_dict(payload["state_dict"], strict=True)

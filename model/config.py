@@ -52,6 +52,9 @@ class ModelConfig:
     latent_dim: int = 8  # size of each agent's future-action latent z
     diffusion_train_steps: int = 100  # DDPM steps of the noise schedule
     sampling_steps: int = 4  # DDIM steps at inference (eta = 0, deterministic given the start noise)
+    # the sampler's start noise is drawn times this at inference (1: the learned distribution; below 1 a
+    # colder draw, nearer the latent's centre; 0: one deterministic future per scene)
+    start_noise_scale: float = 1.0
     beta_start: float = 1e-4  # first beta of the linear schedule
     beta_end: float = 0.02  # last beta of the linear schedule (scaled to diffusion_train_steps)
     latent_clip: float = 4.0  # clip of the predicted clean latent while sampling (0: none)
@@ -94,6 +97,8 @@ class ModelConfig:
                 f"sampling_steps {self.sampling_steps} outside 1..diffusion_train_steps "
                 f"{self.diffusion_train_steps}"
             )
+        if not 0.0 <= self.start_noise_scale <= 1.0:
+            raise ValueError(f"start_noise_scale {self.start_noise_scale} outside 0..1")
         if self.t_history < 2 or self.t_future < 1:
             raise ValueError(f"t_history {self.t_history} (>= 2) / t_future {self.t_future} (>= 1)")
         if min(self.k_agents, self.k_lanes, self.k_signals, self.k_denoiser) < 1:

@@ -341,6 +341,8 @@ class TSDiT(nn.Module):
             h = enc.h.expand(k, a, d)  # [K, A, D]
             if cfg.use_diffusion:
                 noise = agent_noise(a, k, cfg.latent_dim, generator, self.device)  # [K, A, Dz]
+                if cfg.start_noise_scale != 1.0:
+                    noise = noise * cfg.start_noise_scale
                 z = self.sample_latent(noise, h, enc.nb) * enc.nb.predicted[..., None]  # [K, A, Dz]
             else:
                 z = h.new_zeros(k, a, cfg.latent_dim)  # [K, A, Dz]

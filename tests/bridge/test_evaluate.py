@@ -167,3 +167,11 @@ def test_open_loop_runs_and_records_the_sampling_steps_asked_for(tmp_path):
     assert own["sampling_steps"] == load_checkpoint(default_checkpoint())[0].cfg.sampling_steps != 1
     assert one["sampling_steps"] == 1
     assert own["metrics"]["open_loop"]["model"]["ade_8s"] != one["metrics"]["open_loop"]["model"]["ade_8s"]
+
+
+def test_open_loop_with_no_start_noise_has_no_diversity_and_records_the_scale(tmp_path):
+    data = make_shards(tmp_path / "data")
+    cold = evaluate_open_loop(data, tmp_path / "cold", k=3, plots=False, noise_scale=0.0)
+    assert cold["start_noise_scale"] == 0.0
+    row = cold["metrics"]["open_loop"]["model"]
+    assert row["min_ade_8s"] == pytest.approx(row["ade_8s"])  # three samples, one future

@@ -81,3 +81,21 @@ def test_sampling_steps_given_at_load_replace_the_checkpoints_and_change_only_th
         with pytest.raises(ValueError, match=f"sampling steps {bad} outside 1..") as info:
             load_checkpoint(path, sampling_steps=bad)
         assert not isinstance(info.value, CheckpointError)  # the file is fine: the request is not
+
+
+def test_a_start_noise_scale_given_at_load_cools_the_sampler_and_zero_gives_one_future(tmp_path, tiny_model, make_scene):
+    path, _ = _save(tmp_path, tiny_model)
+    scene, _ = make_scene(num_agents=4)
+    sample = lambda m, seed: m.generate(scene, 1, torch.Generator().manual_seed(seed)).xy  # noqa: E731
+    same, _ = load_checkpoint(path, start_noise_scale=1.0)
+    assert torch.equal(sample(same, 3), sample(tiny_model, 3))  # 1: the learned distribution, unchanged
+    cold, _ = load_checkpoint(path, start_noise_scale=0.0)
+    assert cold.cfg == tiny_model.cfg.replace(start_noise_scale=0.0)
+    assert torch.equal(sample(cold, 3), sample(cold, 4))  # 0: the same future whatever the seed
+    assert not torch.equal(sample(same, 3), sample(same, 4))
+    half, _ = load_checkpoint(path, start_noise_scale=0.5)
+    assert not torch.equal(sample(half, 3), sample(same, 3)) and not torch.equal(sample(half, 3), sample(cold, 3))
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match=f"start noise scale {bad} outside 0..1") as info:
+            load_checkpoint(path, start_noise_scale=bad)
+        assert not isinstance(info.value, CheckpointError)
