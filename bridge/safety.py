@@ -422,8 +422,9 @@ def keep_clear_placed(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, s
     ones on their own lane (`own_shift` [n] m). Returns the targets [n, 2], which moves were shortened
     [n] and which lane changes were called off [n].
 
-    Both checks share one `BoxPairs`, found for the longer of each vehicle's two possible moves (a
-    second search of the same boxes cost a third of this function's time at 500 vehicles)."""
+    Both checks share one `BoxPairs`, found for the longer of each vehicle's two possible moves (measured
+    at 500 vehicles replanning every 5 steps: the re-check ran on 65 % of the steps, and searched the
+    same boxes again)."""
 
     def at(shift: np.ndarray) -> np.ndarray:  # [n, 2] where each box lands
         return np.where(placed[:, None], placed_by_sumo(xy_now, target, yaw, shift), target)
@@ -518,6 +519,8 @@ def keep_clear(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, size: np
     if pairs is None:
         move = np.linalg.norm(target - xy_now, axis=1)  # [n] m
         pairs = BoxPairs.find(xy_now, move, yaw, size, xy_rest, yaw_rest, size_rest)
+    elif pairs.n != n:
+        raise ValueError(f"keep_clear: pairs found for {pairs.n} moved boxes, given {n}")
     i, j, axes, extents = pairs.i, pairs.j, pairs.axes, pairs.extents
     if len(i) == 0:
         return first, np.zeros(n, dtype=bool)
