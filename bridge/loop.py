@@ -365,8 +365,11 @@ class Loop:
                 own = self._own_signals(act, frame, survey) if self.policy.reads_own_signal else None
                 scene = obs.scene(frame, learned_now, own)
                 laps.lap("tensorize")
-                # one seed for the whole run: the model's noise per agent slot stays the same from replan
-                # to replan, so a driver keeps its sampled "intent" instead of redrawing it every step
+                # one seed for the whole run: the model's noise per scene row stays the same from replan
+                # to replan, so a driver keeps its sampled "intent" while its row does. A row moves when
+                # SUMO's id list changes before it (2.6 % of vehicle-steps on the grid, 6 % on the highway,
+                # natively). Noise keyed by vehicle id instead was tried (seventeenth stop, README "A colder
+                # sampler") and not kept: no better, and slower on the highway
                 plan = self.policy.plan(scene, seed=cfg.seed)
                 laps.lap("infer")
                 st.replans += 1
