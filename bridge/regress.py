@@ -9,6 +9,8 @@ A suite (YAML, paths relative to the suite file):
     learned: all                       # optional selector (bridge/select.py)
     replan_every: 1                    # optional
     checkpoint: null                   # optional, for tsdit
+    sampling_steps: null               # optional, for tsdit: the sampler's DDIM steps (null: the checkpoint's)
+    noise_scale: null                  # optional, for tsdit: its start-noise scale, 0..1 (null: the checkpoint's)
     scenarios:                         # paths, or {path, name}
       - grid/grid.sumocfg
     metrics:                           # dotted path -> tolerance
@@ -51,7 +53,7 @@ log = logging.getLogger(__name__)
 
 BASELINE_FORMAT = 1
 SUITE_KEYS = {"name", "description", "steps", "seeds", "policies", "learned", "replan_every",
-              "checkpoint", "scenarios", "metrics"}  # fmt: skip
+              "checkpoint", "sampling_steps", "noise_scale", "scenarios", "metrics"}  # fmt: skip
 TOLERANCE_KEYS = {"abs", "rel", "worse"}
 POLICIES = ("sumo", "cv", "tsdit")
 
@@ -91,6 +93,8 @@ class Case:
     replan_every: int
     checkpoint: str | None
     threads: int | None = None  # torch threads of the case's process (set from -j: cores / jobs)
+    sampling_steps: int | None = None  # the model sampler's DDIM steps (None: the checkpoint's)
+    noise_scale: float | None = None  # the model sampler's start-noise scale (None: the checkpoint's)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -145,6 +149,13 @@ def load_suite(path: str | Path) -> Suite:
     replan = data.get("replan_every", 1)
     if not isinstance(replan, int) or isinstance(replan, bool) or replan < 1:
         raise InputError(src, f"'replan_every' must be a positive integer, got {replan!r}")
+    sampling_steps, noise_scale = data.get("sampling_steps"), data.get("noise_scale")
+    if sampling_steps is not None and (not isinstance(sampling_steps, int) or isinstance(sampling_steps, bool)
+                                       or sampling_steps < 1):  # fmt: skip
+        raise InputError(src, f"'sampling_steps' must be a positive integer, got {sampling_steps!r}")
+    if noise_scale is not None and (isinstance(noise_scale, bool) or not isinstance(noise_scale, (int, float))
+                                    or not 0.0 <= noise_scale <= 1.0):  # fmt: skip
+        raise InputError(src, f"'noise_scale' must be a number within 0..1, got {noise_scale!r}")
     ckpt = data.get("checkpoint")
     if ckpt is not None:
         ckpt = str((p.parent / str(ckpt)).resolve())
@@ -189,7 +200,8 @@ def load_suite(path: str | Path) -> Suite:
             vals[k] = float(v)
         metrics[str(name)] = Tolerance(vals["abs"], vals["rel"], worse)
     cases = tuple(
-        Case(f"{label}-{pol}-s{seed}", str(f), seed, pol, steps, learned, replan, ckpt)
+        Case(f"{label}-{pol}-s{seed}", str(f), seed, pol, steps, learned, replan, ckpt,
+             sampling_steps=sampling_steps, noise_scale=None if noise_scale is None else float(noise_scale))
         for label, f in scenarios
         for pol in policies
         for seed in seeds
@@ -208,7 +220,7 @@ def run_case(case: Case, out_dir: str) -> dict:
     cfg = RunConfig(
         scenario=case.scenario, policy=case.policy, checkpoint=case.checkpoint, learned=case.learned,
         steps=case.steps, seed=case.seed, replan_every=case.replan_every, out=out_dir, fcd=False,
-        progress=False, threads=case.threads,
+        progress=False, threads=case.threads, sampling_steps=case.sampling_steps, noise_scale=case.noise_scale,
     ).validate(case.name)  # fmt: skip
     summary = run_with_monitor(cfg)
     mon = Path(out_dir) / "monitor.json"

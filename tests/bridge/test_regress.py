@@ -100,6 +100,9 @@ def test_missing_scenario_is_bad_input_in_one_line(tmp_path):
         ),
         ("steps: [oops\n", "malformed YAML"),
         ("steps: 10\nscenarios: [grid/grid.sumocfg]\nmetrics: {vehicle_km: {rel: 1, worse: up}}\n", "worse"),
+        ("steps: 10\nnoise_scale: 2\nscenarios: [grid/grid.sumocfg]\nmetrics: {vehicle_km: {rel: 1}}\n", "noise_scale"),
+        ("steps: 10\nsampling_steps: 0\nscenarios: [grid/grid.sumocfg]\nmetrics: {vehicle_km: {rel: 1}}\n",
+         "sampling_steps"),
     ],
 )
 def test_bad_suites_are_input_errors(tmp_path, text, words):
@@ -155,3 +158,14 @@ def test_a_malformed_scenario_fails_its_case_only(tmp_path):
     bad = report["cases"]["bad-sumo-s0"]
     assert not bad["ok"] and "malformed XML" in bad["error"]
     assert report["cases"]["grid-sumo-s0"]["ok"]
+
+
+def test_a_suites_sampler_settings_reach_its_tsdit_runs(tmp_path):
+    from bridge.regress import load_suite, run_case
+
+    text = SUITE.replace("policies: [sumo, cv]", "policies: [tsdit]\nsampling_steps: 2\nnoise_scale: 0.5")
+    suite = load_suite(write_suite(tmp_path, text.replace("steps: 200", "steps: 30")))
+    (case,) = suite.cases
+    assert (case.sampling_steps, case.noise_scale) == (2, 0.5)
+    summary = run_case(case, str(tmp_path / "out"))["summary"]
+    assert (summary["sampling_steps"], summary["start_noise_scale"]) == (2, 0.5)
