@@ -430,9 +430,10 @@ def keep_clear_placed(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, s
         return np.where(placed[:, None], placed_by_sumo(xy_now, target, yaw, shift), target)
 
     first = at(lane_shift)
+    move = np.linalg.norm(first - xy_now, axis=1)  # [n] m
     may_change = placed & changing
-    alt = at(np.where(may_change, own_shift, lane_shift)) if may_change.any() else first
-    move = np.maximum(np.linalg.norm(first - xy_now, axis=1), np.linalg.norm(alt - xy_now, axis=1))  # [n] m
+    if may_change.any():  # a change called off lands on the own lane instead: that move may be longer
+        move = np.maximum(move, np.linalg.norm(at(np.where(may_change, own_shift, lane_shift)) - xy_now, axis=1))
     pairs = BoxPairs.find(xy_now, move, yaw, size, xy_rest, yaw_rest, size_rest)
     cleared, held = keep_clear(xy_now, first, yaw, size, xy_rest, yaw_rest, size_rest, pairs=pairs)
     off = may_change & held
@@ -491,7 +492,7 @@ class BoxPairs:
         apart = centres_separation(xy0[j] - xy0[i], axes, exact)  # [N] m, how far apart they are now
         keep_apart = np.clip(apart + CLOSE_PART_M, 0.0, CLOSE_KEEP_M)[:, None]
         extents = np.where(close[:, None], exact + keep_apart, grown)
-        moved = len(np.unique(np.concatenate([i, j[j < n]]))) if len(i) else 0
+        moved = len(np.unique(np.concatenate([i, j[j < n]])))
         return BoxPairs(n, i, j, axes, extents, moved)
 
 
