@@ -315,6 +315,10 @@ class Actuator:
         """The lane id of each row [n] of lane_columns() ("": not on a lane)."""
         return list(map(self._row_lane.__getitem__, rows.tolist()))
 
+    def routes_of(self, vids: list[str]) -> list[tuple[str, ...]]:
+        """The route of each taken vehicle (as read when it was taken; () if not taken)."""
+        return list(map(self._routes.get, vids, itertools.repeat(())))
+
     def next_edges(self, vids: list[str]) -> list[str]:
         """The edge after each located vehicle's route index ("": its route ends there, or not known)."""
         return list(map(self._next_edge.get, vids, itertools.repeat("")))

@@ -41,11 +41,12 @@ from bridge.monitor import ClosedLoopMonitor
 from bridge.network import load_map
 from bridge.observe import Observer
 from bridge.policies import Plan, Policy, make_policy
+from bridge.route import RouteAhead
 from bridge.safety import pick
 from bridge.scenario import load_scenario
 from bridge.select import LearnedSelector
 from bridge.session import SessionOptions, SumoSession
-from model.scene import OWN_SIGNAL_UNKNOWN, STEP_S, T_HISTORY
+from model.scene import NUM_ROUTE_POINTS, OWN_SIGNAL_UNKNOWN, STEP_S, T_HISTORY
 
 log = logging.getLogger(__name__)
 
@@ -268,6 +269,7 @@ class Loop:
         obs = Observer(api, self.map, T_HISTORY, self.dt)
         self.signals = obs.signals
         self.table = obs.table
+        self.routes = RouteAhead(api, self.map.origin) if self.policy.reads_route else None
         self.monitor = ClosedLoopMonitor(self.map, obs.signals, dt=self.dt) if cfg.monitor else None
         option = api.simulation.getOption
         act = Actuator(api, euler=str(option("step-method.ballistic")).lower() != "true",
@@ -363,7 +365,8 @@ class Loop:
             laps.lap("read")
             if replan:
                 own = self._own_signals(act, frame, survey) if self.policy.reads_own_signal else None
-                scene = obs.scene(frame, learned_now, own)
+                route = self._route_points(act, frame, survey) if self.policy.reads_route else None
+                scene = obs.scene(frame, learned_now, own, route)
                 laps.lap("tensorize")
                 # one seed for the whole run: the model's noise per scene row stays the same from replan
                 # to replan, so a driver keeps its sampled "intent" while its row does. A row moves when
@@ -666,6 +669,21 @@ class Loop:
         rows = self.signals.own_rows(act.lane_ids(loc.lane_row[here]), act.next_edges(pick(survey.vids, here)))
         out[np.flatnonzero(survey.pos_of >= 0)[here]] = rows
         return out
+
+    def _route_points(self, act: Actuator, frame, survey: _Survey) -> tuple[np.ndarray, np.ndarray]:
+        """`SceneTensors.agent_route` [A, R, 2] and its validity [A, R] of the frame's vehicles: each
+        surveyed one's route ahead, from the lane, position and route index its survey found (what
+        `route.route_points` asks SUMO for, with no calls); no points for the others (SUMO's, or gone)."""
+        xy = np.zeros((frame.num_vehicles, NUM_ROUTE_POINTS, 2), dtype=np.float32)
+        valid = np.zeros((frame.num_vehicles, NUM_ROUTE_POINTS), dtype=bool)
+        loc = survey.loc
+        here = np.flatnonzero(loc.present)  # [m'] positions in the survey
+        vids = pick(survey.vids, here)
+        got = self.routes.points(vids, act.lane_ids(loc.lane_row[here]), loc.pos[here], act.routes_of(vids),
+                                 loc.route_index[here])  # fmt: skip
+        rows = np.flatnonzero(survey.pos_of >= 0)[here]
+        xy[rows], valid[rows] = got
+        return xy, valid
 
     def _hand_back_rows(self, act: Actuator, taken: set, frame, rows, cause: str) -> None:
         """Hand the vehicles at frame `rows` back to SUMO for this step and log why."""

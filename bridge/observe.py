@@ -333,9 +333,12 @@ class Observer:
         k = (self._signal_head + 1) % self._signal_ring.shape[1]  # the ring column of the oldest step
         return np.concatenate([self._signal_ring[:, k:], self._signal_ring[:, :k]], 1)
 
-    def scene(self, frame: Frame, predicted: np.ndarray, agent_signal: np.ndarray | None = None) -> SceneTensors:
+    def scene(self, frame: Frame, predicted: np.ndarray, agent_signal: np.ndarray | None = None,
+              agent_route: tuple[np.ndarray, np.ndarray] | None = None) -> SceneTensors:  # fmt: skip
         """SceneTensors for every vehicle of `frame`; `predicted` [A] bool marks the learned ones;
-        `agent_signal` [A] i64 (optional) each one's own stop line (`SignalLayout.own_rows`)."""
+        `agent_signal` [A] i64 (optional) each one's own stop line (`SignalLayout.own_rows`);
+        `agent_route` (optional) each one's route ahead [A, R, 2] f32 and its validity [A, R]
+        (`route.RouteAhead.points`)."""
         state, valid = self.table.history(frame.slot)  # [A, T_h, 4], [A, T_h]
         t = self.table
         size = t.size[frame.slot]
@@ -349,5 +352,7 @@ class Observer:
             dt=float(self.dt),
             map_key=self.map.key,
             agent_signal=None if agent_signal is None else torch.from_numpy(np.asarray(agent_signal, dtype=np.int64)),
+            agent_route=None if agent_route is None else torch.from_numpy(agent_route[0]),
+            agent_route_valid=None if agent_route is None else torch.from_numpy(agent_route[1]),
             **self._map_torch,
         )

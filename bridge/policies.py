@@ -53,6 +53,7 @@ class Policy:
     sampling_steps: int | None = None  # the model's DDIM steps (None: no model)
     start_noise_scale: float | None = None  # the model's start-noise scale (None: no model)
     reads_own_signal = False  # True: the loop gives each learned vehicle's own stop line (`agent_signal`)
+    reads_route = False  # True: the loop gives each learned vehicle's route ahead (`agent_route`)
 
     def plan(self, scene: SceneTensors, seed: int) -> Plan:
         raise NotImplementedError
@@ -103,6 +104,7 @@ class TSDiTPolicy(Policy):
         self.start_noise_scale = float(self.model.cfg.start_noise_scale)
         self.step_s = float(self.model.cfg.dt)
         self.reads_own_signal = bool(self.model.cfg.own_signal)
+        self.reads_route = bool(self.model.cfg.route_ahead)
 
     def plan(self, scene: SceneTensors, seed: int) -> Plan:
         rows = torch.nonzero(scene.predicted).flatten()

@@ -39,6 +39,7 @@ from bridge.errors import InputError
 from bridge.network import load_map
 from bridge.observe import Observer, read_own_signals
 from bridge.policies import default_checkpoint
+from bridge.route import RouteAhead, route_points
 from bridge.scenario import load_scenario
 from bridge.session import SessionOptions, SumoSession
 from model.data.shards import read_manifest, write_manifest, write_shard
@@ -175,6 +176,8 @@ class _Window:
     agent_type: np.ndarray  # [A] i64
     signal_state: np.ndarray  # [S, T_h] i64
     agent_signal: np.ndarray  # [A] i64, each vehicle's own stop line (`SceneTensors.agent_signal`)
+    agent_route: np.ndarray  # [A, R, 2] f32, each vehicle's route ahead (`SceneTensors.agent_route`)
+    agent_route_valid: np.ndarray  # [A, R] bool
     labelled: np.ndarray | None = None  # [A] bool, the vehicles it predicts (None: all with a future)
 
 
@@ -414,6 +417,7 @@ class _Cutter:
         self.uid_of: dict[str, int] = {}
         self.part = 0
         self.signal_xy: np.ndarray | None = None  # [S, 2] f32, scene frame, once SUMO runs
+        self.routes: RouteAhead | None = None  # once SUMO runs
 
     def read(self, k: int, obs: Observer, frame) -> np.ndarray:
         """Keep step `k`'s frame; returns the recorder-wide uid [A] i64 of each vehicle of `frame`."""
@@ -441,11 +445,15 @@ class _Cutter:
         t = obs.table
         order = np.argsort(uid, kind="stable")
         s = frame.slot[order]
+        ids = [frame.ids[i] for i in order.tolist()]
+        if self.routes is None:
+            self.routes = RouteAhead(obs.api, self.map.origin)
+        route, route_valid = route_points(self.routes, ids)
         self.pending.append(_Window(
             step=k, uid=uid[order], state=hist[order], valid=hval[order],
             size=np.stack([t.length[s], t.width[s]], -1).astype(np.float32),
             agent_type=t.agent_type[s].copy(), signal_state=obs.signal_history(),
-            agent_signal=read_own_signals(obs.api, obs.signals, [frame.ids[i] for i in order.tolist()]),
+            agent_signal=read_own_signals(obs.api, obs.signals, ids), agent_route=route, agent_route_valid=route_valid,
             labelled=None if labelled is None else labelled[order],
         ))  # fmt: skip
 
@@ -462,7 +470,8 @@ class _Cutter:
             self.done.append({"step": w.step, "uid": w.uid, "agent_state": w.state, "agent_valid": w.valid,
                               "agent_size": w.size, "agent_type": w.agent_type, "predicted": pred,
                               "future_state": fut, "future_valid": fval, "signal_state": w.signal_state,
-                              "agent_signal": w.agent_signal})  # fmt: skip
+                              "agent_signal": w.agent_signal, "agent_route": w.agent_route,
+                              "agent_route_valid": w.agent_route_valid})  # fmt: skip
             self.counts["windows"] += 1
             self.counts["agent_windows"] += len(w.uid)
             self.counts["predicted"] += int(pred.sum())
@@ -482,7 +491,7 @@ class _Cutter:
             "num_agents": np.array([len(w["uid"]) for w in done], np.int64),
         }  # fmt: skip
         for key in ("agent_state", "agent_valid", "agent_size", "agent_type", "predicted", "future_state",
-                    "future_valid"):  # fmt: skip
+                    "future_valid", "agent_route", "agent_route_valid"):  # fmt: skip
             arrays[key] = _pad([w[key] for w in done], a_max)
         arrays["agent_signal"] = _pad([w["agent_signal"] for w in done], a_max, OWN_SIGNAL_UNKNOWN)
         arrays["signal_state"] = np.stack([w["signal_state"] for w in done])

@@ -45,6 +45,11 @@ class ModelConfig:
     # attend to their k_signals nearest as before. No weights are added: a checkpoint trained without
     # it can be fine-tuned with it.
     own_signal: bool = False
+    # True: each predicted agent whose scene gives its route ahead (`SceneTensors.agent_route`) reads
+    # it: the points, in the agent's frame, are embedded by `encoder.RouteEncoder` and added to its
+    # token. The embedding's last layer starts at zero, so a checkpoint trained without it can be
+    # fine-tuned with it and starts out driving as before.
+    route_ahead: bool = False
     k_denoiser: int = 8  # nearest agents each agent attends to inside the denoiser (<= k_agents)
     knn_chunk: int = 1024  # queries per chunk of the neighbour search (bounds its memory)
     rel_scale_m: float = 20.0  # relative offsets are divided by this before their embedding (m)

@@ -29,8 +29,10 @@ from model.scene import (
     LANE_ATTR_SPEED,
     LANE_ATTR_WIDTH,
     NUM_AGENT_TYPES,
+    NUM_ROUTE_POINTS,
     NUM_SIGNAL_STATES,
     OWN_SIGNAL_UNKNOWN,
+    ROUTE_AHEAD_M,
 )
 
 HIST_FEATS = 7  # per history step: dx, dy, dyaw, dspeed, offset x, offset y (agent frame), valid
@@ -279,6 +281,37 @@ class EmbeddingBlock(nn.Module):
         return x + self.temporal_out(h[0].view(b, a, x.shape[-1]))  # [B, A, D]
 
 
+class RouteEncoder(nn.Module):
+    """Each agent's route ahead (`SceneTensors.agent_route`) -> one vector added to its token: the
+    points in the agent's current frame, each divided by its distance ahead (a straight route gives
+    about (1, 0) at every point), with their validity, through an MLP. The points keep their order
+    (a route is read as a sequence, not a set). The last layer starts at zero."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.mlp = MLP(3 * NUM_ROUTE_POINTS, cfg.d_model, cfg.d_model)
+        nn.init.zeros_(self.mlp.net[-1].weight)
+        nn.init.zeros_(self.mlp.net[-1].bias)
+        self.register_buffer("scale", torch.tensor(ROUTE_AHEAD_M) + 5.0, persistent=False)  # [R] m
+
+    def forward(
+        self,
+        route_xy: torch.Tensor,  # [B, A, R, 2] re-centred scene frame
+        route_valid: torch.Tensor,  # [B, A, R]
+        xy: torch.Tensor,  # [B, A, 2] each agent's current position (re-centred)
+        yaw: torch.Tensor,  # [B, A]
+        reads: torch.Tensor,  # [B, A] bool, the agents that read their route
+    ) -> torch.Tensor:
+        d = route_xy - xy[:, :, None]  # [B, A, R, 2]
+        c, s = torch.cos(yaw)[..., None], torch.sin(yaw)[..., None]  # [B, A, 1] x2
+        ok = route_valid & reads[..., None]  # [B, A, R]
+        w = ok.to(d.dtype)
+        fx = (c * d[..., 0] + s * d[..., 1]) / self.scale * w  # [B, A, R]
+        fy = (-s * d[..., 0] + c * d[..., 1]) / self.scale * w  # [B, A, R]
+        f = torch.stack([fx, fy, w], -1).flatten(2)  # [B, A, 3R]
+        return self.mlp(f) * ok.any(-1, keepdim=True).to(d.dtype)  # [B, A, D] (0: no route read)
+
+
 class LaneEncoder(nn.Module):
     """PointNet-style polyline encoder: points relative to the piece's centroid -> MLP -> masked max
     over P, with the lane attributes -> one token per lane piece."""
@@ -423,6 +456,7 @@ class SceneEncoder(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.embed = EmbeddingBlock(cfg)
+        self.route = RouteEncoder(cfg) if cfg.route_ahead else None
         self.agent_former = OtherAgentFormer(cfg) if cfg.use_other_agent_former else None
         self.map_former = MapFormer(cfg) if cfg.use_map_former else None
         self.norm = nn.LayerNorm(cfg.d_model)
@@ -442,10 +476,13 @@ class SceneEncoder(nn.Module):
         delta_scale: float,
         speed_scale: float,
         map_enc: MapEncoding | None = None,
+        route: tuple[torch.Tensor, torch.Tensor] | None = None,  # agent_route [B, A, R, 2] re-centred, its valid
     ) -> torch.Tensor:
         x = self.embed(
             agent_state, agent_valid, agent_size, agent_type, delta_scale, speed_scale
         )  # [B, A, D]
+        if self.route is not None and route is not None:
+            x = x + self.route(route[0], route[1], nb.xy, nb.yaw, nb.predicted)  # [B, A, D]
         if self.agent_former is not None:
             x = self.agent_former(x, nb)  # [B, A, D]
         if self.map_former is not None:

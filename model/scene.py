@@ -56,6 +56,11 @@ NUM_SIGNAL_STATES = len(SignalState)
 OWN_SIGNAL_NONE = -1
 OWN_SIGNAL_UNKNOWN = -2
 
+# `SceneTensors.agent_route`: how far ahead along each agent's route (m, from its front bumper's place
+# on its lane) its route points lie: dense near the agent, sparse far out (8 s at 30 m/s is 240 m)
+ROUTE_AHEAD_M = (3.0, 6.0, 9.0, 12.0, 16.0, 20.0, 25.0, 31.0, 38.0, 46.0, 56.0, 70.0, 90.0, 120.0, 160.0, 220.0)
+NUM_ROUTE_POINTS = len(ROUTE_AHEAD_M)
+
 # lane_attr columns: [is_normal, is_internal_junction, allows x NUM_AGENT_TYPES, speed_limit_mps, width_m]
 LANE_ATTR_DIM = 2 + NUM_AGENT_TYPES + 2
 LANE_ATTR_SPEED = 2 + NUM_AGENT_TYPES  # column of the speed limit (m/s)
@@ -75,7 +80,7 @@ def _check(name: str, t: torch.Tensor, shape: Sequence[int | None], dtype: torch
 
 
 _NOT_TENSORS = ("dt", "map_key")  # SceneTensors fields that are not tensors
-_OPTIONAL = ("agent_signal",)  # tensor fields that may be None (not given)
+_OPTIONAL = ("agent_signal", "agent_route", "agent_route_valid")  # tensor fields that may be None (not given)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,6 +110,12 @@ class SceneTensors:
             route; OWN_SIGNAL_NONE where its lane ends at none, OWN_SIGNAL_UNKNOWN where not known
             (sources without routes, agents the bridge does not drive). Read by models with
             `ModelConfig.own_signal`.
+        agent_route: [A, R, 2] f32 or None (not given), m, scene frame: points on the centre lines of
+            the lanes each agent's route takes next, `ROUTE_AHEAD_M` ahead of it along them (the lane it
+            must be on for the next edge, the junction's internal lane, the next edges' lanes). Read by
+            models with `ModelConfig.route_ahead`, for predicted agents.
+        agent_route_valid: [A, R] bool or None (given with `agent_route`): the route goes that far
+            (False: it ends before, the route is not known, or padding).
     """
 
     agent_state: torch.Tensor  # [A, T_h, 4] f32
@@ -122,6 +133,8 @@ class SceneTensors:
     dt: float = STEP_S
     map_key: str = ""
     agent_signal: torch.Tensor | None = None  # [A] i64
+    agent_route: torch.Tensor | None = None  # [A, R, 2] f32
+    agent_route_valid: torch.Tensor | None = None  # [A, R] bool
 
     # ---- sizes -------------------------------------------------------------------------------
     @property
@@ -172,6 +185,11 @@ class SceneTensors:
             _check("agent_signal", self.agent_signal, [*b, a], torch.int64)
             if a and bool((self.agent_signal < OWN_SIGNAL_UNKNOWN).any() | (self.agent_signal >= s).any()):
                 raise ValueError(f"agent_signal: values outside {OWN_SIGNAL_UNKNOWN}..{s - 1} (rows of signal_xy)")
+        if (self.agent_route is None) != (self.agent_route_valid is None):
+            raise ValueError("agent_route and agent_route_valid: give both or neither")
+        if self.agent_route is not None:
+            _check("agent_route", self.agent_route, [*b, a, NUM_ROUTE_POINTS, 2], torch.float32)
+            _check("agent_route_valid", self.agent_route_valid, [*b, a, NUM_ROUTE_POINTS], torch.bool)
         if not (isinstance(self.dt, float) and self.dt > 0 and np.isfinite(self.dt)):
             raise ValueError(f"dt: {self.dt!r}, expected a positive float (s)")
         if not isinstance(self.map_key, str):
@@ -216,7 +234,7 @@ class SceneTensors:
             "agent_type": torch.int64, "predicted": torch.bool, "lane_xy": torch.float32,
             "lane_valid": torch.bool, "lane_attr": torch.float32, "signal_xy": torch.float32,
             "signal_state": torch.int64, "signal_valid": torch.bool, "origin": torch.float64,
-            "agent_signal": torch.int64,
+            "agent_signal": torch.int64, "agent_route": torch.float32, "agent_route_valid": torch.bool,
         }  # fmt: skip
         dt = float(arrays.pop("dt", STEP_S))
         map_key = str(arrays.pop("map_key", ""))
@@ -269,6 +287,15 @@ def _pad_to(t: torch.Tensor, shape: Sequence[int], value=0) -> torch.Tensor:
     return torch.nn.functional.pad(t, pad, value=value) if any(pad) else t
 
 
+def _not_known(name: str, num_agents: int) -> torch.Tensor:
+    """An optional field's value for `num_agents` agents whose value is not known."""
+    if name == "agent_signal":
+        return torch.full((num_agents,), OWN_SIGNAL_UNKNOWN, dtype=torch.int64)
+    if name == "agent_route":
+        return torch.zeros(num_agents, NUM_ROUTE_POINTS, 2)
+    return torch.zeros(num_agents, NUM_ROUTE_POINTS, dtype=torch.bool)  # agent_route_valid
+
+
 def collate(scenes: Sequence[SceneTensors]) -> SceneTensors:
     """Stack single scenes into one batch, padding agents, lanes, points and signals with masks."""
     if not scenes:
@@ -286,8 +313,7 @@ def collate(scenes: Sequence[SceneTensors]) -> SceneTensors:
             if all(t is None for t in ts):
                 continue
             # (a scene without the field: every agent's is not known; padding agents neither)
-            ts = [torch.full((s.num_agents,), OWN_SIGNAL_UNKNOWN, dtype=torch.int64) if t is None else t
-                  for s, t in zip(scenes, ts)]  # fmt: skip
+            ts = [_not_known(f.name, s.num_agents) if t is None else t for s, t in zip(scenes, ts)]
         shape = [max(t.shape[i] for t in ts) for i in range(ts[0].ndim)]
         pad = OWN_SIGNAL_UNKNOWN if f.name == "agent_signal" else 0
         out[f.name] = torch.stack([_pad_to(t, shape, pad) for t in ts])

@@ -85,7 +85,8 @@ class TrainConfig:
             otherwise teach the model their orientations.
         init_from: a checkpoint whose weights and normalisation start the run (fine-tuning); its
             architecture is kept, and `model` may change only what does not touch the weights (loss
-            weights, sampling steps). "" trains from scratch.
+            weights, sampling steps) or adds weights that start at zero (`route_ahead`). "" trains
+            from scratch.
     """
 
     data: tuple[str, ...] = ()  # shard folders to train on
@@ -432,7 +433,11 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = None) 
             try:
                 mcfg = start.cfg.replace(**cfg.model, device=device.type)
                 model = TSDiT(mcfg, norm).to(device)
-                model.load_state_dict(start.state_dict())
+                # (a route encoder added by `model.route_ahead` starts at zero: the only weights it may lack)
+                missing, unexpected = model.load_state_dict(start.state_dict(), strict=False)
+                added = [k for k in missing if not k.startswith("encoder.route.")]
+                if added or unexpected:
+                    raise ValueError(f"missing weights {added}, unexpected {list(unexpected)}")
             except (ValueError, RuntimeError) as e:
                 raise TrainConfigError(f"{cfg.init_from}: cannot start from it with model={cfg.model} ({e})") from e
             model.train()

@@ -176,6 +176,9 @@ class TSDiT(nn.Module):
             nb = build_neighbours(
                 cfg, state, scene.agent_valid, scene.predicted, None, None, None, None, None
             )
+        route = None
+        if cfg.route_ahead and scene.agent_route is not None:
+            route = ((scene.agent_route.to(torch.float64) - ref[:, None, None]).float(), scene.agent_route_valid)
         stats = self.norm
         h = self.encoder(
             state,
@@ -191,6 +194,7 @@ class TSDiT(nn.Module):
             stats.delta_scale_m,
             stats.speed_scale_mps,
             map_enc,
+            route,
         )  # [B, A, D]
         speed = torch.where(cur_valid, scene.agent_state[:, :, -1, 3], torch.zeros_like(cur_valid, dtype=torch.float32))
         return Encoded(h=h, nb=nb, ref=ref, speed=speed)  # speed [B, A]

@@ -78,6 +78,8 @@ def crop_window(scene: SceneTensors, future: FutureTensors, max_agents: int, rng
         lane_xy=scene.lane_xy, lane_valid=scene.lane_valid, lane_attr=scene.lane_attr,
         signal_xy=scene.signal_xy, signal_state=scene.signal_state, signal_valid=scene.signal_valid,
         origin=scene.origin, dt=scene.dt, agent_signal=None if scene.agent_signal is None else pick(scene.agent_signal),
+        agent_route=None if scene.agent_route is None else pick(scene.agent_route),
+        agent_route_valid=None if scene.agent_route_valid is None else pick(scene.agent_route_valid),
     )  # fmt: skip
     return scene, FutureTensors(pick(future.state), pick(future.valid))
 
@@ -99,6 +101,7 @@ def rotate_window(scene: SceneTensors, future: FutureTensors, angle: float) -> t
     scene = dataclasses.replace(
         scene, agent_state=turn_state(scene.agent_state), lane_xy=scene.lane_xy @ rot,
         signal_xy=scene.signal_xy @ rot, map_key="",
+        agent_route=None if scene.agent_route is None else scene.agent_route @ rot,
     )  # fmt: skip
     return scene, FutureTensors(turn_state(future.state), future.valid)
 

@@ -15,6 +15,8 @@ T_f future, L lane pieces, P points, S signals):
     dt            [] f64        step length (s)
     agent_signal  [W, A] i64    optional (SUMO recordings): each agent's own stop line, a row of
                                 signal_xy (`SceneTensors.agent_signal`; padding OWN_SIGNAL_UNKNOWN)
+    agent_route   [W, A, R, 2] f32  agent_route_valid [W, A, R] bool   optional, together (SUMO
+                                recordings): each agent's route ahead (`SceneTensors.agent_route`)
 
 `manifest.json` beside the shards: {"format": SHARD_FORMAT, "source", "licence", "shards": [{"file",
 "windows", "agents", "lanes", "signals"}], "counts": {...}, "stats": {...}, ...}.
@@ -32,7 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model.scene import LANE_ATTR_DIM, OWN_SIGNAL_UNKNOWN, FutureTensors, SceneTensors
+from model.scene import LANE_ATTR_DIM, NUM_ROUTE_POINTS, OWN_SIGNAL_UNKNOWN, FutureTensors, SceneTensors
 
 SHARD_FORMAT = 1
 
@@ -44,7 +46,7 @@ _DTYPES = {
     "signal_xy": np.float32, "signal_valid": np.bool_, "agent_state": np.float32,
     "agent_valid": np.bool_, "agent_size": np.float32, "agent_type": np.int64, "predicted": np.bool_,
     "future_state": np.float32, "future_valid": np.bool_, "signal_state": np.int64, "num_agents": np.int64,
-    "agent_signal": np.int64,
+    "agent_signal": np.int64, "agent_route": np.float32, "agent_route_valid": np.bool_,
 }  # fmt: skip
 
 
@@ -75,6 +77,8 @@ class Shard:
             lane_attr=t(a["lane_attr"]), signal_xy=t(a["signal_xy"]), signal_state=t(a["signal_state"][w]),
             signal_valid=t(a["signal_valid"]), origin=t(a["origin"]), dt=self.dt,
             agent_signal=t(a["agent_signal"][w, :n]) if "agent_signal" in a else None,
+            agent_route=t(a["agent_route"][w, :n]) if "agent_route" in a else None,
+            agent_route_valid=t(a["agent_route_valid"][w, :n]) if "agent_route" in a else None,
         )  # fmt: skip
         return scene, FutureTensors(t(a["future_state"][w, :n]), t(a["future_valid"][w, :n]))
 
@@ -129,13 +133,18 @@ def _check(name: str, a: dict[str, np.ndarray]) -> None:
         want["agent_signal"] = (w, n_a)
         if ((a["agent_signal"] < OWN_SIGNAL_UNKNOWN) | (a["agent_signal"] >= n_s)).any():
             raise ShardError(f"{name}: 'agent_signal' has values outside {OWN_SIGNAL_UNKNOWN}..{n_s - 1}")
+    if ("agent_route" in a) != ("agent_route_valid" in a):
+        raise ShardError(f"{name}: 'agent_route' and 'agent_route_valid' come together")
+    if "agent_route" in a:
+        want["agent_route"] = (w, n_a, NUM_ROUTE_POINTS, 2)
+        want["agent_route_valid"] = (w, n_a, NUM_ROUTE_POINTS)
     for k, shape in want.items():
         if tuple(a[k].shape) != shape:
             raise ShardError(f"{name}: '{k}' has shape {list(a[k].shape)}, expected {list(shape)}")
     if (a["num_agents"] > n_a).any() or (a["num_agents"] < 0).any():
         raise ShardError(f"{name}: num_agents outside [0, {n_a}]")
-    for k in ("agent_state", "future_state", "lane_xy", "signal_xy", "agent_size", "lane_attr"):
-        if not np.isfinite(a[k]).all():
+    for k in ("agent_state", "future_state", "lane_xy", "signal_xy", "agent_size", "lane_attr", "agent_route"):
+        if k in a and not np.isfinite(a[k]).all():
             raise ShardError(f"{name}: '{k}' has non-finite values")
 
 

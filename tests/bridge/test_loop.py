@@ -141,6 +141,40 @@ def test_what_exists_before_the_run_is_kept_from_the_garbage_collector_only_whil
     assert gc.get_freeze_count() == 0
 
 
+def test_a_policy_that_reads_routes_gets_each_learned_vehicles_route_ahead_as_sumo_reports_it(grid_cfg, tmp_path):
+    """The loop finds each learned vehicle's route ahead from its survey: at every replan the points
+    are those `route_points` asks SUMO for (the recorder's); SUMO's vehicles get none."""
+    import libsumo
+    import numpy as np
+
+    from bridge.policies import ConstantVelocityPolicy
+    from bridge.route import RouteAhead, route_points
+
+    seen = []
+
+    class Reading(ConstantVelocityPolicy):
+        reads_route = True
+
+        def plan(self, scene, seed):
+            ids = libsumo.vehicle.getIDList()  # the frame's vehicles, in its order
+            got, valid, learned = scene.agent_route.numpy(), scene.agent_route_valid.numpy(), scene.predicted.numpy()
+            mine = [v for v, m in zip(ids, learned) if m]
+            want, want_valid = route_points(RouteAhead(libsumo, loop.map.origin), mine)
+            assert np.array_equal(valid[learned], want_valid)
+            # (kept paths, sampled from another start: 1 m samples cut a corner by at most 0.35 m)
+            np.testing.assert_allclose(got[learned], want, atol=0.36)
+            assert not valid[~learned].any()
+            seen.append((int(want_valid.sum()), int((~learned).sum())))
+            return super().plan(scene, seed)
+
+    cfg = RunConfig(scenario=str(grid_cfg), policy="cv", learned="ratio:0.6", steps=400, replan_every=10,
+                    out=str(tmp_path), progress=False).validate()  # fmt: skip
+    loop = Loop(cfg, policy=Reading())
+    loop.run()
+    assert len(seen) >= 30
+    assert sum(n for n, _ in seen) > 1000 and sum(sumo for _, sumo in seen) > 30
+
+
 def test_a_policy_that_reads_own_signals_gets_each_learned_vehicles_link_as_sumo_reports_it(grid_cfg, tmp_path):
     """The loop finds each learned vehicle's own stop line from its survey (no SUMO calls of its own):
     at every replan it is the one `read_own_signals` asks SUMO for (the recorder's, what a model

@@ -207,3 +207,23 @@ def test_recorded_windows_give_each_vehicle_its_own_stop_line_and_pad_the_rest_a
         own += int((rows[real_agent] >= 0).sum())
         real += int(real_agent.sum())
     assert 0.2 * real < own < real  # on a signalised grid most lanes end at a light; junctions do not
+
+
+def test_recorded_windows_give_each_vehicle_its_route_ahead_and_none_to_padding(recorded):
+    """Route points start just ahead of each vehicle (its box centre is half its length behind the
+    front bumper that they are measured from) and padding agents have none."""
+    from model.scene import ROUTE_AHEAD_M
+
+    given = real = 0
+    for entry in read_manifest(recorded)["shards"]:
+        a = read_shard(recorded / entry["file"]).arrays
+        n_agents, valid = a["num_agents"], a["agent_route_valid"]  # [W], [W, A, R]
+        real_agent = np.arange(valid.shape[1])[None] < n_agents[:, None]  # [W, A]
+        assert not valid[~real_agent].any()
+        first = valid[..., 0] & real_agent  # [W, A]
+        gap = np.linalg.norm(a["agent_route"][..., 0, :] - a["agent_state"][:, :, -1, :2], axis=-1)[first]
+        half = a["agent_size"][..., 0][first] / 2
+        assert (gap <= half + ROUTE_AHEAD_M[0] + 0.01).all() and np.median(gap - half) > ROUTE_AHEAD_M[0] - 0.5
+        given += int(first.sum())
+        real += int(real_agent.sum())
+    assert given > 0.9 * real  # every vehicle on a lane has a route ahead of it

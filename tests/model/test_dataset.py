@@ -83,3 +83,38 @@ def test_own_stop_lines_survive_the_shard_the_crop_and_the_batch_padded_as_not_k
     batch.validate()
     with pytest.raises(ValueError, match="agent_signal"):
         dataclasses.replace(back, agent_signal=torch.tensor([3, 0, 0, 0])).validate()
+
+
+def test_route_points_survive_the_shard_the_crop_and_the_rotation(make_scene, tmp_path):
+    import math
+
+    import numpy as np
+
+    from model.data.dataset import crop_window, rotate_window
+    from model.data.shards import ShardError, read_shard, write_shard
+    from model.scene import NUM_ROUTE_POINTS
+
+    scene, future = make_scene(num_agents=4)
+    rng = np.random.default_rng(0)
+    route = rng.normal(0, 50, (1, 4, NUM_ROUTE_POINTS, 2)).astype(np.float32)
+    route_valid = rng.random((1, 4, NUM_ROUTE_POINTS)) > 0.3
+    per_window = ("agent_state", "agent_valid", "agent_size", "agent_type", "predicted", "signal_state")
+    shared = ("origin", "lane_xy", "lane_valid", "lane_attr", "signal_xy", "signal_valid")
+    arrays = {k: getattr(scene, k).numpy()[None] for k in per_window} | {k: getattr(scene, k).numpy() for k in shared}
+    arrays.update(future_state=future.state.numpy()[None], future_valid=future.valid.numpy()[None],
+                  num_agents=np.array([4]), agent_route=route, agent_route_valid=route_valid)  # fmt: skip
+    write_shard(tmp_path / "a.npz", scene.dt, **arrays)
+    back, _ = read_shard(tmp_path / "a.npz").window(0)
+    assert np.array_equal(back.agent_route.numpy(), route[0]) and np.array_equal(back.agent_route_valid.numpy(), route_valid[0])
+    with pytest.raises(ShardError, match="together"):
+        write_shard(tmp_path / "b.npz", scene.dt, **{k: v for k, v in arrays.items() if k != "agent_route_valid"})
+    with pytest.raises(ShardError, match="agent_route"):
+        write_shard(tmp_path / "b.npz", scene.dt, **{**arrays, "agent_route": route[:, :, :3]})
+
+    cropped, _ = crop_window(back, future, 2, np.random.default_rng(0))
+    kept = torch.cdist(cropped.agent_state[:, -1, :2], back.agent_state[:, -1, :2]).argmin(1)
+    assert torch.equal(cropped.agent_route, back.agent_route[kept])
+    turned, _ = rotate_window(back, future, math.pi / 2)  # the route turns with the agents
+    rel = lambda s: s.agent_route - s.agent_state[:, -1, None, :2]  # noqa: E731
+    torch.testing.assert_close(rel(turned)[..., 0], -rel(back)[..., 1], atol=1e-3, rtol=0)
+    torch.testing.assert_close(rel(turned)[..., 1], rel(back)[..., 0], atol=1e-3, rtol=0)

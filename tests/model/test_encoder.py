@@ -73,3 +73,59 @@ def test_with_own_signal_an_agent_reads_its_own_stop_line_and_not_the_nearer_one
     assert torch.equal(xy(own, 0, own=OWN_SIGNAL_UNKNOWN), xy(plain, 0))  # not known: the nearest, as without it
     assert torch.equal(xy(plain, 0, own=2), xy(plain, 0, own=None))  # a model without the option ignores it
     assert not torch.allclose(xy(plain, 0), xy(plain, None), atol=1e-4)
+
+
+def _route(scene, turn: float, valid: bool = True):
+    """Route points ahead of every agent (ROUTE_AHEAD_M along its heading, bending by `turn` rad per 100 m)."""
+    from model.scene import ROUTE_AHEAD_M
+
+    d = torch.tensor(ROUTE_AHEAD_M)  # [R]
+    cur = scene.agent_state[:, -1]  # [A, 4]
+    ang = cur[:, 2, None] + turn * d / 100.0  # [A, R]
+    xy = cur[:, None, :2] + d[None, :, None] * torch.stack([torch.cos(ang), torch.sin(ang)], -1)  # [A, R, 2]
+    return dataclasses.replace(scene, agent_route=xy.float(), agent_route_valid=torch.full(xy.shape[:2], valid))
+
+
+def test_a_route_reading_model_starts_as_the_model_without_it_and_reads_the_route_of_its_predicted_agents(
+        tiny_cfg, make_scene, jitter):  # fmt: skip
+    scene, _ = make_scene(num_agents=4)
+
+    def xy(model, s):
+        return model.generate(s, num_samples=1, generator=torch.Generator().manual_seed(1)).xy
+
+    torch.manual_seed(0)
+    plain = jitter(TSDiT(tiny_cfg)).eval()
+    route = TSDiT(tiny_cfg.replace(route_ahead=True)).eval()
+    missing, unexpected = route.load_state_dict(plain.state_dict(), strict=False)
+    assert missing and all(k.startswith("encoder.route.") for k in missing) and not unexpected
+    left, right = _route(scene, 1.0), _route(scene, -1.0)
+    assert torch.equal(xy(route, left), xy(plain, scene))  # its last layer starts at zero: as before
+    with torch.no_grad():
+        for p in route.encoder.route.parameters():
+            p.add_(0.3 * torch.randn(p.shape, generator=torch.Generator().manual_seed(2)))
+    assert not torch.allclose(xy(route, left), xy(route, right), atol=1e-3)  # trained: it reads the route
+    assert torch.equal(xy(route, scene), xy(plain, scene))  # no route given: as before
+    assert torch.equal(xy(route, _route(scene, 1.0, valid=False)), xy(plain, scene))  # none valid: neither
+    assert torch.equal(xy(plain, left), xy(plain, scene))  # a model without the option ignores it
+    # an agent that is not predicted (context only) does not read its route
+    ctx = _route(dataclasses.replace(scene, predicted=torch.tensor([True, True, True, False])), 1.0)
+    only_ctx = ctx.agent_route_valid & torch.tensor([False, False, False, True])[:, None]  # [A, R]
+    unrouted = dataclasses.replace(ctx, agent_route=None, agent_route_valid=None)
+    assert torch.equal(xy(route, dataclasses.replace(ctx, agent_route_valid=only_ctx)), xy(route, unrouted))
+
+
+def test_a_scene_gives_its_route_points_with_their_validity_or_neither(make_scene):
+    import pytest
+
+    scene, _ = make_scene(num_agents=3)
+    routed = _route(scene, 0.5).validate()
+    with pytest.raises(ValueError, match="both or neither"):
+        dataclasses.replace(routed, agent_route_valid=None).validate()
+    with pytest.raises(ValueError, match="agent_route"):
+        dataclasses.replace(routed, agent_route=routed.agent_route[:, :4]).validate()
+    from model.scene import NUM_ROUTE_POINTS, collate
+
+    batch = collate([routed, make_scene(num_agents=5, seed=1)[0]])  # one without routes, more agents
+    assert batch.agent_route.shape == (2, 5, NUM_ROUTE_POINTS, 2)
+    assert batch.agent_route_valid[0, :3].all() and not batch.agent_route_valid[0, 3:].any()
+    assert not batch.agent_route_valid[1].any()

@@ -106,6 +106,13 @@ def test_init_from_starts_from_a_checkpoints_weights_with_new_loss_weights(shard
         torch.testing.assert_close(a, b, atol=1e-6, rtol=0, msg=name)  # one step at lr 1e-9
     with pytest.raises(TrainConfigError, match="init_from"):
         load_train_config(cfg, parse_set(["init_from=/no/such.pt"]))
+    # a route encoder may be added (it starts at zero); a change that needs other weights may not
+    routed = tmp_path / "routed"
+    assert _cli(["train", str(cfg), *sets, "--set", "model.route_ahead=true", "--set", f"out={routed}"]) == 0
+    with_route, _ = load_checkpoint(routed / "last.pt")
+    assert with_route.cfg.route_ahead and any(k.startswith("encoder.route.") for k in with_route.state_dict())
+    with pytest.raises(TrainConfigError, match="missing weights"):
+        _cli(["train", str(cfg), *sets, "--set", "model.use_embedding_block=false", "--set", f"out={tmp_path / 'x'}"])
 
 
 def test_data_repeat_counts_a_folders_windows_that_many_times_per_epoch(shards, tmp_path, caplog):

@@ -1,0 +1,182 @@
+"""Each vehicle's route ahead as points on the lanes it will drive (`SceneTensors.agent_route`).
+
+SUMO knows every vehicle's route; the model otherwise has to guess at every junction where a car
+goes. The lanes ahead are found from SUMO's own links (`lane.getLinks`, read once per lane): from the
+vehicle's lane, or where that lane does not lead to the route's next edge the nearest lane of its
+edge that does, through the junction's internal lanes onto the next edge, and so on along the route.
+The centre lines of those lanes are joined into one polyline, sampled every `SAMPLE_M` metres from
+where the vehicle is and kept per vehicle until it changes lane, route or has driven far enough
+along it that the samples run short. Each query then reads the points `ROUTE_AHEAD_M` ahead of every
+vehicle with one vectorised gather.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from model.scene import ROUTE_AHEAD_M
+
+SAMPLE_M = 1.0  # spacing of a vehicle's kept path samples (m)
+PATH_SAMPLES = 512  # samples kept per vehicle (a path reaches this many SAMPLE_M from where it was made)
+_AHEAD = np.asarray(ROUTE_AHEAD_M, dtype=np.float64)  # [R] m
+_REACH_M = float(_AHEAD[-1])
+
+
+def _length(shape: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(shape, axis=0), axis=1).sum()) if len(shape) > 1 else 0.0
+
+
+class RouteAhead:
+    """Route points of vehicles, in the scene frame (network coordinates minus `origin`).
+
+    Per vehicle it keeps one path ([PATH_SAMPLES, 2] samples) in a slot; slots of vehicles not asked
+    for in a call are freed, so memory follows the vehicles present, not the length of the run.
+    """
+
+    def __init__(self, api, origin: np.ndarray):
+        self.api = api
+        self.origin = np.asarray(origin, dtype=np.float64)
+        self._shapes: dict[str, tuple[np.ndarray, float]] = {}  # lane -> (shape [n, 2] m, geometric / SUMO length)
+        self._links: dict[str, tuple[tuple[str, str], ...]] = {}  # lane -> ((to lane, via lane), ...)
+        self._lane_count: dict[str, int] = {}  # edge -> lanes
+        self._slot: dict[str, int] = {}  # vehicle -> slot
+        self._spare: list[int] = []  # freed slots
+        self._key: list[tuple | None] = []  # slot -> (lane, route index, route) its path was made for
+        self._xy = np.zeros((0, PATH_SAMPLES, 2), dtype=np.float32)  # [C, PATH_SAMPLES, 2] scene frame
+        self._reach = np.zeros(0)  # [C] m of valid path from its first sample
+        self._start = np.zeros(0)  # [C] m, geometric position on the lane of the first sample
+
+    # ---- SUMO's topology, read once per lane ----------------------------------------------------
+    def _shape(self, lane: str) -> tuple[np.ndarray, float]:
+        got = self._shapes.get(lane)
+        if got is None:
+            shape = np.asarray(self.api.lane.getShape(lane), dtype=np.float64)[:, :2]
+            length = float(self.api.lane.getLength(lane))
+            got = self._shapes[lane] = (shape, _length(shape) / length if length > 0 else 1.0)
+        return got
+
+    def _links_of(self, lane: str) -> tuple[tuple[str, str], ...]:
+        got = self._links.get(lane)
+        if got is None:
+            got = self._links[lane] = tuple((str(k[0]), str(k[4])) for k in self.api.lane.getLinks(lane))
+        return got
+
+    def _towards(self, lane: str, edge: str) -> str:
+        """`lane`, or where it has no link to `edge` the nearest lane of its edge that has (itself if none)."""
+        if any(to.rpartition("_")[0] == edge for to, _ in self._links_of(lane)):
+            return lane
+        own, _, idx = lane.rpartition("_")
+        n = self._lane_count.get(own)
+        if n is None:
+            n = self._lane_count[own] = int(self.api.edge.getLaneNumber(own))
+        ok = [i for i in range(n) if any(to.rpartition("_")[0] == edge for to, _ in self._links_of(f"{own}_{i}"))]
+        return f"{own}_{min(ok, key=lambda i: (abs(i - int(idx)), i))}" if ok and idx.isdigit() else lane
+
+    def lanes_ahead(self, lane: str, route: Sequence[str], route_index: int, need_m: float) -> list[str]:
+        """The lanes a vehicle on `lane` drives next along `route` (at `route_index`), its own (or the one
+        it must change to) first, until they are `need_m` long (geometric) or the route ends."""
+        edge_i = route_index + 1  # the next route edge to reach
+        internal = lane.startswith(":")
+        cur = lane if internal or edge_i >= len(route) else self._towards(lane, route[edge_i])
+        seq, total = [cur], _length(self._shape(cur)[0])
+        while total < need_m:
+            links = self._links_of(cur)
+            if not internal:
+                if edge_i >= len(route):
+                    break
+                links = tuple(k for k in links if k[0].rpartition("_")[0] == route[edge_i])
+            if not links:
+                break
+            to, via = links[0]
+            nxt = via or to
+            internal = nxt.startswith(":")
+            if not internal:  # onto the next route edge: on the lane that goes on along the route
+                edge = nxt.rpartition("_")[0]
+                edge_i = route.index(edge, route_index) + 1 if edge in route[route_index:] else len(route)
+                if edge_i < len(route):
+                    nxt = self._towards(nxt, route[edge_i])
+            seq.append(nxt)
+            total += _length(self._shape(nxt)[0])
+            cur = nxt
+        return seq
+
+    def _path(self, lane: str, pos_m: float, route: Sequence[str], route_index: int) -> tuple[np.ndarray, float, float]:
+        """Samples [PATH_SAMPLES, 2] (scene frame) of the route from a vehicle's place on `lane` (`pos_m`
+        along it, SUMO's length), the m of them that are on the route, and that place (geometric m)."""
+        start = pos_m * self._shape(lane)[1]
+        lanes = self.lanes_ahead(lane, route, route_index, start + (PATH_SAMPLES - 1) * SAMPLE_M)
+        pieces = [self._shape(x)[0] for x in lanes]
+        pts = np.concatenate([pieces[0], *(p[1:] if np.allclose(p[0], q[-1]) else p for p, q in zip(pieces[1:], pieces))])
+        cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])  # [n] m
+        start = min(start, float(cum[-1]))
+        s = start + np.arange(PATH_SAMPLES) * SAMPLE_M  # [PATH_SAMPLES] m
+        xy = np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], -1) - self.origin
+        return xy.astype(np.float32), float(cum[-1]) - start, start
+
+    # ---- per query ------------------------------------------------------------------------------
+    def points(self, vids: Sequence[str], lanes: Sequence[str], pos: np.ndarray, routes: Sequence[Sequence[str]],
+               route_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """`SceneTensors.agent_route` [n, R, 2] f32 and its validity [n, R] of the vehicles `vids` [n] on
+        `lanes` [n] ("": off any lane, no points) at `pos` [n] m (SUMO's lane position, front bumper) on
+        `routes` [n] at `route_index` [n]."""
+        n = len(vids)
+        self._free(vids)
+        slots = np.empty(n, dtype=np.int64)
+        geo = np.zeros(n)  # [n] m, geometric position on the lane
+        for j, (vid, lane, p, route, ri) in enumerate(zip(vids, lanes, pos.tolist(), routes, route_index.tolist())):
+            slot = self._slot.get(vid)
+            if slot is None:
+                slot = self._slot[vid] = self._new_slot()
+            slots[j] = slot
+            if not lane:
+                self._key[slot], self._reach[slot] = None, -1.0
+                continue
+            geo[j] = g = p * self._shape(lane)[1]
+            key = (lane, ri, route)
+            if self._key[slot] != key or g - self._start[slot] + _REACH_M > (PATH_SAMPLES - 1) * SAMPLE_M:
+                self._xy[slot], self._reach[slot], self._start[slot] = self._path(lane, p, route, ri)
+                self._key[slot] = key
+        s = np.maximum(geo - self._start[slots], 0.0)[:, None] + _AHEAD  # [n, R] m from the first sample
+        valid = s <= self._reach[slots, None]  # [n, R]
+        i = np.minimum((s / SAMPLE_M).astype(np.int64), PATH_SAMPLES - 2)  # [n, R]
+        f = (s / SAMPLE_M - i)[..., None].astype(np.float32)  # [n, R, 1]
+        path = self._xy[slots]  # [n, PATH_SAMPLES, 2]
+        a = np.take_along_axis(path, i[..., None], 1)  # [n, R, 2]
+        b = np.take_along_axis(path, i[..., None] + 1, 1)  # [n, R, 2]
+        xy = np.where(valid[..., None], a + (b - a) * f, 0.0).astype(np.float32)
+        return xy, valid
+
+    def _new_slot(self) -> int:
+        if self._spare:
+            return self._spare.pop()
+        c = len(self._key)
+        if c == len(self._reach):  # full: double
+            grow = max(64, c)
+            self._xy = np.concatenate([self._xy, np.zeros((grow, PATH_SAMPLES, 2), np.float32)])
+            self._reach = np.concatenate([self._reach, np.full(grow, -1.0)])
+            self._start = np.concatenate([self._start, np.zeros(grow)])
+        self._key.append(None)
+        return c
+
+    def _free(self, vids: Sequence[str]) -> None:
+        """Free the slots of vehicles not among `vids` (gone, or no longer asked for)."""
+        if len(self._slot) > len(vids) or not self._slot.keys() <= set(vids):
+            keep = set(vids)
+            for vid in [v for v in self._slot if v not in keep]:
+                slot = self._slot.pop(vid)
+                self._key[slot] = None
+                self._spare.append(slot)
+
+
+def route_points(ahead: RouteAhead, vids: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """`RouteAhead.points` of the vehicles `vids`, asked of SUMO (lane, position, route and route index:
+    four calls each, for the recorder's windows; the loop finds the same from its survey)."""
+    v = ahead.api.vehicle
+    lanes = [v.getLaneID(vid) for vid in vids]
+    pos = np.fromiter((v.getLanePosition(vid) for vid in vids), np.float64, len(vids))
+    routes = [tuple(v.getRoute(vid)) for vid in vids]
+    ri = np.fromiter((v.getRouteIndex(vid) for vid in vids), np.int64, len(vids))
+    return ahead.points(vids, lanes, pos, routes, ri)
+

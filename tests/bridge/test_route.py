@@ -1,0 +1,109 @@
+import math
+from pathlib import Path
+
+import numpy as np
+
+from bridge.route import RouteAhead, route_points
+from bridge.scenario import load_scenario
+from bridge.session import SessionOptions, SumoSession
+from model.scene import ROUTE_AHEAD_M
+
+NETWORKS = Path(__file__).resolve().parents[2] / "networks"
+
+
+def _frame_xy(api, vid):
+    """Front bumper (network m) and unit heading of a vehicle, from SUMO's position and angle."""
+    x, y = api.vehicle.getPosition(vid)
+    a = math.radians(90.0 - api.vehicle.getAngle(vid))
+    return np.array([x, y]), np.array([math.cos(a), math.sin(a)])
+
+
+def test_route_points_lie_ahead_on_the_edges_of_each_vehicles_route(grid_cfg):
+    """Every valid point, mapped back onto the network by SUMO, is on an edge of the vehicle's route
+    still to come (or a junction's internal lane), and the first lies 3 m ahead of the front bumper."""
+    scenario = load_scenario(grid_cfg)
+    on_route = checked = first = 0
+    with SumoSession(SessionOptions(config=scenario.config, out_dir=None)) as sim:
+        api = sim.api
+        ahead = RouteAhead(api, np.zeros(2))
+        for k in range(400):
+            sim.step()
+            if k % 50 or k == 0:
+                continue
+            ids = list(api.vehicle.getIDList())
+            xy, valid = route_points(ahead, ids)
+            for j, vid in enumerate(ids):
+                route, ri = api.vehicle.getRoute(vid), api.vehicle.getRouteIndex(vid)
+                for p in xy[j][valid[j]]:
+                    edge = api.simulation.convertRoad(float(p[0]), float(p[1]), False, "passenger")[0]
+                    on_route += edge.startswith(":") or edge in route[ri:]
+                    checked += 1
+                front, _ = _frame_xy(api, vid)
+                if valid[j, 0] and not api.vehicle.getLaneID(vid).startswith(":"):
+                    to_end = api.lane.getLength(api.vehicle.getLaneID(vid)) - api.vehicle.getLanePosition(vid)
+                    if to_end > ROUTE_AHEAD_M[0] + 1:  # (on a straight lane: 3 m along it)
+                        assert abs(np.linalg.norm(xy[j, 0] - front) - ROUTE_AHEAD_M[0]) < 0.05, vid
+                        first += 1
+    assert checked > 1000 and on_route == checked and first > 30
+
+
+def test_route_points_turn_where_the_route_turns_at_the_next_junction(grid_cfg):
+    """A vehicle whose route turns left (right) at the end of its lane has its points 30 m past the
+    junction far to its left (right); one going straight on has them ahead."""
+    scenario = load_scenario(grid_cfg)
+    seen = {"l": 0, "r": 0, "s": 0}
+    with SumoSession(SessionOptions(config=scenario.config, out_dir=None)) as sim:
+        api = sim.api
+        ahead = RouteAhead(api, np.zeros(2))
+        for k in range(600):
+            sim.step()
+            if k % 20:
+                continue
+            ids = list(api.vehicle.getIDList())
+            xy, valid = route_points(ahead, ids)
+            for j, vid in enumerate(ids):
+                lane = api.vehicle.getLaneID(vid)
+                route, ri = api.vehicle.getRoute(vid), api.vehicle.getRouteIndex(vid)
+                if lane.startswith(":") or ri + 2 >= len(route):
+                    continue
+                dirs = [link[6] for link in api.lane.getLinks(lane) if link[0].rpartition("_")[0] == route[ri + 1]]
+                to_end = api.lane.getLength(lane) - api.vehicle.getLanePosition(vid)
+                k_past = int(np.searchsorted(ROUTE_AHEAD_M, to_end + 30.0))
+                if not dirs or dirs[0] not in seen or k_past >= len(ROUTE_AHEAD_M) or not valid[j, k_past]:
+                    continue
+                front, heading = _frame_xy(api, vid)
+                d = xy[j, k_past] - front
+                side = heading[0] * d[1] - heading[1] * d[0]  # m, left positive
+                if dirs[0] == "l":
+                    assert side > 10.0, vid
+                elif dirs[0] == "r":
+                    assert side < -10.0, vid
+                else:
+                    assert abs(side) < 4.0, vid
+                seen[dirs[0]] += 1
+    assert min(seen.values()) >= 5, seen
+
+
+def test_kept_paths_give_the_points_of_fresh_ones_and_their_slots_follow_the_vehicles(tmp_path):
+    """The per-vehicle paths are an optimisation only: the points equal those of a RouteAhead made
+    afresh at the same step; slots of vehicles gone are reused, so they never outnumber the most
+    vehicles asked for at once."""
+    scenario = load_scenario(NETWORKS / "roundabout" / "roundabout.sumocfg")
+    most = 0
+    with SumoSession(SessionOptions(config=scenario.config, out_dir=None)) as sim:
+        api = sim.api
+        kept = RouteAhead(api, np.array([10.0, -5.0]))
+        for k in range(900):
+            sim.step()
+            if k % 5:
+                continue
+            ids = list(api.vehicle.getIDList())
+            most = max(most, len(ids))
+            xy, valid = route_points(kept, ids)
+            if k % 100 == 0:
+                xy0, valid0 = route_points(RouteAhead(api, np.array([10.0, -5.0])), ids)
+                assert np.array_equal(valid, valid0)
+                # (the same up to where samples 1 m apart cut a corner of a lane's shape: at most 0.35 m)
+                np.testing.assert_allclose(xy, xy0, atol=0.36)
+                assert np.abs(xy - xy0).mean() < 2e-3
+    assert most > 10 and len(kept._key) <= most and len(kept._slot) == len(ids)
