@@ -12,6 +12,7 @@ vehicle with one vectorised gather.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 
 import numpy as np
@@ -43,7 +44,11 @@ class RouteAhead:
         self._lane_count: dict[str, int] = {}  # edge -> lanes
         self._slot: dict[str, int] = {}  # vehicle -> slot
         self._spare: list[int] = []  # freed slots
-        self._key: list[tuple | None] = []  # slot -> (lane, route index, route) its path was made for
+        self._used = 0  # slots handed out so far (the rest of the arrays is spare capacity)
+        # per slot [C]: the lane, route index and route its path was made for (None: none yet)
+        self._lane = np.zeros(0, dtype=object)
+        self._ri = np.zeros(0, dtype=np.int64)
+        self._route = np.zeros(0, dtype=object)
         self._xy = np.zeros((0, PATH_SAMPLES, 2), dtype=np.float32)  # [C, PATH_SAMPLES, 2] scene frame
         self._reach = np.zeros(0)  # [C] m of valid path from its first sample
         self._start = np.zeros(0)  # [C] m, geometric position on the lane of the first sample
@@ -120,44 +125,55 @@ class RouteAhead:
                route_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
         """`SceneTensors.agent_route` [n, R, 2] f32 and its validity [n, R] of the vehicles `vids` [n] on
         `lanes` [n] ("": off any lane, no points) at `pos` [n] m (SUMO's lane position, front bumper) on
-        `routes` [n] at `route_index` [n]."""
+        `routes` [n] at `route_index` [n]. A vehicle's path is made again only where its lane, route
+        index or route changed, or it drove so far along it that the samples run short."""
         n = len(vids)
         self._free(vids)
-        slots = np.empty(n, dtype=np.int64)
-        geo = np.zeros(n)  # [n] m, geometric position on the lane
-        for j, (vid, lane, p, route, ri) in enumerate(zip(vids, lanes, pos.tolist(), routes, route_index.tolist())):
-            slot = self._slot.get(vid)
-            if slot is None:
-                slot = self._slot[vid] = self._new_slot()
-            slots[j] = slot
-            if not lane:
-                self._key[slot], self._reach[slot] = None, -1.0
-                continue
-            geo[j] = g = p * self._shape(lane)[1]
-            key = (lane, ri, route)
-            if self._key[slot] != key or g - self._start[slot] + _REACH_M > (PATH_SAMPLES - 1) * SAMPLE_M:
-                self._xy[slot], self._reach[slot], self._start[slot] = self._path(lane, p, route, ri)
-                self._key[slot] = key
+        slots = np.fromiter(map(self._slot.get, vids, itertools.repeat(-1)), np.int64, n)  # [n]
+        for j in np.flatnonzero(slots < 0).tolist():
+            slots[j] = self._slot[vids[j]] = self._new_slot()
+        for lane in set(lanes) - self._shapes.keys() - {""}:
+            self._shape(lane)
+        scale = np.fromiter((self._shapes[x][1] if x else 0.0 for x in lanes), np.float64, n)  # [n]
+        geo = np.asarray(pos, dtype=np.float64) * scale  # [n] m, geometric position on the lane
+        lane_arr = np.empty(n, dtype=object)
+        lane_arr[:] = lanes
+        route_arr = np.empty(n, dtype=object)
+        route_arr[:] = [tuple(r) if not isinstance(r, tuple) else r for r in routes]
+        same = (self._lane[slots] == lane_arr) & (self._ri[slots] == route_index)  # [n]
+        same &= np.fromiter(map(lambda a, b: a is b or a == b, self._route[slots], route_arr), bool, n)
+        short = geo - self._start[slots] + _REACH_M > (PATH_SAMPLES - 1) * SAMPLE_M  # [n]
+        for j in np.flatnonzero(~same | short).tolist():
+            slot, lane = int(slots[j]), lanes[j]
+            self._lane[slot], self._ri[slot], self._route[slot] = lane, int(route_index[j]), route_arr[j]
+            if lane:
+                self._xy[slot], self._reach[slot], self._start[slot] = self._path(lane, float(pos[j]), route_arr[j],
+                                                                                  int(route_index[j]))  # fmt: skip
+            else:
+                self._reach[slot] = -1.0
         s = np.maximum(geo - self._start[slots], 0.0)[:, None] + _AHEAD  # [n, R] m from the first sample
         valid = s <= self._reach[slots, None]  # [n, R]
         i = np.minimum((s / SAMPLE_M).astype(np.int64), PATH_SAMPLES - 2)  # [n, R]
         f = (s / SAMPLE_M - i)[..., None].astype(np.float32)  # [n, R, 1]
-        path = self._xy[slots]  # [n, PATH_SAMPLES, 2]
-        a = np.take_along_axis(path, i[..., None], 1)  # [n, R, 2]
-        b = np.take_along_axis(path, i[..., None] + 1, 1)  # [n, R, 2]
+        flat = self._xy.reshape(-1, 2)  # [C * PATH_SAMPLES, 2]
+        at = slots[:, None] * PATH_SAMPLES + i  # [n, R] rows of flat
+        a, b = flat[at], flat[at + 1]  # [n, R, 2] x2
         xy = np.where(valid[..., None], a + (b - a) * f, 0.0).astype(np.float32)
         return xy, valid
 
     def _new_slot(self) -> int:
         if self._spare:
             return self._spare.pop()
-        c = len(self._key)
+        c = self._used
         if c == len(self._reach):  # full: double
             grow = max(64, c)
             self._xy = np.concatenate([self._xy, np.zeros((grow, PATH_SAMPLES, 2), np.float32)])
             self._reach = np.concatenate([self._reach, np.full(grow, -1.0)])
             self._start = np.concatenate([self._start, np.zeros(grow)])
-        self._key.append(None)
+            self._ri = np.concatenate([self._ri, np.full(grow, -1, np.int64)])
+            self._lane = np.concatenate([self._lane, np.full(grow, None, object)])
+            self._route = np.concatenate([self._route, np.full(grow, None, object)])
+        self._used += 1
         return c
 
     def _free(self, vids: Sequence[str]) -> None:
@@ -166,7 +182,7 @@ class RouteAhead:
             keep = set(vids)
             for vid in [v for v in self._slot if v not in keep]:
                 slot = self._slot.pop(vid)
-                self._key[slot] = None
+                self._lane[slot] = self._route[slot] = None  # (made again when the slot is next used)
                 self._spare.append(slot)
 
 

@@ -5,7 +5,7 @@ data: [work/shards/train]   # tools/train_default.sh passes the per-network fold
 val: [work/shards/val]      # the bundled networks (networks/*/*.sumocfg)
 val_shards: []
 preset: tsdit-s
-model: {latent_noise_std: 0.5}   # a coarse latent (like a VAE posterior of fixed variance): the prior can match it
+model: {latent_noise_std: 0.5, route_ahead: true}   # a coarse latent (the prior can match it); each car reads its route ahead
 batch_size: 8
 lr: 5.0e-4
 weight_decay: 0.01

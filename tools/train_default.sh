@@ -4,7 +4,10 @@
 #   2. record them natively with SUMO's drivers     (2 seeds x Krauss/IDM/EIDM, 600 s each, a window
 #      every 2 s), two networks at a time, one shard folder per network
 #   3. record the four bundled networks (networks/*/*.sumocfg) as the held-out validation set
-#   4. train configs/train-default.yaml (tsdit-s), then copy best.pt to bridge/checkpoints/tsdit-s.pt
+#   4. train configs/train-default.yaml (tsdit-s, reading each car's route ahead since the eighteenth
+#      stop)
+#   5. train its best.pt 2,000 steps more (configs/train-default-2.yaml), then copy that run's best.pt
+#      to bridge/checkpoints/tsdit-s.pt
 #
 # Usage: tools/train_default.sh [WORK]        (WORK defaults to work/; everything is written under it)
 #        TRAIN_SET="total_steps=200" tools/train_default.sh   extra --set overrides (space separated)
@@ -58,6 +61,12 @@ else
     "$PY" -m model.train configs/train-default.yaml "${SETS[@]}"
 fi
 
+echo "== 5. second stage -> $WORK/train-default-2" >&2
+SETS2=(--set "data=$DATA" --set "val=[$WORK/val]" --set "out=$WORK/train-default-2"
+       --set "init_from=$WORK/train-default/best.pt")
+for kv in ${TRAIN_SET_2:-${TRAIN_SET:-}}; do SETS2+=(--set "$kv"); done
+"$PY" -m model.train configs/train-default-2.yaml "${SETS2[@]}"
+
 mkdir -p "$(dirname "$COPY_TO")"
-cp "$WORK/train-default/best.pt" "$COPY_TO"
-echo "== done: $COPY_TO (metrics: $WORK/train-default/metrics.jsonl)" >&2
+cp "$WORK/train-default-2/best.pt" "$COPY_TO"
+echo "== done: $COPY_TO (metrics: $WORK/train-default/metrics.jsonl, $WORK/train-default-2/metrics.jsonl)" >&2

@@ -106,4 +106,4 @@ def test_kept_paths_give_the_points_of_fresh_ones_and_their_slots_follow_the_veh
                 # (the same up to where samples 1 m apart cut a corner of a lane's shape: at most 0.35 m)
                 np.testing.assert_allclose(xy, xy0, atol=0.36)
                 assert np.abs(xy - xy0).mean() < 2e-3
-    assert most > 10 and len(kept._key) <= most and len(kept._slot) == len(ids)
+    assert most > 10 and kept._used <= most and len(kept._slot) == len(ids)
