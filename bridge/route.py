@@ -13,6 +13,7 @@ vehicle with one vectorised gather.
 from __future__ import annotations
 
 import itertools
+import operator
 from collections.abc import Sequence
 
 import numpy as np
@@ -25,10 +26,6 @@ _AHEAD = np.asarray(ROUTE_AHEAD_M, dtype=np.float64)  # [R] m
 _REACH_M = float(_AHEAD[-1])
 
 
-def _length(shape: np.ndarray) -> float:
-    return float(np.linalg.norm(np.diff(shape, axis=0), axis=1).sum()) if len(shape) > 1 else 0.0
-
-
 class RouteAhead:
     """Route points of vehicles, in the scene frame (network coordinates minus `origin`).
 
@@ -39,27 +36,31 @@ class RouteAhead:
     def __init__(self, api, origin: np.ndarray):
         self.api = api
         self.origin = np.asarray(origin, dtype=np.float64)
-        self._shapes: dict[str, tuple[np.ndarray, float]] = {}  # lane -> (shape [n, 2] m, geometric / SUMO length)
+        self._shapes: dict[str, tuple[np.ndarray, float]] = {}  # lane -> (shape [n, 2] m, geometric length m)
+        self._scale: dict[str, float] = {"": 0.0}  # lane -> geometric length / SUMO's length
         self._links: dict[str, tuple[tuple[str, str], ...]] = {}  # lane -> ((to lane, via lane), ...)
         self._lane_count: dict[str, int] = {}  # edge -> lanes
         self._slot: dict[str, int] = {}  # vehicle -> slot
         self._spare: list[int] = []  # freed slots
         self._used = 0  # slots handed out so far (the rest of the arrays is spare capacity)
-        # per slot [C]: the lane, route index and route its path was made for (None: none yet)
-        self._lane = np.zeros(0, dtype=object)
-        self._ri = np.zeros(0, dtype=np.int64)
-        self._route = np.zeros(0, dtype=object)
+        # per slot: the lane, route index and route its path was made for (None / -1: none yet)
+        self._lane: list[str | None] = []
+        self._ri = np.zeros(0, dtype=np.int64)  # [C]
+        self._route: list[Sequence[str] | None] = []
         self._xy = np.zeros((0, PATH_SAMPLES, 2), dtype=np.float32)  # [C, PATH_SAMPLES, 2] scene frame
         self._reach = np.zeros(0)  # [C] m of valid path from its first sample
         self._start = np.zeros(0)  # [C] m, geometric position on the lane of the first sample
 
     # ---- SUMO's topology, read once per lane ----------------------------------------------------
     def _shape(self, lane: str) -> tuple[np.ndarray, float]:
+        """The lane's centre line [n, 2] (network m) and its geometric length (m)."""
         got = self._shapes.get(lane)
         if got is None:
             shape = np.asarray(self.api.lane.getShape(lane), dtype=np.float64)[:, :2]
+            geometric = float(np.linalg.norm(np.diff(shape, axis=0), axis=1).sum()) if len(shape) > 1 else 0.0
             length = float(self.api.lane.getLength(lane))
-            got = self._shapes[lane] = (shape, _length(shape) / length if length > 0 else 1.0)
+            got = self._shapes[lane] = (shape, geometric)
+            self._scale[lane] = geometric / length if length > 0 else 1.0
         return got
 
     def _links_of(self, lane: str) -> tuple[tuple[str, str], ...]:
@@ -85,7 +86,7 @@ class RouteAhead:
         edge_i = route_index + 1  # the next route edge to reach
         internal = lane.startswith(":")
         cur = lane if internal or edge_i >= len(route) else self._towards(lane, route[edge_i])
-        seq, total = [cur], _length(self._shape(cur)[0])
+        seq, total = [cur], self._shape(cur)[1]
         while total < need_m:
             links = self._links_of(cur)
             if not internal:
@@ -103,17 +104,20 @@ class RouteAhead:
                 if edge_i < len(route):
                     nxt = self._towards(nxt, route[edge_i])
             seq.append(nxt)
-            total += _length(self._shape(nxt)[0])
+            total += self._shape(nxt)[1]
             cur = nxt
         return seq
 
     def _path(self, lane: str, pos_m: float, route: Sequence[str], route_index: int) -> tuple[np.ndarray, float, float]:
         """Samples [PATH_SAMPLES, 2] (scene frame) of the route from a vehicle's place on `lane` (`pos_m`
         along it, SUMO's length), the m of them that are on the route, and that place (geometric m)."""
-        start = pos_m * self._shape(lane)[1]
+        self._shape(lane)
+        start = pos_m * self._scale[lane]
         lanes = self.lanes_ahead(lane, route, route_index, start + (PATH_SAMPLES - 1) * SAMPLE_M)
         pieces = [self._shape(x)[0] for x in lanes]
-        pts = np.concatenate([pieces[0], *(p[1:] if np.allclose(p[0], q[-1]) else p for p, q in zip(pieces[1:], pieces))])
+        # (a lane that starts where the last ends drops that point: a segment of no length stalls interp)
+        pts = np.concatenate([pieces[0], *(p[1:] if abs(p[0] - q[-1]).max() < 1e-6 else p
+                                           for p, q in zip(pieces[1:], pieces))])  # fmt: skip
         cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])  # [n] m
         start = min(start, float(cum[-1]))
         s = start + np.arange(PATH_SAMPLES) * SAMPLE_M  # [PATH_SAMPLES] m
@@ -132,23 +136,23 @@ class RouteAhead:
         slots = np.fromiter(map(self._slot.get, vids, itertools.repeat(-1)), np.int64, n)  # [n]
         for j in np.flatnonzero(slots < 0).tolist():
             slots[j] = self._slot[vids[j]] = self._new_slot()
-        for lane in set(lanes) - self._shapes.keys() - {""}:
-            self._shape(lane)
-        scale = np.fromiter((self._shapes[x][1] if x else 0.0 for x in lanes), np.float64, n)  # [n]
+        if not self._scale.keys() >= set(lanes):  # lanes met for the first time
+            for lane in set(lanes) - self._scale.keys():
+                self._shape(lane)
+        scale = np.fromiter(map(self._scale.__getitem__, lanes), np.float64, n)  # [n]
         geo = np.asarray(pos, dtype=np.float64) * scale  # [n] m, geometric position on the lane
-        lane_arr = np.empty(n, dtype=object)
-        lane_arr[:] = lanes
-        route_arr = np.empty(n, dtype=object)
-        route_arr[:] = [tuple(r) if not isinstance(r, tuple) else r for r in routes]
-        same = (self._lane[slots] == lane_arr) & (self._ri[slots] == route_index)  # [n]
-        same &= np.fromiter(map(lambda a, b: a is b or a == b, self._route[slots], route_arr), bool, n)
+        sl = slots.tolist()
+        same = np.fromiter(map(operator.eq, map(self._lane.__getitem__, sl), lanes), bool, n)  # [n]
+        same &= self._ri[slots] == route_index
+        kept = list(map(self._route.__getitem__, sl))
+        for j in np.flatnonzero(same & ~np.fromiter(map(operator.is_, kept, routes), bool, n)).tolist():
+            same[j] = kept[j] is not None and tuple(kept[j]) == tuple(routes[j])  # (equal, not the same object)
         short = geo - self._start[slots] + _REACH_M > (PATH_SAMPLES - 1) * SAMPLE_M  # [n]
         for j in np.flatnonzero(~same | short).tolist():
-            slot, lane = int(slots[j]), lanes[j]
-            self._lane[slot], self._ri[slot], self._route[slot] = lane, int(route_index[j]), route_arr[j]
+            slot, lane, ri = sl[j], lanes[j], int(route_index[j])
+            self._lane[slot], self._ri[slot], self._route[slot] = lane, ri, routes[j]
             if lane:
-                self._xy[slot], self._reach[slot], self._start[slot] = self._path(lane, float(pos[j]), route_arr[j],
-                                                                                  int(route_index[j]))  # fmt: skip
+                self._xy[slot], self._reach[slot], self._start[slot] = self._path(lane, float(pos[j]), routes[j], ri)
             else:
                 self._reach[slot] = -1.0
         s = np.maximum(geo - self._start[slots], 0.0)[:, None] + _AHEAD  # [n, R] m from the first sample
@@ -157,8 +161,8 @@ class RouteAhead:
         f = (s / SAMPLE_M - i)[..., None].astype(np.float32)  # [n, R, 1]
         flat = self._xy.reshape(-1, 2)  # [C * PATH_SAMPLES, 2]
         at = slots[:, None] * PATH_SAMPLES + i  # [n, R] rows of flat
-        a, b = flat[at], flat[at + 1]  # [n, R, 2] x2
-        xy = np.where(valid[..., None], a + (b - a) * f, 0.0).astype(np.float32)
+        a, b = np.take(flat, at, axis=0), np.take(flat, at + 1, axis=0)  # [n, R, 2] x2 (take: 3x a fancy index)
+        xy = (a + (b - a) * f) * valid[..., None]  # [n, R, 2] f32 (0 where not valid)
         return xy, valid
 
     def _new_slot(self) -> int:
@@ -171,8 +175,8 @@ class RouteAhead:
             self._reach = np.concatenate([self._reach, np.full(grow, -1.0)])
             self._start = np.concatenate([self._start, np.zeros(grow)])
             self._ri = np.concatenate([self._ri, np.full(grow, -1, np.int64)])
-            self._lane = np.concatenate([self._lane, np.full(grow, None, object)])
-            self._route = np.concatenate([self._route, np.full(grow, None, object)])
+            self._lane += [None] * grow
+            self._route += [None] * grow
         self._used += 1
         return c
 
