@@ -15,10 +15,12 @@
 #        RECORD_STEPS=300 SEEDS=0 CAR_FOLLOWING=Krauss TRAIN_SET="total_steps=5" COPY_TO=/tmp/x.pt \
 #            tools/train_default.sh /tmp/smoke    a smoke test of the whole pipeline (about a minute)
 #
-# Measured on this machine (2 CPU cores), 2026-12-13, for the bundled checkpoint:
+# Measured on this machine (2 CPU cores), 2026-12-13, for the checkpoint bundled until the seventeenth stop:
 #   networks 8 s; recording the 48 training variants on 2 processes and the validation set: 11 min
 #   (14,160 windows, 2.0 M agent-windows; 232 validation windows); training configs/train-default.yaml,
 #   3,600 steps of batch 8 at ~2 steps/s (1 torch thread + 1 loader worker): 29 min. Total: ~40 min.
+# 2026-12-18, eighteenth stop, the bundled checkpoint with routes: recordings 6 min 20 s (from the
+#   networks of step 1), stage 1 24 min 37 s, stage 2 13 min 48 s.
 # 2026-12-18, after the highway ramps were redrawn (t_highway4's data changed): 37 min 58 s in all,
 #   8 min of it networks and recordings. That checkpoint is not the bundled file (README, "The recipe
 #   run again after the ramp fix").
