@@ -141,37 +141,49 @@ def test_what_exists_before_the_run_is_kept_from_the_garbage_collector_only_whil
     assert gc.get_freeze_count() == 0
 
 
+def _replans_of_a_reading_policy(grid_cfg, tmp_path, check, **reads) -> list:
+    """The grid for 400 steps, 60 % learned, replanning every 10 steps, under a constant-velocity
+    policy with the `reads` flags set: `check(loop, ids, scene)` runs at every replan (`ids`: SUMO's
+    vehicles in the frame's order) and what it returns is kept, one entry per replan."""
+    import libsumo
+
+    from bridge.policies import ConstantVelocityPolicy
+
+    seen, run = [], {}
+
+    class Reading(ConstantVelocityPolicy):
+        def plan(self, scene, seed):
+            seen.append(check(run["loop"], libsumo.vehicle.getIDList(), scene))
+            return super().plan(scene, seed)
+
+    for flag, value in reads.items():
+        setattr(Reading, flag, value)
+    cfg = RunConfig(scenario=str(grid_cfg), policy="cv", learned="ratio:0.6", steps=400, replan_every=10,
+                    out=str(tmp_path), progress=False).validate()  # fmt: skip
+    run["loop"] = Loop(cfg, policy=Reading())
+    run["loop"].run()
+    assert len(seen) >= 30
+    return seen
+
+
 def test_a_policy_that_reads_routes_gets_each_learned_vehicles_route_ahead_as_sumo_reports_it(grid_cfg, tmp_path):
     """The loop finds each learned vehicle's route ahead from its survey: at every replan the points
     are those `route_points` asks SUMO for (the recorder's); SUMO's vehicles get none."""
     import libsumo
     import numpy as np
 
-    from bridge.policies import ConstantVelocityPolicy
     from bridge.route import RouteAhead, route_points
 
-    seen = []
+    def check(loop, ids, scene):
+        got, valid, learned = scene.agent_route.numpy(), scene.agent_route_valid.numpy(), scene.predicted.numpy()
+        want, want_valid = route_points(RouteAhead(libsumo, loop.map.origin), [v for v, m in zip(ids, learned) if m])
+        assert np.array_equal(valid[learned], want_valid)
+        # (kept paths, sampled from another start: 1 m samples cut a corner by at most 0.35 m)
+        np.testing.assert_allclose(got[learned], want, atol=0.36)
+        assert not valid[~learned].any()
+        return int(want_valid.sum()), int((~learned).sum())
 
-    class Reading(ConstantVelocityPolicy):
-        reads_route = True
-
-        def plan(self, scene, seed):
-            ids = libsumo.vehicle.getIDList()  # the frame's vehicles, in its order
-            got, valid, learned = scene.agent_route.numpy(), scene.agent_route_valid.numpy(), scene.predicted.numpy()
-            mine = [v for v, m in zip(ids, learned) if m]
-            want, want_valid = route_points(RouteAhead(libsumo, loop.map.origin), mine)
-            assert np.array_equal(valid[learned], want_valid)
-            # (kept paths, sampled from another start: 1 m samples cut a corner by at most 0.35 m)
-            np.testing.assert_allclose(got[learned], want, atol=0.36)
-            assert not valid[~learned].any()
-            seen.append((int(want_valid.sum()), int((~learned).sum())))
-            return super().plan(scene, seed)
-
-    cfg = RunConfig(scenario=str(grid_cfg), policy="cv", learned="ratio:0.6", steps=400, replan_every=10,
-                    out=str(tmp_path), progress=False).validate()  # fmt: skip
-    loop = Loop(cfg, policy=Reading())
-    loop.run()
-    assert len(seen) >= 30
+    seen = _replans_of_a_reading_policy(grid_cfg, tmp_path, check, reads_route=True)
     assert sum(n for n, _ in seen) > 1000 and sum(sumo for _, sumo in seen) > 30
 
 
@@ -183,26 +195,14 @@ def test_a_policy_that_reads_own_signals_gets_each_learned_vehicles_link_as_sumo
     import numpy as np
 
     from bridge.observe import read_own_signals
-    from bridge.policies import ConstantVelocityPolicy
     from model.scene import OWN_SIGNAL_UNKNOWN
 
-    seen = []
+    def check(loop, ids, scene):
+        got, learned = scene.agent_signal.numpy(), scene.predicted.numpy()
+        want = read_own_signals(libsumo, loop.signals, [v for v, m in zip(ids, learned) if m])
+        assert np.array_equal(got[learned], want)
+        assert (got[~learned] == OWN_SIGNAL_UNKNOWN).all()
+        return int((want >= 0).sum()), int((~learned).sum())
 
-    class Reading(ConstantVelocityPolicy):
-        reads_own_signal = True
-
-        def plan(self, scene, seed):
-            ids = libsumo.vehicle.getIDList()  # the frame's vehicles, in its order
-            got, learned = scene.agent_signal.numpy(), scene.predicted.numpy()
-            want = read_own_signals(libsumo, loop.signals, [v for v, m in zip(ids, learned) if m])
-            assert np.array_equal(got[learned], want)
-            assert (got[~learned] == OWN_SIGNAL_UNKNOWN).all()
-            seen.append((int((want >= 0).sum()), int((~learned).sum())))
-            return super().plan(scene, seed)
-
-    cfg = RunConfig(scenario=str(grid_cfg), policy="cv", learned="ratio:0.6", steps=400, replan_every=10,
-                    out=str(tmp_path), progress=False).validate()  # fmt: skip
-    loop = Loop(cfg, policy=Reading())
-    loop.run()
-    assert len(seen) >= 30
+    seen = _replans_of_a_reading_policy(grid_cfg, tmp_path, check, reads_own_signal=True)
     assert sum(own for own, _ in seen) > 100 and sum(sumo for _, sumo in seen) > 30
