@@ -1,6 +1,7 @@
-# An EXPERIMENT (not shipped): the bundled checkpoint trained 4,000 steps more on the data of
-# tools/train_default.sh (steps 1-3), with a fresh warm-up and cosine decay at a lower peak rate and
-# another data order (seed 1); the README's "Trained longer" gives what it did. 25 min on 2 cores:
+# An EXPERIMENT (not shipped, eighth stop): the bundled checkpoint of then (before routes) trained
+# 4,000 steps more on the data of tools/train_default.sh (steps 1-3), with a fresh warm-up and
+# cosine decay at a lower peak rate and another data order (seed 1); the README's "Trained longer"
+# gives what it did. 25 min on 2 cores:
 #   python -m model.train configs/train-default-stage2.yaml --set "data=[<the per-network folders>]" \
 #       --set "val=[work/val]" --set init_from=bridge/checkpoints/tsdit-s.pt
 data: [work/shards/train]   # tools/train_default.sh passes the per-network folders
