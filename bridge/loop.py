@@ -84,6 +84,12 @@ class _Survey:
     loc: Located
     env: safety.Surroundings | None
 
+    def present(self) -> tuple[np.ndarray, list[str], np.ndarray]:
+        """The surveyed vehicles still present: their positions in the survey [m'], their ids and their
+        frame rows [m']."""
+        here = np.flatnonzero(self.loc.present)
+        return here, pick(self.vids, here), np.flatnonzero(self.pos_of >= 0)[here]
+
 
 @contextlib.contextmanager
 def _frozen_heap():
@@ -664,10 +670,8 @@ class Loop:
         from the lane and route index its survey found (the link `observe.read_own_signals` asks SUMO
         for, with no calls); OWN_SIGNAL_UNKNOWN for the others (SUMO's, or gone)."""
         out = np.full(frame.num_vehicles, OWN_SIGNAL_UNKNOWN, dtype=np.int64)
-        loc = survey.loc
-        here = np.flatnonzero(loc.present)  # [m'] positions in the survey
-        rows = self.signals.own_rows(act.lane_ids(loc.lane_row[here]), act.next_edges(pick(survey.vids, here)))
-        out[np.flatnonzero(survey.pos_of >= 0)[here]] = rows
+        here, vids, rows = survey.present()
+        out[rows] = self.signals.own_rows(act.lane_ids(survey.loc.lane_row[here]), act.next_edges(vids))
         return out
 
     def _route_points(self, act: Actuator, frame, survey: _Survey) -> tuple[np.ndarray, np.ndarray]:
@@ -677,12 +681,9 @@ class Loop:
         xy = np.zeros((frame.num_vehicles, NUM_ROUTE_POINTS, 2), dtype=np.float32)
         valid = np.zeros((frame.num_vehicles, NUM_ROUTE_POINTS), dtype=bool)
         loc = survey.loc
-        here = np.flatnonzero(loc.present)  # [m'] positions in the survey
-        vids = pick(survey.vids, here)
-        got = self.routes.points(vids, act.lane_ids(loc.lane_row[here]), loc.pos[here], act.routes_of(vids),
-                                 loc.route_index[here])  # fmt: skip
-        rows = np.flatnonzero(survey.pos_of >= 0)[here]
-        xy[rows], valid[rows] = got
+        here, vids, rows = survey.present()
+        xy[rows], valid[rows] = self.routes.points(vids, act.lane_ids(loc.lane_row[here]), loc.pos[here],
+                                                   act.routes_of(vids), loc.route_index[here])  # fmt: skip
         return xy, valid
 
     def _hand_back_rows(self, act: Actuator, taken: set, frame, rows, cause: str) -> None:
