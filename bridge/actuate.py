@@ -326,10 +326,13 @@ class Actuator:
     def lane_rows(self, lane_ids: list[str]) -> np.ndarray:
         """Each lane's row [n] of lane_columns() (0: "", not on a lane); lanes met for the first time are read."""
         row_of = self._lane_row
-        if not row_of.keys() >= set(lane_ids):  # (a set operation first: most steps meet no new lane)
-            for lane in dict.fromkeys(lane for lane in lane_ids if lane not in row_of):  # first met, in order
+        rows = np.fromiter(map(row_of.get, lane_ids, itertools.repeat(-1)), np.int64, len(lane_ids))
+        new = np.flatnonzero(rows < 0)  # (most steps meet no new lane)
+        if len(new):
+            for lane in dict.fromkeys(lane_ids[j] for j in new.tolist()):  # first met, in order
                 self._add_row(lane)
-        return np.fromiter(map(row_of.__getitem__, lane_ids), np.int64, len(lane_ids))
+            rows[new] = [row_of[lane_ids[j]] for j in new.tolist()]
+        return rows
 
     def lane_columns(self) -> tuple[np.ndarray, ...]:
         """Per-lane arrays [rows] of every lane met so far (row 0: not on a lane): on a lane, internal,

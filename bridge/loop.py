@@ -509,9 +509,10 @@ class Loop:
         loc = survey.loc.subset(pos)
         gone = ~loc.present  # removed between read and write (a TraCI client, a teleport)
         # removed since the survey (a vehicle whose speed command stays the same gets no call to fail): only
-        # the policy, planning at this step (age 0), runs code of others between the survey and here
-        # (`getIDCount` builds SUMO's whole id list: ~60-120 us at 500 vehicles)
-        if age == 0 and act.api.vehicle.getIDCount() != frame.num_vehicles:
+        # the policy, planning at this step (age 0), runs code of others between the survey and here, and
+        # only one that says it calls SUMO (`getIDCount` builds SUMO's whole id list: ~60-120 us at 500
+        # vehicles). No other TraCI client can: SUMO serves the next client only once this one steps
+        if age == 0 and self.policy.calls_sumo and act.api.vehicle.getIDCount() != frame.num_vehicles:
             now = set(act.api.vehicle.getIDList())
             gone |= np.fromiter((v not in now for v in vids), bool, len(vids))
             loc = dataclasses.replace(loc, present=~gone)
@@ -678,12 +679,15 @@ class Loop:
         """`SceneTensors.agent_route` [A, R, 2] and its validity [A, R] of the frame's vehicles: each
         surveyed one's route ahead, from the lane, position and route index its survey found (what
         `route.route_points` asks SUMO for, with no calls); no points for the others (SUMO's, or gone)."""
-        xy = np.zeros((frame.num_vehicles, NUM_ROUTE_POINTS, 2), dtype=np.float32)
-        valid = np.zeros((frame.num_vehicles, NUM_ROUTE_POINTS), dtype=bool)
         loc = survey.loc
         here, vids, rows = survey.present()
-        xy[rows], valid[rows] = self.routes.points(vids, act.lane_ids(loc.lane_row[here]), loc.pos[here],
-                                                   act.routes_of(vids), loc.route_index[here])  # fmt: skip
+        got = self.routes.points(vids, act.lane_ids(loc.lane_row[here]), loc.pos[here], act.routes_of(vids),
+                                 loc.route_index[here])  # fmt: skip
+        if len(rows) == frame.num_vehicles:  # every vehicle (rows are in order): the points as they are
+            return got
+        xy = np.zeros((frame.num_vehicles, NUM_ROUTE_POINTS, 2), dtype=np.float32)
+        valid = np.zeros((frame.num_vehicles, NUM_ROUTE_POINTS), dtype=bool)
+        xy[rows], valid[rows] = got
         return xy, valid
 
     def _hand_back_rows(self, act: Actuator, taken: set, frame, rows, cause: str) -> None:

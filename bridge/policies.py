@@ -54,6 +54,10 @@ class Policy:
     start_noise_scale: float | None = None  # the model's start-noise scale (None: no model)
     reads_own_signal = False  # True: the loop gives each learned vehicle's own stop line (`agent_signal`)
     reads_route = False  # True: the loop gives each learned vehicle's route ahead (`agent_route`)
+    # True: plan() may itself call SUMO (remove or move vehicles), so after it the loop checks which of
+    # the surveyed vehicles are still there; False promises it never does (the policies here, and a
+    # subclass of them unless it says True), which spares that check (~0.1 ms a step at 500 vehicles)
+    calls_sumo = True
 
     def plan(self, scene: SceneTensors, seed: int) -> Plan:
         raise NotImplementedError
@@ -64,6 +68,7 @@ class SumoPolicy(Policy):
 
     name = "sumo"
     drives = False
+    calls_sumo = False
 
     def plan(self, scene: SceneTensors, seed: int) -> Plan:
         empty = np.zeros((0, 1))
@@ -74,6 +79,7 @@ class ConstantVelocityPolicy(Policy):
     """Keep the current speed along the current heading for `horizon` steps."""
 
     name = "cv"
+    calls_sumo = False
 
     def __init__(self, horizon: int = 80):
         self.horizon = horizon
@@ -93,6 +99,7 @@ class TSDiTPolicy(Policy):
     """The learned model: one `generate` call for every predicted agent of the scene."""
 
     name = "tsdit"
+    calls_sumo = False
 
     def __init__(self, checkpoint: Path, device: str = "cpu", threads: int | None = None,
                  sampling_steps: int | None = None, noise_scale: float | None = None):  # fmt: skip

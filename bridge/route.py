@@ -24,12 +24,14 @@ SAMPLE_M = 1.0  # spacing of a vehicle's kept path samples (m)
 PATH_SAMPLES = 512  # samples kept per vehicle (a path reaches this many SAMPLE_M from where it was made)
 _AHEAD = np.asarray(ROUTE_AHEAD_M, dtype=np.float64)  # [R] m
 _REACH_M = float(_AHEAD[-1])
+_AHEAD_SAMPLES = np.round(_AHEAD / SAMPLE_M).astype(np.int64)  # [R] (ROUTE_AHEAD_M are whole samples apart)
+_KEPT = PATH_SAMPLES + 1  # samples kept per path: one beyond, which the last point's interpolation reads
 
 
 class RouteAhead:
     """Route points of vehicles, in the scene frame (network coordinates minus `origin`).
 
-    Per vehicle it keeps one path ([PATH_SAMPLES, 2] samples) in a slot; slots of vehicles not asked
+    Per vehicle it keeps one path ([_KEPT, 2] samples) in a slot; slots of vehicles not asked
     for in a call are freed, so memory follows the vehicles present, not the length of the run.
     """
 
@@ -37,17 +39,18 @@ class RouteAhead:
         self.api = api
         self.origin = np.asarray(origin, dtype=np.float64)
         self._shapes: dict[str, tuple[np.ndarray, float]] = {}  # lane -> (shape [n, 2] m, geometric length m)
-        self._scale: dict[str, float] = {"": 0.0}  # lane -> geometric length / SUMO's length
         self._links: dict[str, tuple[tuple[str, str], ...]] = {}  # lane -> ((to lane, via lane), ...)
         self._lane_count: dict[str, int] = {}  # edge -> lanes
+        self._lane_id: dict[str, int] = {"": 0}  # lane -> id (0: off any lane), in the order met
+        self._scale_of = np.zeros(1)  # [lane ids] geometric length / SUMO's length of each lane (0: "")
         self._slot: dict[str, int] = {}  # vehicle -> slot
         self._spare: list[int] = []  # freed slots
         self._used = 0  # slots handed out so far (the rest of the arrays is spare capacity)
-        # per slot: the lane, route index and route its path was made for (None / -1: none yet)
-        self._lane: list[str | None] = []
+        # per slot: the lane (id), route index and route its path was made for (-1 / None: none yet)
+        self._slot_lane = np.zeros(0, dtype=np.int64)  # [C]
         self._ri = np.zeros(0, dtype=np.int64)  # [C]
         self._route: list[Sequence[str] | None] = []
-        self._xy = np.zeros((0, PATH_SAMPLES, 2), dtype=np.float32)  # [C, PATH_SAMPLES, 2] scene frame
+        self._xy = np.zeros((0, _KEPT, 2), dtype=np.float32)  # [C, _KEPT, 2] scene frame
         self._reach = np.zeros(0)  # [C] m of valid path from its first sample
         self._start = np.zeros(0)  # [C] m, geometric position on the lane of the first sample
 
@@ -60,7 +63,8 @@ class RouteAhead:
             geometric = float(np.linalg.norm(np.diff(shape, axis=0), axis=1).sum()) if len(shape) > 1 else 0.0
             length = float(self.api.lane.getLength(lane))
             got = self._shapes[lane] = (shape, geometric)
-            self._scale[lane] = geometric / length if length > 0 else 1.0
+            self._lane_id[lane] = len(self._scale_of)
+            self._scale_of = np.append(self._scale_of, geometric / length if length > 0 else 1.0)
         return got
 
     def _links_of(self, lane: str) -> tuple[tuple[str, str], ...]:
@@ -109,10 +113,9 @@ class RouteAhead:
         return seq
 
     def _path(self, lane: str, pos_m: float, route: Sequence[str], route_index: int) -> tuple[np.ndarray, float, float]:
-        """Samples [PATH_SAMPLES, 2] (scene frame) of the route from a vehicle's place on `lane` (`pos_m`
+        """Samples [_KEPT, 2] (scene frame) of the route from a vehicle's place on `lane` (`pos_m`
         along it, SUMO's length), the m of them that are on the route, and that place (geometric m)."""
-        self._shape(lane)
-        start = pos_m * self._scale[lane]
+        start = pos_m * self._scale_of[self._lane_id[lane]]
         lanes = self.lanes_ahead(lane, route, route_index, start + (PATH_SAMPLES - 1) * SAMPLE_M)
         pieces = [self._shape(x)[0] for x in lanes]
         # (a lane that starts where the last ends drops that point: a segment of no length stalls interp)
@@ -120,7 +123,7 @@ class RouteAhead:
                                            for p, q in zip(pieces[1:], pieces))])  # fmt: skip
         cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])  # [n] m
         start = min(start, float(cum[-1]))
-        s = start + np.arange(PATH_SAMPLES) * SAMPLE_M  # [PATH_SAMPLES] m
+        s = start + np.arange(_KEPT) * SAMPLE_M  # [_KEPT] m
         xy = np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], -1) - self.origin
         return xy.astype(np.float32), float(cum[-1]) - start, start
 
@@ -132,35 +135,43 @@ class RouteAhead:
         `routes` [n] at `route_index` [n]. A vehicle's path is made again only where its lane, route
         index or route changed, or it drove so far along it that the samples run short."""
         n = len(vids)
-        self._free(vids)
         slots = np.fromiter(map(self._slot.get, vids, itertools.repeat(-1)), np.int64, n)  # [n]
-        for j in np.flatnonzero(slots < 0).tolist():
+        new = np.flatnonzero(slots < 0).tolist()
+        if len(self._slot) != n - len(new):  # some vehicle asked for before is not asked for now
+            self._free(vids)
+        for j in new:
             slots[j] = self._slot[vids[j]] = self._new_slot()
-        if not self._scale.keys() >= set(lanes):  # lanes met for the first time
-            for lane in set(lanes) - self._scale.keys():
-                self._shape(lane)
-        scale = np.fromiter(map(self._scale.__getitem__, lanes), np.float64, n)  # [n]
-        geo = np.asarray(pos, dtype=np.float64) * scale  # [n] m, geometric position on the lane
+        lane = np.fromiter(map(self._lane_id.get, lanes, itertools.repeat(-1)), np.int64, n)  # [n] ids
+        for j in np.flatnonzero(lane < 0).tolist():  # a lane met for the first time
+            self._shape(lanes[j])
+            lane[j] = self._lane_id[lanes[j]]
+        geo = np.asarray(pos, dtype=np.float64) * self._scale_of[lane]  # [n] m, geometric position on the lane
         sl = slots.tolist()
-        same = np.fromiter(map(operator.eq, map(self._lane.__getitem__, sl), lanes), bool, n)  # [n]
-        same &= self._ri[slots] == route_index
+        same = (self._slot_lane[slots] == lane) & (self._ri[slots] == route_index)  # [n]
         kept = list(map(self._route.__getitem__, sl))
         for j in np.flatnonzero(same & ~np.fromiter(map(operator.is_, kept, routes), bool, n)).tolist():
             same[j] = kept[j] is not None and tuple(kept[j]) == tuple(routes[j])  # (equal, not the same object)
-        short = geo - self._start[slots] + _REACH_M > (PATH_SAMPLES - 1) * SAMPLE_M  # [n]
-        for j in np.flatnonzero(~same | short).tolist():
-            slot, lane, ri = sl[j], lanes[j], int(route_index[j])
-            self._lane[slot], self._ri[slot], self._route[slot] = lane, ri, routes[j]
-            if lane:
-                self._xy[slot], self._reach[slot], self._start[slot] = self._path(lane, float(pos[j]), routes[j], ri)
+        rel = geo - self._start[slots]  # [n] m from each path's first sample
+        redo = np.flatnonzero(~same | (rel + _REACH_M > (PATH_SAMPLES - 1) * SAMPLE_M))  # (or the samples run short)
+        for j in redo.tolist():
+            slot, ri = sl[j], int(route_index[j])
+            self._slot_lane[slot], self._ri[slot], self._route[slot] = lane[j], ri, routes[j]
+            if lanes[j]:
+                self._xy[slot], self._reach[slot], self._start[slot] = self._path(lanes[j], float(pos[j]), routes[j], ri)
             else:
                 self._reach[slot] = -1.0
-        s = np.maximum(geo - self._start[slots], 0.0)[:, None] + _AHEAD  # [n, R] m from the first sample
-        valid = s <= self._reach[slots, None]  # [n, R]
-        i = np.minimum((s / SAMPLE_M).astype(np.int64), PATH_SAMPLES - 2)  # [n, R]
-        f = (s / SAMPLE_M - i)[..., None].astype(np.float32)  # [n, R, 1]
-        flat = self._xy.reshape(-1, 2)  # [C * PATH_SAMPLES, 2]
-        at = slots[:, None] * PATH_SAMPLES + i  # [n, R] rows of flat
+        if len(redo):
+            rel[redo] = geo[redo] - self._start[slots[redo]]
+        s = np.maximum(rel, 0.0)  # [n] m from each path's first sample
+        valid = s[:, None] + _AHEAD <= self._reach[slots, None]  # [n, R]
+        # the points are whole samples apart (`_AHEAD_SAMPLES`): one sample and one fraction per vehicle
+        q = s / SAMPLE_M  # [n] samples
+        first = q.astype(np.int64)  # [n]
+        f = (q - first).astype(np.float32)[:, None, None]  # [n, 1, 1]
+        # (a kept path has a sample beyond PATH_SAMPLES: the next one of the last a point can fall on)
+        at = (slots * _KEPT + first)[:, None] + _AHEAD_SAMPLES  # [n, R] rows of flat
+        np.minimum(at, (slots * _KEPT + _KEPT - 2)[:, None], out=at)  # (beyond the path: not valid)
+        flat = self._xy.reshape(-1, 2)  # [C * _KEPT, 2]
         a, b = np.take(flat, at, axis=0), np.take(flat, at + 1, axis=0)  # [n, R, 2] x2 (take: 3x a fancy index)
         xy = (a + (b - a) * f) * valid[..., None]  # [n, R, 2] f32 (0 where not valid)
         return xy, valid
@@ -171,11 +182,11 @@ class RouteAhead:
         c = self._used
         if c == len(self._reach):  # full: double
             grow = max(64, c)
-            self._xy = np.concatenate([self._xy, np.zeros((grow, PATH_SAMPLES, 2), np.float32)])
+            self._xy = np.concatenate([self._xy, np.zeros((grow, _KEPT, 2), np.float32)])
             self._reach = np.concatenate([self._reach, np.full(grow, -1.0)])
             self._start = np.concatenate([self._start, np.zeros(grow)])
             self._ri = np.concatenate([self._ri, np.full(grow, -1, np.int64)])
-            self._lane += [None] * grow
+            self._slot_lane = np.concatenate([self._slot_lane, np.full(grow, -1, np.int64)])
             self._route += [None] * grow
         self._used += 1
         return c
@@ -186,7 +197,7 @@ class RouteAhead:
             keep = set(vids)
             for vid in [v for v in self._slot if v not in keep]:
                 slot = self._slot.pop(vid)
-                self._lane[slot] = self._route[slot] = None  # (made again when the slot is next used)
+                self._slot_lane[slot], self._route[slot] = -1, None  # (made again when the slot is next used)
                 self._spare.append(slot)
 
 

@@ -110,6 +110,8 @@ class _RemovesAVehicle(ConstantVelocityPolicy):
     """Constant velocity; while planning (after the read, before the write) it removes one learned
     vehicle it plans for from SUMO for real, as another TraCI client might."""
 
+    calls_sumo = True  # (says so: the loop checks which vehicles are left after each plan)
+
     def __init__(self):
         super().__init__()
         self.removed = []
