@@ -168,7 +168,7 @@ class RouteAhead:
         q = s / SAMPLE_M  # [n] samples
         first = q.astype(np.int64)  # [n]
         f = (q - first).astype(np.float32)[:, None, None]  # [n, 1, 1]
-        # (a kept path has a sample beyond PATH_SAMPLES: the next one of the last a point can fall on)
+        # (a path keeps one sample more than PATH_SAMPLES: the one after the last a point can fall on)
         at = (slots * _KEPT + first)[:, None] + _AHEAD_SAMPLES  # [n, R] rows of flat
         np.minimum(at, (slots * _KEPT + _KEPT - 2)[:, None], out=at)  # (beyond the path: not valid)
         flat = self._xy.reshape(-1, 2)  # [C * _KEPT, 2]

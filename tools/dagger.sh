@@ -11,7 +11,12 @@
 #
 # Usage: tools/dagger.sh CHECKPOINT [WORK]   (WORK defaults to work/; needs $WORK/nets and $WORK/train from
 #        tools/train_default.sh; writes $WORK/dagger-<tag>/ and $WORK/ft-<tag>/, tag from TAG, default r1)
-#        SEEDS="0 1" STEPS=3000 SHARE=0.1 DAGGER_REPEAT=50 TRAIN_SET="total_steps=1000" tools/dagger.sh ...
+#        SEEDS="0 1" STEPS=3000 SHARE=0.1 DAGGER_REPEAT=10 TRAIN_SET="total_steps=1000" tools/dagger.sh ...
+#
+# DAGGER_REPEAT was 50 until the nineteenth stop. From the route checkpoint, one round's windows
+# counted 50 times were 80 % of the fine-tune's data and pushed the open-loop ADE at 8 s from 0.455x
+# to 0.544x constant velocity, with 12 % of standing agents' samples moving off within 1 s (log 8 %);
+# counted 10 times (44 %) it stayed at 0.459x with 3.2 % (README, "DAgger from the route checkpoint").
 #
 # Measured on this machine (2 CPU cores), 2026-12-14, from the bundled checkpoint: recording 16
 # variants (8 networks x 2 seeds, 300 s each) two at a time: 19 min (2,226 windows, 27,292 labelled
@@ -27,7 +32,7 @@ TAG="${TAG:-r1}"
 SEEDS="${SEEDS:-0 1}"
 STEPS="${STEPS:-3000}"
 SHARE="${SHARE:-0.1}"
-DAGGER_REPEAT="${DAGGER_REPEAT:-50}"
+DAGGER_REPEAT="${DAGGER_REPEAT:-10}"
 cd "$ROOT"
 [[ -f "$WORK/train/scenarios.txt" ]] || { echo "$WORK/train/scenarios.txt: run tools/train_default.sh first" >&2; exit 2; }
 
