@@ -108,7 +108,7 @@ def test_disk_full_gives_one_line_error_and_keeps_the_last_complete_summary(grid
 
 class _RemovesAVehicle(ConstantVelocityPolicy):
     """Constant velocity; while planning (after the read, before the write) it removes one learned
-    vehicle it plans for from SUMO for real, as another TraCI client might."""
+    vehicle it plans for from SUMO for real, as a policy that calls SUMO itself may."""
 
     calls_sumo = True  # (says so: the loop checks which vehicles are left after each plan)
 
