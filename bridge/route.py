@@ -24,7 +24,7 @@ SAMPLE_M = 1.0  # spacing of a vehicle's kept path samples (m)
 PATH_SAMPLES = 512  # samples kept per vehicle (a path reaches this many SAMPLE_M from where it was made)
 _AHEAD = np.asarray(ROUTE_AHEAD_M, dtype=np.float64)  # [R] m
 _REACH_M = float(_AHEAD[-1])
-_AHEAD_SAMPLES = np.round(_AHEAD / SAMPLE_M).astype(np.int64)  # [R] (ROUTE_AHEAD_M are whole samples apart)
+_AHEAD_SAMPLES = np.round(_AHEAD / SAMPLE_M).astype(np.int64)  # [R] (ROUTE_AHEAD_M are whole samples apart: tested)
 _KEPT = PATH_SAMPLES + 1  # samples kept per path: one beyond, which the last point's interpolation reads
 
 

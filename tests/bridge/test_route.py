@@ -107,3 +107,12 @@ def test_kept_paths_give_the_points_of_fresh_ones_and_their_slots_follow_the_veh
                 np.testing.assert_allclose(xy, xy0, atol=0.36)
                 assert np.abs(xy - xy0).mean() < 2e-3
     assert most > 10 and kept._used <= most and len(kept._slot) == len(ids)
+
+
+def test_the_points_ahead_lie_whole_samples_apart_as_the_query_assumes():
+    """`RouteAhead.points` reads one sample index and one fraction per vehicle: that is exact only
+    while every distance of `ROUTE_AHEAD_M` is a whole number of `SAMPLE_M` samples."""
+    from bridge import route
+
+    assert np.array_equal(route._AHEAD_SAMPLES * route.SAMPLE_M, np.asarray(route.ROUTE_AHEAD_M))
+    assert route._AHEAD_SAMPLES[-1] <= route.PATH_SAMPLES - 1
