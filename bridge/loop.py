@@ -507,7 +507,7 @@ class Loop:
         vids = pick(survey.vids, pos)
         errors = self._traci_errors()
         loc = survey.loc.subset(pos)
-        gone = ~loc.present  # removed between read and write (a TraCI client, a teleport)
+        gone = ~loc.present  # removed since the read (by a policy or a hook that calls SUMO)
         # removed since the survey (a vehicle whose speed command stays the same gets no call to fail): only
         # the policy, planning at this step (age 0), runs code of others between the survey and here, and
         # only one that says it calls SUMO (`getIDCount` builds SUMO's whole id list: ~60-120 us at 500

@@ -9,10 +9,10 @@ needs look-ahead, so the recorder keeps the last T_f + 1 frames of every vehicle
 
 A window's agents are every vehicle present at its step; `predicted` marks those with at least one
 future step (everyone is context). Each vehicle's own stop line (`agent_signal`) and its route ahead
-(`agent_route`, `bridge.route`) are read from SUMO at the window's step. Each variant's windows go to shards of at most
-`windows_per_shard` windows (each shard carries the whole network's map, so memory stays bounded on
-networks with thousands of vehicles), and one `manifest.json` describes the folder. The same
-arguments give byte-identical shards.
+(`agent_route`, `bridge.route`) are read from SUMO at the window's step. Each variant's windows go to
+shards of at most `windows_per_shard` windows (each shard carries the whole network's map, so memory
+stays bounded on networks with thousands of vehicles), and one `manifest.json` describes the folder.
+The same arguments give byte-identical shards.
 
 `--closed-loop` records DAgger's data instead: the learned loop drives every vehicle, and at each
 window step `ExpertTap` hands a seeded share of them to SUMO's driver for the window's future; the

@@ -193,12 +193,11 @@ class RouteAhead:
 
     def _free(self, vids: Sequence[str]) -> None:
         """Free the slots of vehicles not among `vids` (gone, or no longer asked for)."""
-        if len(self._slot) > len(vids) or not self._slot.keys() <= set(vids):
-            keep = set(vids)
-            for vid in [v for v in self._slot if v not in keep]:
-                slot = self._slot.pop(vid)
-                self._slot_lane[slot], self._route[slot] = -1, None  # (made again when the slot is next used)
-                self._spare.append(slot)
+        keep = set(vids)
+        for vid in [v for v in self._slot if v not in keep]:
+            slot = self._slot.pop(vid)
+            self._slot_lane[slot], self._route[slot] = -1, None  # (made again when the slot is next used)
+            self._spare.append(slot)
 
 
 def route_points(ahead: RouteAhead, vids: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
