@@ -24,6 +24,9 @@ class RunConfig:
         end: end time (s); None: the scenario's own end.
         seed: seed of SUMO, of the learned-vehicle choice and of the model's sampling.
         replan_every: run the model every K steps and follow the plan in between.
+        track_s: each step the vehicle takes the plan's mean acceleration over this many seconds ahead
+            (the constant acceleration that reaches the plan's point `track_s` ahead along the heading);
+            0: the plan's next step itself. See `tracked_speed` in bridge/loop.py for why.
         gui: run sumo-gui over TraCI.
         port: connect to SUMO over TraCI on this port instead of libsumo.
         out: output folder.
@@ -48,6 +51,7 @@ class RunConfig:
     end: float | None = None
     seed: int = 0
     replan_every: int = 1
+    track_s: float = 1.0
     gui: bool = False
     port: int | None = None
     out: str = "runs/latest"
@@ -70,6 +74,8 @@ class RunConfig:
             raise InputError(source, f"steps must be at least 1, got {self.steps}")
         if self.replan_every < 1:
             raise InputError(source, f"replan_every must be at least 1, got {self.replan_every}")
+        if not 0.0 <= self.track_s <= 8.0:
+            raise InputError(source, f"track_s must be within 0..8 (the plan's horizon), got {self.track_s}")
         if self.sampling_steps is not None and self.sampling_steps < 1:
             raise InputError(source, f"sampling_steps must be at least 1, got {self.sampling_steps}")
         if self.noise_scale is not None and not 0.0 <= self.noise_scale <= 1.0:

@@ -60,6 +60,21 @@ def _where(ids: list[str], mask: np.ndarray) -> list[str]:
     return pick(ids, np.flatnonzero(mask)) if mask.any() else []
 
 
+def tracked_speed(speed_now: np.ndarray, ahead_m: np.ndarray, horizon_s: float, dt: float) -> np.ndarray:
+    """The speed [n] m/s after one step of the constant acceleration that covers `ahead_m` [n] (the plan's
+    point `horizon_s` ahead, along the current heading) in `horizon_s` from `speed_now` [n]; not below 0.
+
+    Why not the plan's next step: the model hedges the moment a standing car moves off (the plan starts
+    a little later than the data do, and the next replan starts later again), so a car that follows only
+    the first 0.1 s of each new plan never starts. Following the plan's mean acceleration over its first
+    second pulls a start it plans into the present, and brakes earlier for a stop it plans. Measured with
+    the bundled checkpoint, 3,000 steps with every vehicle learned (README, "Following the plan"): mean
+    speed 45 / 27 / 83 / 21 % higher on the grid / arterial / highway / roundabout at 1 s than at the next
+    step; the safety layer's corrections fell on three networks and rose on the highway (1.06 -> 1.89 %)."""
+    acc = 2.0 * (ahead_m - speed_now * horizon_s) / horizon_s**2  # [n] m/s^2
+    return np.maximum(speed_now + acc * dt, 0.0)
+
+
 def _plan_rows(plan_of: dict[str, int], ids) -> np.ndarray:
     """Each vehicle's row in the plan [A] (-1: none)."""
     return np.fromiter(map(plan_of.get, ids, itertools.repeat(-1)), np.int64, len(ids))
@@ -554,6 +569,12 @@ class Loop:
         fr, pr, target, yaw, xy = fr[sel], pr[sel], target[sel], yaw[sel], xy[sel]
         ids = pick(vids, sel)
         speed = plan.speed[pr, age].astype(np.float64)  # [n]
+        track = min(round(self.cfg.track_s / self.dt), plan.xy.shape[1] - age)  # plan steps ahead followed
+        if track > 1:  # the step's advance along the heading from the plan's mean acceleration (its lateral stays)
+            heading = np.stack([np.cos(yaw), np.sin(yaw)], -1)  # [n, 2]
+            ahead = ((to_net(plan.xy[pr, age + track - 1], self.map.origin) - xy) * heading).sum(1)  # [n] m
+            speed = tracked_speed(frame.speed[fr], ahead, track * self.dt, self.dt)
+            target = target + heading * (speed * self.dt - ((target - xy) * heading).sum(1))[:, None]
         # The box is turned by the vehicle's current heading, not the plan's: the plan's heading of a
         # (nearly) standing vehicle is the direction of a millimetre of noise, and turning the box by it
         # put the front bumper metres behind the vehicle (measured: a stopped car jumped back into its
@@ -736,6 +757,7 @@ class Loop:
             "step_length_s": self.dt,
             "scenario_step_length_s": self.scenario.step_length_s,
             "replan_every": self.cfg.replan_every,
+            "track_s": self.cfg.track_s,
             "steps": st.steps,
             "sim_time_s": round(sim_time, 6),
             "wall_s": round(wall_s, 3),

@@ -8,6 +8,7 @@ A suite (YAML, paths relative to the suite file):
     policies: [sumo, cv]
     learned: all                       # optional selector (bridge/select.py)
     replan_every: 1                    # optional
+    track_s: null                      # optional: seconds of each plan followed (null: the run's default)
     checkpoint: null                   # optional, for tsdit
     sampling_steps: null               # optional, for tsdit: the sampler's DDIM steps (null: the checkpoint's)
     noise_scale: null                  # optional, for tsdit: its start-noise scale, 0..1 (null: the checkpoint's)
@@ -52,7 +53,7 @@ from bridge.errors import InputError
 log = logging.getLogger(__name__)
 
 BASELINE_FORMAT = 1
-SUITE_KEYS = {"name", "description", "steps", "seeds", "policies", "learned", "replan_every",
+SUITE_KEYS = {"name", "description", "steps", "seeds", "policies", "learned", "replan_every", "track_s",
               "checkpoint", "sampling_steps", "noise_scale", "scenarios", "metrics"}  # fmt: skip
 TOLERANCE_KEYS = {"abs", "rel", "worse"}
 POLICIES = ("sumo", "cv", "tsdit")
@@ -95,6 +96,7 @@ class Case:
     threads: int | None = None  # torch threads of the case's process (set from -j: cores / jobs)
     sampling_steps: int | None = None  # the model sampler's DDIM steps (None: the checkpoint's)
     noise_scale: float | None = None  # the model sampler's start-noise scale (None: the checkpoint's)
+    track_s: float | None = None  # seconds of each plan the loop follows (None: RunConfig's default)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -156,6 +158,10 @@ def load_suite(path: str | Path) -> Suite:
     if noise_scale is not None and (isinstance(noise_scale, bool) or not isinstance(noise_scale, (int, float))
                                     or not 0.0 <= noise_scale <= 1.0):  # fmt: skip
         raise InputError(src, f"'noise_scale' must be a number within 0..1, got {noise_scale!r}")
+    track_s = data.get("track_s")
+    if track_s is not None and (isinstance(track_s, bool) or not isinstance(track_s, (int, float))
+                                or not 0.0 <= track_s <= 8.0):  # fmt: skip
+        raise InputError(src, f"'track_s' must be a number within 0..8, got {track_s!r}")
     ckpt = data.get("checkpoint")
     if ckpt is not None:
         ckpt = str((p.parent / str(ckpt)).resolve())
@@ -201,7 +207,8 @@ def load_suite(path: str | Path) -> Suite:
         metrics[str(name)] = Tolerance(vals["abs"], vals["rel"], worse)
     cases = tuple(
         Case(f"{label}-{pol}-s{seed}", str(f), seed, pol, steps, learned, replan, ckpt,
-             sampling_steps=sampling_steps, noise_scale=None if noise_scale is None else float(noise_scale))
+             sampling_steps=sampling_steps, noise_scale=None if noise_scale is None else float(noise_scale),
+             track_s=None if track_s is None else float(track_s))
         for label, f in scenarios
         for pol in policies
         for seed in seeds
@@ -217,10 +224,12 @@ def run_case(case: Case, out_dir: str) -> dict:
     from bridge.config import RunConfig
     from bridge.monitor import run_with_monitor
 
+    track = {} if case.track_s is None else {"track_s": case.track_s}
     cfg = RunConfig(
         scenario=case.scenario, policy=case.policy, checkpoint=case.checkpoint, learned=case.learned,
         steps=case.steps, seed=case.seed, replan_every=case.replan_every, out=out_dir, fcd=False,
         progress=False, threads=case.threads, sampling_steps=case.sampling_steps, noise_scale=case.noise_scale,
+        **track,
     ).validate(case.name)  # fmt: skip
     summary = run_with_monitor(cfg)
     mon = Path(out_dir) / "monitor.json"

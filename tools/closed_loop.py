@@ -5,8 +5,9 @@ Each run is `tsdit-sumo run` (through bridge.loop) with `--learned all`, in its 
 (libsumo: one simulation per process), two at a time with one torch thread each. Writes
 closed_loop.json and closed_loop.md into --out:
 
-    python tools/closed_loop.py [--steps 3000] [--checkpoint PATH] [--sampling-steps N] [--out runs/closed-loop] [-j 2]
-                                [--networks grid ...] [--policies tsdit ...]
+    python tools/closed_loop.py [--steps 3000] [--checkpoint PATH] [--sampling-steps N] [--noise-scale S]
+                                [--track-s S] [--out runs/closed-loop] [-j 2] [--networks grid ...]
+                                [--policies tsdit ...]
 
 `--policies` picks rows from sumo, cv, tsdit and tsdit-nosafety; the native `sumo` run of each network,
 which every row is compared with, always runs.
@@ -22,6 +23,8 @@ import multiprocessing
 import sys
 from pathlib import Path
 
+from bridge.config import RunConfig
+
 ROOT = Path(__file__).resolve().parents[1]
 NETWORKS = ("grid", "arterial", "highway", "roundabout")
 # row name -> (policy, safety layer on), in the table's order
@@ -29,14 +32,14 @@ ROWS = {"sumo": ("sumo", True), "cv": ("cv", True), "tsdit": ("tsdit", True), "t
 
 
 def _one(args: tuple) -> dict:
-    network, policy, safety, steps, checkpoint, out, seed, sampling_steps = args
-    from bridge.config import RunConfig
+    network, policy, safety, steps, checkpoint, out, seed, sampling_steps, noise_scale, track_s = args
     from bridge.loop import Loop
 
     name = f"{network}-{policy}{'' if safety else '-nosafety'}"
     cfg = RunConfig(scenario=str(ROOT / "networks" / network / f"{network}.sumocfg"), policy=policy,
                     checkpoint=checkpoint, learned="all", steps=steps, seed=seed, out=str(Path(out) / name),
-                    fcd=False, progress=False, threads=1, safety=safety, sampling_steps=sampling_steps)  # fmt: skip
+                    fcd=False, progress=False, threads=1, safety=safety, sampling_steps=sampling_steps,
+                    noise_scale=noise_scale, track_s=track_s)  # fmt: skip
     s = Loop(cfg).run()
     mon = json.loads((Path(cfg.out) / "monitor.json").read_text())
     return {"name": name, "network": network, "policy": policy, "safety": safety, "summary": s, "monitor": mon}
@@ -77,10 +80,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--networks", nargs="*", default=list(NETWORKS))
     ap.add_argument("--policies", nargs="*", default=list(ROWS), choices=list(ROWS))
     ap.add_argument("--sampling-steps", type=int, default=None, help="the model's DDIM steps (default: the checkpoint's)")
+    ap.add_argument("--noise-scale", type=float, default=None, help="the sampler's start noise scale (default: the checkpoint's)")
+    ap.add_argument("--track-s", type=float, default=RunConfig.track_s,
+                    help="follow the plan's mean acceleration over this many seconds (0: its next step)")
     args = ap.parse_args(argv)
     asked = {"sumo", *args.policies}  # the native run: every row is compared with it
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    jobs = [(n, p, safe, args.steps, args.checkpoint, args.out, args.seed, args.sampling_steps)
+    jobs = [(n, p, safe, args.steps, args.checkpoint, args.out, args.seed, args.sampling_steps, args.noise_scale, args.track_s)
             for n in args.networks for row, (p, safe) in ROWS.items() if row in asked]  # fmt: skip
     ctx = multiprocessing.get_context("spawn")
     with cf.ProcessPoolExecutor(max_workers=args.jobs, mp_context=ctx) as pool:
@@ -89,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = [_row(r, native[r["network"]]) for r in results]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "closed_loop.json").write_text(json.dumps({"steps": args.steps, "seed": args.seed, "sampling_steps": args.sampling_steps, "rows": rows}, indent=2) + "\n")
+    (out / "closed_loop.json").write_text(json.dumps({"steps": args.steps, "seed": args.seed, "sampling_steps": args.sampling_steps, "noise_scale": args.noise_scale, "track_s": args.track_s, "rows": rows}, indent=2) + "\n")
     cols = ["network", "policy", "vehicles", "learned_vehicle_steps", "collisions_sumo", "collisions_box",
             "collisions_per_1000_vkm", "red_light_per_1000_vkm", "offroad_per_1000_vkm", "teleports",
             "fixes_pct_of_learned_steps", "mean_speed_mps", "mean_speed_vs_native_pct", "throughput_veh_per_h",

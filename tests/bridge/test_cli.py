@@ -120,6 +120,11 @@ def test_sampling_steps_beyond_the_checkpoints_schedule_exit_2(grid_cfg, tmp_pat
     assert "sampling_steps must be at least 1, got 0" in _err(capsys)
 
 
+def test_a_tracking_horizon_beyond_the_plan_exits_2_naming_it(grid_cfg, tmp_path, capsys):
+    assert main(["run", str(grid_cfg), "--track-s", "9", "--steps", "5", "--out", str(tmp_path)]) == 2
+    assert "track_s must be within 0..8 (the plan's horizon), got 9.0" in _err(capsys)
+
+
 def test_a_start_noise_scale_outside_0_to_1_exits_2_naming_it(grid_cfg, tmp_path, capsys):
     assert main(["run", str(grid_cfg), "--noise-scale", "1.5", "--steps", "5", "--out", str(tmp_path)]) == 2
     assert "noise_scale must be within 0..1, got 1.5" in _err(capsys)

@@ -95,6 +95,60 @@ def test_every_learned_step_is_written_once_and_most_as_speed_commands(grid_cfg,
     assert moves["along"] > 0.5 * s["learned_vehicle_steps"]
 
 
+def test_a_tracked_plan_keeps_a_steady_speed_starts_a_delayed_start_now_and_brakes_for_a_planned_stop():
+    import numpy as np
+
+    from bridge.loop import tracked_speed
+
+    v = tracked_speed(np.array([10.0, 0.0, 10.0, 0.0]), np.array([10.0, 0.25, 5.0, 0.0]), 1.0, 0.1)
+    assert v[0] == pytest.approx(10.0)  # at constant speed the plan's point a second ahead is 10 m on
+    assert v[1] == pytest.approx(0.05)  # a start planned in 0.5 s (2 m/s^2) begins at its mean 0.5 m/s^2
+    assert v[2] == pytest.approx(9.0)  # a stop planned within the second: braking at 10 m/s^2 now
+    assert v[3] == 0.0  # a plan that stands stands
+
+
+def test_a_start_that_each_plan_puts_a_little_later_comes_only_when_the_loop_follows_more_than_the_next_step(
+    grid_cfg, tmp_path
+):
+    """A policy whose every plan keeps the current speed for 0.5 s and only then accelerates (as the model
+    hedges a start): following each plan's next step, a car the safety layer has stopped never moves
+    again; following its mean acceleration over 1 s (the default), it does."""
+    import numpy as np
+    import torch
+
+    from bridge.policies import ConstantVelocityPolicy, Plan
+
+    class Hesitant(ConstantVelocityPolicy):
+        def plan(self, scene, seed):
+            rows = torch.nonzero(scene.predicted).flatten().numpy()  # [A_p]
+            now = scene.agent_state[rows, -1].double().numpy()  # [A_p, 4]
+            t = np.arange(1, 81) * scene.dt  # [T] s
+            s = now[:, 3, None] * t + 0.5 * 2.0 * np.maximum(t - 0.5, 0.0) ** 2  # [A_p, T] m along the heading
+            heading = np.stack([np.cos(now[:, 2]), np.sin(now[:, 2])], -1)  # [A_p, 2]
+            xy = now[:, None, :2] + s[..., None] * heading[:, None]  # [A_p, T, 2]
+            speed = np.diff(np.concatenate([np.zeros((len(rows), 1)), s], 1), axis=1) / scene.dt
+            return Plan(rows, xy, np.repeat(now[:, 2:3], 80, 1), speed, np.ones(s.shape, bool))
+
+    def restarts(track_s: float) -> int:
+        out = tmp_path / f"track{track_s}"
+        cfg = RunConfig(scenario=str(grid_cfg), policy="cv", steps=900, track_s=track_s, out=str(out),
+                        progress=False).validate()  # fmt: skip
+        Loop(cfg, policy=Hesitant()).run()
+        stood, n = set(), 0
+        for step in ET.parse(out / "fcd.xml").getroot().iter("timestep"):
+            for veh in step.iter("vehicle"):
+                vid, v = veh.get("id"), float(veh.get("speed"))
+                if v < 0.1:
+                    stood.add(vid)
+                elif v > 2.0 and vid in stood:
+                    stood.discard(vid)
+                    n += 1
+        return n
+
+    assert restarts(0.0) == 0
+    assert restarts(1.0) >= 5
+
+
 def test_ratio_selection_is_deterministic_and_seeded():
     ids = [f"veh{i}" for i in range(2000)]
     a = [LearnedSelector.parse("ratio:0.3", seed=1).chooses(v, "car", "passenger") for v in ids]
