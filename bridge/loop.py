@@ -569,12 +569,12 @@ class Loop:
         fr, pr, target, yaw, xy = fr[sel], pr[sel], target[sel], yaw[sel], xy[sel]
         ids = pick(vids, sel)
         speed = plan.speed[pr, age].astype(np.float64)  # [n]
+        heading = np.stack([np.cos(yaw), np.sin(yaw)], -1)  # [n, 2] unit vectors of the current headings
         track = min(round(self.cfg.track_s / self.dt), plan.xy.shape[1] - age)  # plan steps ahead followed
         if track > 1:  # the step's advance along the heading from the plan's mean acceleration (its lateral stays)
-            heading = np.stack([np.cos(yaw), np.sin(yaw)], -1)  # [n, 2]
-            ahead = ((to_net(plan.xy[pr, age + track - 1], self.map.origin) - xy) * heading).sum(1)  # [n] m
+            ahead = np.einsum("ij,ij->i", to_net(plan.xy[pr, age + track - 1], self.map.origin) - xy, heading)  # [n] m
             speed = tracked_speed(frame.speed[fr], ahead, track * self.dt, self.dt)
-            target = target + heading * (speed * self.dt - ((target - xy) * heading).sum(1))[:, None]
+            target = target + heading * (speed * self.dt - np.einsum("ij,ij->i", target - xy, heading))[:, None]
         # The box is turned by the vehicle's current heading, not the plan's: the plan's heading of a
         # (nearly) standing vehicle is the direction of a millimetre of noise, and turning the box by it
         # put the front bumper metres behind the vehicle (measured: a stopped car jumped back into its
@@ -615,7 +615,7 @@ class Loop:
             speed = np.where(held, np.minimum(speed, np.linalg.norm(target - xy, axis=1) / self.dt), speed)
             ev.add("intervention", "box_overlap", t_s, _where(ids, held), frame.xy[fr[held]])
         # a speed command advances the vehicle along its lane by the target's component along its heading
-        advance = np.maximum(((target - xy) * np.stack([np.cos(yaw), np.sin(yaw)], -1)).sum(1), 0.0) / self.dt
+        advance = np.maximum(np.einsum("ij,ij->i", target - xy, heading), 0.0) / self.dt
         along_sel = along[sel]
         rows = np.flatnonzero(along_sel)
         failed = act.advance_all(pick(ids, rows), advance[along_sel], errors)
