@@ -4,6 +4,7 @@ One step of `run`:
   read     every vehicle's pose and speed, the signal states            (bridge/observe.py)
   plan     every `replan_every` steps: SceneTensors -> policy.plan()     (bridge/policies.py)
   write    the next pose of each learned vehicle from its plan          (bridge/actuate.py)
+           (along its heading, the plan's mean acceleration over `track_s`: `tracked_speed`)
   sumo     simulationStep(); collisions, teleports, arrivals are collected
 Every moment of a step is timed into one phase (`summary.json`'s `timing_ms_per_step`, the bench's
 phases): `read` (with the loop's bookkeeping, the safety layer's survey and the events read after
@@ -500,7 +501,8 @@ class Loop:
 
     def _write(self, act, frame, plan, plan_row, age, learned_now, taken, finished,
                survey: _Survey) -> tuple[list[str], np.ndarray]:  # fmt: skip
-        """Move every learned vehicle to the next pose of its plan (guarded unless --no-safety); returns the
+        """Move every learned vehicle to the next pose of its plan (its advance along the heading from the plan's
+        mean acceleration over `track_s`, its sideways step as planned; guarded unless --no-safety); returns the
         ids of the vehicles moved and their targets [n, 2] (box centre, net coordinates)."""
         nothing = ([], np.zeros((0, 2)))
         st, table, ev, t_s = self.stats, self.table, self.events, frame.time_s
