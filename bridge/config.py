@@ -10,6 +10,8 @@ import yaml
 
 from bridge.errors import InputError
 
+MAX_TRACK_S = 8.0  # s, the longest `track_s`: the model's plan horizon (T_f = 80 steps of 0.1 s)
+
 
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
@@ -74,8 +76,8 @@ class RunConfig:
             raise InputError(source, f"steps must be at least 1, got {self.steps}")
         if self.replan_every < 1:
             raise InputError(source, f"replan_every must be at least 1, got {self.replan_every}")
-        if not 0.0 <= self.track_s <= 8.0:
-            raise InputError(source, f"track_s must be within 0..8 (the plan's horizon), got {self.track_s}")
+        if not 0.0 <= self.track_s <= MAX_TRACK_S:
+            raise InputError(source, f"track_s must be within 0..{MAX_TRACK_S:g} (the plan's horizon), got {self.track_s}")
         if self.sampling_steps is not None and self.sampling_steps < 1:
             raise InputError(source, f"sampling_steps must be at least 1, got {self.sampling_steps}")
         if self.noise_scale is not None and not 0.0 <= self.noise_scale <= 1.0:

@@ -158,10 +158,12 @@ def load_suite(path: str | Path) -> Suite:
     if noise_scale is not None and (isinstance(noise_scale, bool) or not isinstance(noise_scale, (int, float))
                                     or not 0.0 <= noise_scale <= 1.0):  # fmt: skip
         raise InputError(src, f"'noise_scale' must be a number within 0..1, got {noise_scale!r}")
+    from bridge.config import MAX_TRACK_S
+
     track_s = data.get("track_s")
     if track_s is not None and (isinstance(track_s, bool) or not isinstance(track_s, (int, float))
-                                or not 0.0 <= track_s <= 8.0):  # fmt: skip
-        raise InputError(src, f"'track_s' must be a number within 0..8, got {track_s!r}")
+                                or not 0.0 <= track_s <= MAX_TRACK_S):  # fmt: skip
+        raise InputError(src, f"'track_s' must be a number within 0..{MAX_TRACK_S:g}, got {track_s!r}")
     ckpt = data.get("checkpoint")
     if ckpt is not None:
         ckpt = str((p.parent / str(ckpt)).resolve())

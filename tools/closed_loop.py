@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--noise-scale", type=float, default=None, help="the sampler's start noise scale (default: the checkpoint's)")
     ap.add_argument("--track-s", type=float, default=RunConfig.track_s,
                     help="follow the plan's mean acceleration over this many seconds (0: its next step)")
-    ap.add_argument("--replan-every", type=int, default=1, help="run the model every K steps")
+    ap.add_argument("--replan-every", type=int, default=RunConfig.replan_every, help="run the model every K steps")
     args = ap.parse_args(argv)
     asked = {"sumo", *args.policies}  # the native run: every row is compared with it
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
