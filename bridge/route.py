@@ -41,18 +41,23 @@ class RouteAhead:
         self._shapes: dict[str, tuple[np.ndarray, float]] = {}  # lane -> (shape [n, 2] m, geometric length m)
         self._links: dict[str, tuple[tuple[str, str], ...]] = {}  # lane -> ((to lane, via lane), ...)
         self._lane_count: dict[str, int] = {}  # edge -> lanes
+        self._links_onto: dict[tuple[str, str], tuple[tuple[str, str], ...]] = {}  # (lane, edge) -> its links onto it
+        self._toward: dict[tuple[str, str], str] = {}  # (lane, edge) -> `_towards`
         self._lane_id: dict[str, int] = {"": 0}  # lane -> id (0: off any lane), in the order met
         self._scale_of = np.zeros(1)  # [lane ids] geometric length / SUMO's length of each lane (0: "")
         self._slot: dict[str, int] = {}  # vehicle -> slot
         self._spare: list[int] = []  # freed slots
         self._used = 0  # slots handed out so far (the rest of the arrays is spare capacity)
-        # per slot: the lane (id), route index and route its path was made for (-1 / None: none yet)
+        # per slot: the lane (id) and route index the vehicle was last seen on along its path, and the route
+        # that path was made for (-1 / None: none yet)
         self._slot_lane = np.zeros(0, dtype=np.int64)  # [C]
         self._ri = np.zeros(0, dtype=np.int64)  # [C]
         self._route: list[Sequence[str] | None] = []
         self._xy = np.zeros((0, _KEPT, 2), dtype=np.float32)  # [C, _KEPT, 2] scene frame
         self._reach = np.zeros(0)  # [C] m of valid path from its first sample
         self._start = np.zeros(0)  # [C] m, geometric position on the lane of the first sample
+        self._base = np.zeros(0)  # [C] m, where the lane the vehicle was last seen on begins on its path
+        self._begins: list[dict | None] = []  # per slot: (lane id, route index) -> m where it begins on the path
 
     # ---- SUMO's topology, read once per lane ----------------------------------------------------
     def _shape(self, lane: str) -> tuple[np.ndarray, float]:
@@ -73,30 +78,44 @@ class RouteAhead:
             got = self._links[lane] = tuple((str(k[0]), str(k[4])) for k in self.api.lane.getLinks(lane))
         return got
 
+    def _links_to(self, lane: str, edge: str) -> tuple[tuple[str, str], ...]:
+        """The links of `lane` onto `edge`: (to lane, via lane), in SUMO's order (kept per lane and edge)."""
+        got = self._links_onto.get((lane, edge))
+        if got is None:
+            got = self._links_onto[lane, edge] = tuple(k for k in self._links_of(lane) if k[0].rpartition("_")[0] == edge)
+        return got
+
     def _towards(self, lane: str, edge: str) -> str:
         """`lane`, or where it has no link to `edge` the nearest lane of its edge that has (itself if none)."""
-        if any(to.rpartition("_")[0] == edge for to, _ in self._links_of(lane)):
-            return lane
-        own, _, idx = lane.rpartition("_")
-        n = self._lane_count.get(own)
-        if n is None:
-            n = self._lane_count[own] = int(self.api.edge.getLaneNumber(own))
-        ok = [i for i in range(n) if any(to.rpartition("_")[0] == edge for to, _ in self._links_of(f"{own}_{i}"))]
-        return f"{own}_{min(ok, key=lambda i: (abs(i - int(idx)), i))}" if ok and idx.isdigit() else lane
+        got = self._toward.get((lane, edge))
+        if got is not None:
+            return got
+        got = lane
+        if not self._links_to(lane, edge):
+            own, _, idx = lane.rpartition("_")
+            n = self._lane_count.get(own)
+            if n is None:
+                n = self._lane_count[own] = int(self.api.edge.getLaneNumber(own))
+            ok = [i for i in range(n) if self._links_to(f"{own}_{i}", edge)]
+            if ok and idx.isdigit():
+                got = f"{own}_{min(ok, key=lambda i: (abs(i - int(idx)), i))}"
+        self._toward[lane, edge] = got
+        return got
 
-    def lanes_ahead(self, lane: str, route: Sequence[str], route_index: int, need_m: float) -> list[str]:
+    def lanes_ahead(self, lane: str, route: Sequence[str], route_index: int, need_m: float) -> list[tuple[str, int]]:
         """The lanes a vehicle on `lane` drives next along `route` (at `route_index`), its own (or the one
-        it must change to) first, until they are `need_m` long (geometric) or the route ends."""
+        it must change to) first, until they are `need_m` long (geometric) or the route ends; each with
+        the route index SUMO gives a vehicle on it (a junction's internal lane: that of the edge before)."""
         edge_i = route_index + 1  # the next route edge to reach
         internal = lane.startswith(":")
         cur = lane if internal or edge_i >= len(route) else self._towards(lane, route[edge_i])
-        seq, total = [cur], self._shape(cur)[1]
+        seq, total = [(cur, route_index)], self._shape(cur)[1]
         while total < need_m:
             links = self._links_of(cur)
             if not internal:
                 if edge_i >= len(route):
                     break
-                links = tuple(k for k in links if k[0].rpartition("_")[0] == route[edge_i])
+                links = self._links_to(cur, route[edge_i])
             if not links:
                 break
             to, via = links[0]
@@ -107,25 +126,35 @@ class RouteAhead:
                 edge_i = route.index(edge, route_index) + 1 if edge in route[route_index:] else len(route)
                 if edge_i < len(route):
                     nxt = self._towards(nxt, route[edge_i])
-            seq.append(nxt)
+            seq.append((nxt, edge_i - 1))
             total += self._shape(nxt)[1]
             cur = nxt
         return seq
 
-    def _path(self, lane: str, pos_m: float, route: Sequence[str], route_index: int) -> tuple[np.ndarray, float, float]:
+    def _path(self, lane: str, pos_m: float, route: Sequence[str], route_index: int) -> tuple[np.ndarray, float, float, dict]:
         """Samples [_KEPT, 2] (scene frame) of the route from a vehicle's place on `lane` (`pos_m`
-        along it, SUMO's length), the m of them that are on the route, and that place (geometric m)."""
+        along it, SUMO's length), the m of them that are on the route, that place (geometric m), and
+        where each lane of the path starts along it: (lane id, route index) -> geometric m."""
         start = pos_m * self._scale_of[self._lane_id[lane]]
         lanes = self.lanes_ahead(lane, route, route_index, start + (PATH_SAMPLES - 1) * SAMPLE_M)
-        pieces = [self._shape(x)[0] for x in lanes]
+        pieces = [self._shape(x)[0] for x, _ in lanes]
+        joined = np.concatenate(pieces)  # [N, 2] every lane's shape, one after the other
+        count = np.fromiter(map(len, pieces), np.int64, len(pieces))  # [lanes]
+        begin = np.cumsum(count) - count  # [lanes] row of each lane's first point in joined
         # (a lane that starts where the last ends drops that point: a segment of no length stalls interp)
-        pts = np.concatenate([pieces[0], *(p[1:] if abs(p[0] - q[-1]).max() < 1e-6 else p
-                                           for p, q in zip(pieces[1:], pieces))])  # fmt: skip
-        cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])  # [n] m
+        keep = np.ones(len(joined), dtype=bool)
+        keep[begin[1:][np.abs(joined[begin[1:]] - joined[begin[1:] - 1]).max(1) < 1e-6]] = False
+        pts = joined[keep]  # [n, 2]
+        first = np.cumsum(keep)[begin] - 1  # [lanes] row in pts of each lane's first point (or of the last's end)
+        d = np.diff(pts, axis=0)
+        cum = np.concatenate([[0.0], np.cumsum(np.hypot(d[:, 0], d[:, 1]))])  # [n] m
+        begins = {}  # (a lane that comes twice, on a route that loops, is found at its first time)
+        for (x, ri), at in zip(lanes, cum[first].tolist()):
+            begins.setdefault((self._lane_id[x], ri), at)
         start = min(start, float(cum[-1]))
         s = start + np.arange(_KEPT) * SAMPLE_M  # [_KEPT] m
         xy = np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], -1) - self.origin
-        return xy.astype(np.float32), float(cum[-1]) - start, start
+        return xy.astype(np.float32), float(cum[-1]) - start, start, begins
 
     # ---- per query ------------------------------------------------------------------------------
     def points(self, vids: Sequence[str], lanes: Sequence[str], pos: np.ndarray, routes: Sequence[Sequence[str]],
@@ -147,19 +176,31 @@ class RouteAhead:
             lane[j] = self._lane_id[lanes[j]]
         geo = np.asarray(pos, dtype=np.float64) * self._scale_of[lane]  # [n] m, geometric position on the lane
         sl = slots.tolist()
-        same = (self._slot_lane[slots] == lane) & (self._ri[slots] == route_index)  # [n]
+        same = (self._slot_lane[slots] == lane) & (self._ri[slots] == route_index)  # [n] where last seen
         kept = list(map(self._route.__getitem__, sl))
-        for j in np.flatnonzero(same & ~np.fromiter(map(operator.is_, kept, routes), bool, n)).tolist():
-            same[j] = kept[j] is not None and tuple(kept[j]) == tuple(routes[j])  # (equal, not the same object)
-        rel = geo - self._start[slots]  # [n] m from each path's first sample
+        route_kept = np.fromiter(map(operator.is_, kept, routes), bool, n)  # [n] (the same object: equal)
+        for j in np.flatnonzero(~route_kept).tolist():
+            route_kept[j] = kept[j] is not None and tuple(kept[j]) == tuple(routes[j])  # (equal, not the same object)
+        same &= route_kept
+        # a vehicle that has driven on onto a later lane of its path keeps the path, from where that lane
+        # begins on it (measured on the 500-vehicle bench grid: most paths were made again for that alone)
+        for j in np.flatnonzero(~same & route_kept).tolist():
+            slot, key = sl[j], (int(lane[j]), int(route_index[j]))
+            begins = self._begins[slot]
+            if begins is not None and key in begins:
+                self._slot_lane[slot], self._ri[slot], self._base[slot] = key[0], key[1], begins[key]
+                same[j] = True
+        rel = self._base[slots] + geo - self._start[slots]  # [n] m from each path's first sample
         redo = np.flatnonzero(~same | (rel + _REACH_M > (PATH_SAMPLES - 1) * SAMPLE_M))  # (or the samples run short)
         for j in redo.tolist():
             slot, ri = sl[j], int(route_index[j])
             self._slot_lane[slot], self._ri[slot], self._route[slot] = lane[j], ri, routes[j]
+            self._base[slot] = 0.0
             if lanes[j]:
-                self._xy[slot], self._reach[slot], self._start[slot] = self._path(lanes[j], float(pos[j]), routes[j], ri)
+                self._xy[slot], self._reach[slot], self._start[slot], self._begins[slot] = self._path(
+                    lanes[j], float(pos[j]), routes[j], ri)  # fmt: skip
             else:
-                self._reach[slot] = -1.0
+                self._reach[slot], self._begins[slot] = -1.0, None
         if len(redo):
             rel[redo] = geo[redo] - self._start[slots[redo]]
         s = np.maximum(rel, 0.0)  # [n] m from each path's first sample
@@ -185,6 +226,8 @@ class RouteAhead:
             self._xy = np.concatenate([self._xy, np.zeros((grow, _KEPT, 2), np.float32)])
             self._reach = np.concatenate([self._reach, np.full(grow, -1.0)])
             self._start = np.concatenate([self._start, np.zeros(grow)])
+            self._base = np.concatenate([self._base, np.zeros(grow)])
+            self._begins += [None] * grow
             self._ri = np.concatenate([self._ri, np.full(grow, -1, np.int64)])
             self._slot_lane = np.concatenate([self._slot_lane, np.full(grow, -1, np.int64)])
             self._route += [None] * grow
@@ -196,7 +239,7 @@ class RouteAhead:
         keep = set(vids)
         for vid in [v for v in self._slot if v not in keep]:
             slot = self._slot.pop(vid)
-            self._slot_lane[slot], self._route[slot] = -1, None  # (made again when the slot is next used)
+            self._slot_lane[slot], self._route[slot], self._begins[slot] = -1, None, None  # (made again when next used)
             self._spare.append(slot)
 
 

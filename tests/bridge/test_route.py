@@ -116,3 +116,35 @@ def test_the_points_ahead_lie_whole_samples_apart_as_the_query_assumes():
 
     assert np.array_equal(route._AHEAD_SAMPLES * route.SAMPLE_M, np.asarray(route.ROUTE_AHEAD_M))
     assert route._AHEAD_SAMPLES[-1] <= route.PATH_SAMPLES - 1
+
+
+def test_a_vehicle_driving_on_along_its_path_keeps_it_until_it_leaves_it(grid_cfg):
+    """A path is made again when a vehicle changes lane off it, not each time it drives on onto the path's
+    next lane: on the grid each vehicle enters 4 lanes in 600 steps on average, and its path is made
+    about once. The points from the kept paths are those of fresh ones."""
+
+    class Counting(RouteAhead):
+        made = 0
+
+        def _path(self, *args):
+            self.made += 1
+            return super()._path(*args)
+
+    scenario = load_scenario(grid_cfg)
+    seen, entries, last = set(), 0, {}
+    with SumoSession(SessionOptions(config=scenario.config, out_dir=None)) as sim:
+        api = sim.api
+        kept = Counting(api, np.zeros(2))
+        for _ in range(600):
+            sim.step()
+            ids = list(api.vehicle.getIDList())
+            for vid in ids:
+                lane = api.vehicle.getLaneID(vid)
+                entries += last.get(vid) != lane
+                last[vid] = lane
+            seen.update(ids)
+            xy, valid = route_points(kept, ids)
+        xy0, valid0 = route_points(RouteAhead(api, np.zeros(2)), ids)
+    assert entries >= 3 * len(seen) and kept.made <= 1.5 * len(seen), (len(seen), entries, kept.made)
+    assert np.array_equal(valid, valid0)
+    np.testing.assert_allclose(xy, xy0, atol=0.36)  # (1 m samples cut a lane shape's corners: see above)
