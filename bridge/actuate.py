@@ -30,6 +30,7 @@ import math
 import numpy as np
 import traci.constants as tc
 
+from bridge.safety import pick
 from bridge.session import VehicleCalls
 
 log = logging.getLogger(__name__)
@@ -83,6 +84,8 @@ class Located:
         speed_limit: m/s, the speed limit of the current lane where it is a normal one (inf on a junction
             or off lane).
         next_speed_limit: m/s, the speed limit of the route's next edge (inf: none, or not taken).
+        row: i64, each vehicle's row of the actuator's per-vehicle state (0: absent; `Actuator.routes_at`,
+            `next_edges_at`, `commanded_at` read it).
     """
 
     present: np.ndarray
@@ -101,15 +104,17 @@ class Located:
     next_lanes: np.ndarray
     speed_limit: np.ndarray
     next_speed_limit: np.ndarray
+    row: np.ndarray
 
     @staticmethod
-    def of(present, lanes, rows, columns, pos, lat, route_index, route_len, next_lanes, next_speed_limit) -> Located:
+    def of(present, lanes, rows, columns, pos, lat, route_index, route_len, next_lanes, next_speed_limit,
+           vehicle_row) -> Located:  # fmt: skip
         """Derive the per-lane arrays once (the write path reads them several times a step): `rows` [n]
         index `columns`, the per-lane arrays of `Actuator.lane_columns()`."""
         on_lane, internal, lane_index, length, width, count, limit = (c[rows] for c in columns)
         to_end = np.where(length > 0.0, length - pos, 0.0)
         return Located(present, lanes, rows, pos, lat, route_index, route_len, lane_index, on_lane, internal,
-                       to_end, width, count, next_lanes, limit, next_speed_limit)  # fmt: skip
+                       to_end, width, count, next_lanes, limit, next_speed_limit, vehicle_row)  # fmt: skip
 
     def subset(self, idx: np.ndarray) -> Located:
         """The rows `idx` [m] (positions into these arrays; all of them in order: this one itself)."""
@@ -156,35 +161,60 @@ class Actuator:
         self.euler = euler
         self.lateral = lateral
         self.invalid_angle = float(tc.INVALID_DOUBLE_VALUE)
-        self._routes: dict[str, tuple[str, ...]] = {}
-        self._route_len: dict[str, int] = {}  # edges in each route of `_routes`
         self._lane_row: dict[str, int] = {"": 0}  # lane id -> row of lane_columns() (0: not on a lane)
         self._row_info: list[LaneInfo | None] = [None]
         self._columns: tuple[np.ndarray, ...] = tuple(np.zeros(0, d) for d in _COLUMN_DTYPES)
         self._lanes_to: dict[tuple[str, str], tuple[int, ...]] = {}
         self._edge_length: dict[str, float] = {}
-        # the speed each taken vehicle was last commanded: SUMO keeps a `setSpeed` until the next, so a
-        # command equal to the last is not sent again (standing vehicles: most of a jammed grid)
-        self._commanded: dict[str, float] = {}
-        # each taken vehicle's route index and the edge it was read on: SUMO's index moves only when the
-        # vehicle's edge changes, so it is asked again only then
         self._edge_ids: dict[str, int] = {}  # edge -> id (1, 2, ...)
         self._row_edge = np.zeros(0, dtype=np.int64)  # [rows] each lane row's edge id (0: not on a lane)
-        self._index_edge: dict[str, int] = {}  # vehicle -> edge id at its last route index read
-        self._index: dict[str, int] = {}  # vehicle -> that route index
-        self._next_lanes: dict[str, int] = {}  # vehicle -> `Located.next_lanes` at that index
-        self._next_edge: dict[str, str] = {}  # vehicle -> the route's edge after that index ("": none)
-        self._next_limit: dict[str, float] = {}  # vehicle -> that edge's speed limit (m/s; inf: none)
         self._row_lane: list[str] = [""]  # row of lane_columns() -> lane id
+        # Per vehicle taken or located, one row of the arrays below (row 0: no vehicle, holding the defaults
+        # that others read); one lookup a step finds every vehicle's row. Rows of vehicles forgotten
+        # (handed back or gone) are reused.
+        self._row_of: dict[str, int] = {}  # vehicle -> its row
+        self._spare: list[int] = []
+        self._routes: list[tuple[str, ...]] = [()]  # [R] each one's route, read when it was taken
+        # the speed each was last commanded (NaN: none): SUMO keeps a `setSpeed` until the next, so a command
+        # equal to the last is not sent again (standing vehicles: most of a jammed grid)
+        self._commanded = np.full(1, np.nan)  # [R] m/s
+        # each one's route index and the edge it was read on: SUMO's index moves only when the vehicle's
+        # edge changes, so it is asked again only then
+        self._route_len = np.zeros(1, dtype=np.int64)  # [R] edges in its route
+        self._index_edge = np.full(1, -1, dtype=np.int64)  # [R] edge id at its last route index read (-1: none)
+        self._index = np.full(1, -1, dtype=np.int64)  # [R] that route index
+        self._next_lanes = np.zeros(1, dtype=np.int64)  # [R] `Located.next_lanes` at that index
+        self._next_edge: list[str] = [""]  # [R] the route's edge after that index ("": none)
+        self._next_limit = np.full(1, math.inf)  # [R] that edge's speed limit (m/s; inf: none)
+
+    _ROW_ARRAYS = ("_commanded", "_route_len", "_index_edge", "_index", "_next_lanes", "_next_limit")
+
+    def _new_row(self) -> int:
+        if not self._spare:  # full: double (row 0 stays the defaults)
+            n = len(self._route_len)
+            for name in self._ROW_ARRAYS:
+                a = getattr(self, name)
+                setattr(self, name, np.concatenate([a, np.repeat(a[:1], n)]))
+            self._routes += [()] * n
+            self._next_edge += [""] * n
+            self._spare.extend(range(2 * n - 1, n - 1, -1))
+        return self._spare.pop()
+
+    def rows_of(self, vids: list[str]) -> np.ndarray:
+        """Each vehicle's row [n] of the per-vehicle state (0: neither taken nor located)."""
+        return np.fromiter(map(self._row_of.get, vids, itertools.repeat(0)), np.int64, len(vids))
 
     # ---- ownership ---------------------------------------------------------------------------
     def take(self, vid: str) -> None:
         v = self.api.vehicle
         v.setSpeedMode(vid, 0)
         v.setLaneChangeMode(vid, 0)
-        self._routes[vid] = tuple(v.getRoute(vid))
-        self._route_len[vid] = len(self._routes[vid])
-        self._index_edge.pop(vid, None)  # (its route index is read again, now with its route known)
+        r = self._row_of.get(vid)
+        if r is None:
+            r = self._row_of[vid] = self._new_row()
+        self._routes[r] = tuple(v.getRoute(vid))
+        self._route_len[r] = len(self._routes[r])
+        self._index_edge[r] = -1  # (its route index is read again, now with its route known)
 
     def release(self, vid: str) -> None:
         """Hand the vehicle back to SUMO's car-following and lane changing."""
@@ -196,14 +226,14 @@ class Actuator:
 
     def forget(self, vid: str) -> None:
         """The vehicle left the simulation (or is handed back)."""
-        self._routes.pop(vid, None)
-        self._route_len.pop(vid, None)
-        self._commanded.pop(vid, None)
-        self._index_edge.pop(vid, None)
-        self._index.pop(vid, None)
-        self._next_lanes.pop(vid, None)
-        self._next_edge.pop(vid, None)
-        self._next_limit.pop(vid, None)
+        r = self._row_of.pop(vid, None)
+        if r is None:
+            return
+        for name in self._ROW_ARRAYS:
+            a = getattr(self, name)
+            a[r] = a[0]
+        self._routes[r], self._next_edge[r] = (), ""
+        self._spare.append(r)
 
     # ---- topology caches ---------------------------------------------------------------------
     def lane_info(self, lane: str) -> LaneInfo | None:
@@ -273,55 +303,57 @@ class Actuator:
         rows[~present] = 0
         columns = self.lane_columns()
         edge = self._row_edge[rows]  # [n] edge ids
+        vr = self.rows_of(vids)  # [n]
+        for j in np.flatnonzero((vr == 0) & present).tolist():  # (located for the first time, not taken)
+            vr[j] = self._row_of[vids[j]] = self._new_row()
         if ri is None:
-            ri = self._route_indices(vids, rows, edge)
+            ri = self._route_indices(vids, vr, rows, edge)
         else:  # read one by one above: kept for the vehicles still there
             here = np.flatnonzero(present)
-            self._keep_route_indices([vids[j] for j in here.tolist()], rows[here], edge[here], ri[here])
+            self._keep_route_indices(vr[here], rows[here], edge[here], ri[here])
         lanes = list(map(self._row_info.__getitem__, rows.tolist()))
-        rl = np.fromiter(map(self._route_len.get, vids, itertools.repeat(0)), np.int64, n)
-        nl = np.fromiter(map(self._next_lanes.get, vids, itertools.repeat(0)), np.int64, n)
+        nl = self._next_lanes[vr]
         nl[~present] = 0
-        nsl = np.fromiter(map(self._next_limit.get, vids, itertools.repeat(math.inf)), np.float64, n)
-        return Located.of(present, lanes, rows, columns, pos, lat, ri, rl, nl, nsl)
+        return Located.of(present, lanes, rows, columns, pos, lat, ri, self._route_len[vr], nl, self._next_limit[vr], vr)
 
-    def _route_indices(self, vids: list[str], rows: np.ndarray, edge: np.ndarray) -> np.ndarray:
-        """Route index [n] of each vehicle (all present), on the lanes at `rows` [n] of lane_columns(),
-        of the edges `edge` [n] (ids): SUMO is asked only for the vehicles whose edge changed since
-        their last index was read (measured at 500 vehicles: a few a step instead of 500 calls)."""
-        n = len(vids)
-        last_edge = np.fromiter(map(self._index_edge.get, vids, itertools.repeat(-1)), np.int64, n)
-        ri = np.fromiter(map(self._index.get, vids, itertools.repeat(-1)), np.int64, n)
-        ask = np.flatnonzero(last_edge != edge)
+    def _route_indices(self, vids: list[str], vr: np.ndarray, rows: np.ndarray, edge: np.ndarray) -> np.ndarray:
+        """Route index [n] of each vehicle (all present; rows `vr` [n] of the per-vehicle state), on the lanes
+        at `rows` [n] of lane_columns(), of the edges `edge` [n] (ids): SUMO is asked only for the vehicles
+        whose edge changed since their last index was read (measured at 500 vehicles: a few a step
+        instead of 500 calls)."""
+        ri = self._index[vr]  # [n]
+        ask = np.flatnonzero(self._index_edge[vr] != edge)
         if len(ask):
-            ids = [vids[j] for j in ask.tolist()]
-            ri[ask] = np.fromiter(map(self.vehicle.getRouteIndex, ids), np.int64, len(ids))
-            self._keep_route_indices(ids, rows[ask], edge[ask], ri[ask])
+            ri[ask] = np.fromiter(map(self.vehicle.getRouteIndex, pick(vids, ask)), np.int64, len(ask))
+            self._keep_route_indices(vr[ask], rows[ask], edge[ask], ri[ask])
         return ri
 
-    def _keep_route_indices(self, vids: list[str], rows: np.ndarray, edge: np.ndarray, ri: np.ndarray) -> None:
-        """Remember the route indices `ri` [n] of the vehicles `vids`, read on the lanes at `rows` [n] of
-        the edges `edge` [n] (ids), and which lanes of those edges continue their routes."""
-        self._index_edge.update(zip(vids, edge.tolist()))
-        self._index.update(zip(vids, ri.tolist()))
-        for vid, row, i in zip(vids, rows.tolist(), ri.tolist()):
-            info, route = self._row_info[row], self._routes.get(vid, ())
+    def _keep_route_indices(self, vr: np.ndarray, rows: np.ndarray, edge: np.ndarray, ri: np.ndarray) -> None:
+        """Remember the route indices `ri` [k] of the vehicles at rows `vr` [k] of the per-vehicle state
+        (0, gone: nothing to remember), read on the lanes at `rows` [k] of the edges `edge` [k] (ids),
+        and which lanes of those edges continue their routes."""
+        for r, row, e, i in zip(vr.tolist(), rows.tolist(), edge.tolist(), ri.tolist()):
+            if not r:
+                continue
+            info, route = self._row_info[row], self._routes[r]
             ok = self.lanes_to(info.edge, route[i + 1]) if info and not info.internal and i + 1 < len(route) else ()
-            self._next_lanes[vid] = sum(1 << lane for lane in ok)
-            self._next_edge[vid] = nxt = route[i + 1] if 0 <= i < len(route) - 1 else ""
-            self._next_limit[vid] = self.lane_info(f"{nxt}_0").speed if nxt else math.inf  # (its first lane's)
+            self._index_edge[r], self._index[r] = e, i
+            self._next_lanes[r] = sum(1 << lane for lane in ok)
+            self._next_edge[r] = nxt = route[i + 1] if 0 <= i < len(route) - 1 else ""
+            self._next_limit[r] = self.lane_info(f"{nxt}_0").speed if nxt else math.inf  # (its first lane's)
 
     def lane_ids(self, rows: np.ndarray) -> list[str]:
         """The lane id of each row [n] of lane_columns() ("": not on a lane)."""
         return list(map(self._row_lane.__getitem__, rows.tolist()))
 
-    def routes_of(self, vids: list[str]) -> list[tuple[str, ...]]:
-        """The route of each taken vehicle (as read when it was taken; () if not taken)."""
-        return list(map(self._routes.get, vids, itertools.repeat(())))
+    def routes_at(self, vr: np.ndarray) -> list[tuple[str, ...]]:
+        """The route of each vehicle at rows `vr` [n] (`Located.row`; as read when it was taken; () if not taken)."""
+        return list(map(self._routes.__getitem__, vr.tolist()))
 
-    def next_edges(self, vids: list[str]) -> list[str]:
-        """The edge after each located vehicle's route index ("": its route ends there, or not known)."""
-        return list(map(self._next_edge.get, vids, itertools.repeat("")))
+    def next_edges_at(self, vr: np.ndarray) -> list[str]:
+        """The edge after the route index of each located vehicle at rows `vr` [n] (`Located.row`; "": its
+        route ends there, or not known)."""
+        return list(map(self._next_edge.__getitem__, vr.tolist()))
 
     def lane_rows(self, lane_ids: list[str]) -> np.ndarray:
         """Each lane's row [n] of lane_columns() (0: "", not on a lane); lanes met for the first time are read."""
@@ -392,7 +424,11 @@ class Actuator:
 
     def commanded(self, vids: list[str]) -> np.ndarray:
         """The last speed [n] (m/s) sent to each vehicle with `setSpeed` (NaN: none since it was taken)."""
-        return np.fromiter(map(self._commanded.get, vids, itertools.repeat(np.nan)), np.float64, len(vids))
+        return self._commanded[self.rows_of(vids)]
+
+    def commanded_at(self, vr: np.ndarray) -> np.ndarray:
+        """`commanded` of the vehicles at rows `vr` [n] (`Located.row`)."""
+        return self._commanded[vr]
 
     def lane_change_safe(self, vid: str, direction: int) -> bool:
         """SUMO's own safety check of a change by one lane to the left (+) or right (-)."""
@@ -402,31 +438,36 @@ class Actuator:
         """Place the vehicle's front bumper at `front_xy` (network coordinates) in the next step."""
         v = self.api.vehicle
         speed = speed if speed > 0.0 else 0.0
-        self._commanded.pop(vid, None)  # (kept only once both calls went through)
+        r = self._row_of.get(vid, 0)
+        self._commanded[r] = np.nan  # (kept only once both calls went through)
         v.setSpeed(vid, speed)
         v.moveToXY(vid, edge, lane, front_xy[0], front_xy[1], self.invalid_angle, 1)
-        self._commanded[vid] = speed
+        if r:
+            self._commanded[r] = speed
 
-    def advance_all(self, vids: list[str], speeds: np.ndarray, errors: tuple[type[BaseException], ...]) -> list[int]:
+    def advance_all(self, vids: list[str], speeds: np.ndarray, errors: tuple[type[BaseException], ...],
+                    vr: np.ndarray | None = None) -> list[int]:  # fmt: skip
         """Drive each vehicle `speeds` [n] (m/s, negative or NaN: 0) times dt along its lane and route in
         the next step (Euler update); returns the positions in `vids` of the vehicles that raised one
-        of `errors` (gone). Only the commands that differ from a vehicle's last are sent."""
+        of `errors` (gone). Only the commands that differ from a vehicle's last are sent. `vr` [n]: the
+        vehicles' rows (`Located.row`; None: looked up)."""
         set_speed, commanded = self.vehicle.setSpeed, self._commanded
+        vr = self.rows_of(vids) if vr is None else vr
         speeds = np.where(speeds > 0.0, speeds, 0.0)  # [n]
-        last = self.commanded(vids)  # [n]
-        rows = np.flatnonzero(speeds != last).tolist()  # [k] the new commands
-        ids, values = list(map(vids.__getitem__, rows)), speeds[rows].tolist()
+        rows = np.flatnonzero(speeds != commanded[vr])  # [k] the new commands
+        ids, values = pick(vids, rows), speeds[rows]
         try:
-            list(map(set_speed, ids, values))  # a C-level loop: no frame per call
-            commanded.update(zip(ids, values))
+            list(map(set_speed, ids, values.tolist()))  # a C-level loop: no frame per call
+            commanded[vr[rows]] = values
+            commanded[0] = np.nan  # (row 0, not taken, keeps no command)
             return []
         except errors:  # some vehicle left since the read: one by one, to find which
             failed = []
-            for j, vid, speed in zip(rows, ids, values):
+            for j, vid, speed, r in zip(rows.tolist(), ids, values.tolist(), vr[rows].tolist()):
                 try:
                     set_speed(vid, speed)
-                    commanded[vid] = speed
+                    commanded[r] = speed if r else np.nan
                 except errors:
-                    commanded.pop(vid, None)
+                    commanded[r] = np.nan
                     failed.append(j)
             return failed

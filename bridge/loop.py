@@ -465,11 +465,11 @@ class Loop:
                 got = safety.read_surroundings(
                     act.vehicle, ids, frame.speed_of, speed_now, table.decel[slot],
                     loc.to_end[on], top, table.tau[slot],
-                    lambda r, within: self._signals_at_end(act, frame, [ids[i] for i in r.tolist()], loc, on[r], within),
+                    lambda r, within: self._signals_at_end(act, frame, loc, on[r], within),
                     min_gap=table.min_gap[slot], longest=float(table.length[frame.slot].max()),
                     free_ahead=self._free_ahead(act, frame, rows, loc, on, errors),
-                    commanded=act.commanded(ids), dawdle=table.sigma[slot] * table.accel[slot] * self.dt,
-                    minor_at_end=lambda r: self._minor_at_end(act, api, pick(ids, r), loc, on[r]), dt=self.dt,
+                    commanded=act.commanded_at(loc.row[on]), dawdle=table.sigma[slot] * table.accel[slot] * self.dt,
+                    minor_at_end=lambda r: self._minor_at_end(act, api, loc, on[r]), dt=self.dt,
                 )  # fmt: skip
                 env.leader_gap[on], env.leader_speed[on] = got.leader_gap, got.leader_speed
                 env.stop_dist[on], env.sumo_speed[on], env.held[on] = got.stop_dist, got.sumo_speed, got.held
@@ -587,7 +587,7 @@ class Loop:
             env = survey.env.subset(pos[sel])
             within = np.full(len(ids), np.inf)  # (every light on the lane's end is wanted)
             safety.let_go(act.vehicle, ids, env, speed,
-                          lambda r: self._signals_at_end(act, frame, pick(ids, r), loc, sel[r], within[r]))  # fmt: skip
+                          lambda r: self._signals_at_end(act, frame, loc, sel[r], within[r]))  # fmt: skip
             allowed = safety.allowed_speed(loc.speed_limit[sel], loc.next_speed_limit[sel], loc.to_end[sel],
                                            table.decel[slot], table.speed_factor[slot])  # fmt: skip
             speed, cause = safety.guard_speed(
@@ -620,7 +620,7 @@ class Loop:
         advance = np.maximum(np.einsum("ij,ij->i", target - xy, heading), 0.0) / self.dt
         along_sel = along[sel]
         rows = np.flatnonzero(along_sel)
-        failed = act.advance_all(pick(ids, rows), advance[along_sel], errors)
+        failed = act.advance_all(pick(ids, rows), advance[along_sel], errors, loc.row[sel[rows]])
         failed = rows[failed].tolist()
         xy_moves = np.flatnonzero(~along_sel)  # [n_xy] the moves written with moveToXY
         front = centre_to_front(target[xy_moves], yaw[xy_moves], table.length[slot[xy_moves]]).tolist()  # [n_xy, 2]
@@ -649,8 +649,7 @@ class Loop:
         st.moves["xy"] += int((moved & ~along[sel]).sum())
         return moved_ids, target[moved]
 
-    def _signals_at_end(self, act: Actuator, frame, ids: list[str], loc, sel: np.ndarray,
-                        within: np.ndarray) -> list[str]:  # fmt: skip
+    def _signals_at_end(self, act: Actuator, frame, loc, sel: np.ndarray, within: np.ndarray) -> list[str]:
         """State character of the signal link at the end of each vehicle's lane towards its next route
         edge. Where the lane has no signal at its end, or the vehicle is on a junction, the next stop
         line on its route lies at least the rest of this lane plus the next edge's shortest lane ahead
@@ -659,7 +658,7 @@ class Loop:
         for vehicles on a junction, their next light 179 m or more ahead). "" where none of this is
         known: SUMO is asked."""
         link_char, signalled, chars = self.signals.link_char, self.signals.signalled_lanes, frame.signal_chars
-        lanes, next_edges = act.lane_ids(loc.lane_row[sel]), act.next_edges(ids)  # ("": off lane, route's end)
+        lanes, next_edges = act.lane_ids(loc.lane_row[sel]), act.next_edges_at(loc.row[sel])  # ("": off lane, route's end)
         out = []
         for lane, nxt, end, reach in zip(lanes, next_edges, loc.to_end[sel].tolist(), within.tolist()):
             state = ""
@@ -672,13 +671,13 @@ class Loop:
             out.append(state)
         return out
 
-    def _minor_at_end(self, act: Actuator, api, ids: list[str], loc, sel: np.ndarray) -> np.ndarray:
+    def _minor_at_end(self, act: Actuator, api, loc, sel: np.ndarray) -> np.ndarray:
         """Whether the link at the end of each vehicle's lane towards its route's next edge is a minor one
         [k] (`safety.read_surroundings`' minor_at_end, for lanes whose light is not known from the frame):
         on an unsignalised lane, where the link has no priority (read once per lane and next edge,
         `lane.getLinks`); False on a signalised lane without a link to that edge."""
         signalled, minor, out = self.signals.signalled_lanes, self._minor_links, []
-        for lane, nxt in zip(act.lane_ids(loc.lane_row[sel]), act.next_edges(ids)):
+        for lane, nxt in zip(act.lane_ids(loc.lane_row[sel]), act.next_edges_at(loc.row[sel])):
             if not lane or not nxt or lane.startswith(":") or lane in signalled:
                 out.append(False)
                 continue
@@ -695,7 +694,7 @@ class Loop:
         for, with no calls); OWN_SIGNAL_UNKNOWN for the others (SUMO's, or gone)."""
         out = np.full(frame.num_vehicles, OWN_SIGNAL_UNKNOWN, dtype=np.int64)
         here, vids, rows = survey.present()
-        out[rows] = self.signals.own_rows(act.lane_ids(survey.loc.lane_row[here]), act.next_edges(vids))
+        out[rows] = self.signals.own_rows(act.lane_ids(survey.loc.lane_row[here]), act.next_edges_at(survey.loc.row[here]))
         return out
 
     def _route_points(self, act: Actuator, frame, survey: _Survey) -> tuple[np.ndarray, np.ndarray]:
@@ -704,7 +703,7 @@ class Loop:
         `route.route_points` asks SUMO for, with no calls); no points for the others (SUMO's, or gone)."""
         loc = survey.loc
         here, vids, rows = survey.present()
-        got = self.routes.points(vids, act.lane_ids(loc.lane_row[here]), loc.pos[here], act.routes_of(vids),
+        got = self.routes.points(vids, act.lane_ids(loc.lane_row[here]), loc.pos[here], act.routes_at(loc.row[here]),
                                  loc.route_index[here])  # fmt: skip
         if len(rows) == frame.num_vehicles:  # every vehicle (rows are in order): the points as they are
             return got
