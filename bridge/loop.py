@@ -306,7 +306,9 @@ class Loop:
         plan_row = np.zeros(0, dtype=np.int64)  # [A] this step's row of each vehicle in `plan` (-1: none)
         plan_step = 0
         last_ids: list[str] = []  # the vehicles moved at the last step ...
-        last_xy = np.zeros((0, 2))  # ... and the box centres they were moved to [n, 2] (net)
+        last_xy = np.zeros((0, 2))  # ... the box centres they were moved to [n, 2] (net) ...
+        last_slots = np.zeros(0, dtype=np.int64)  # ... and their rows [n] of the vehicle table then
+        last_admitted = last_slots  # [n] those rows' admission numbers then (`VehicleTable.rows_now`)
         teleported: dict[str, int] = {}  # vehicle id -> step until which it is SUMO's (just teleported)
         show = sys.stderr.isatty() if cfg.progress is None else cfg.progress
         bar = tqdm(total=n_steps, disable=not show, unit="step", desc=self.scenario.config.stem)
@@ -344,7 +346,7 @@ class Loop:
                 self._hand_back_rows(act, taken, frame, np.flatnonzero(back), "teleported")
             # moves SUMO placed far from their target (silent snapping) are hand-backs
             if last_ids:
-                rows = frame.rows_of(last_ids)
+                rows = table.rows_now(frame.slot, last_slots, last_admitted)
                 if teleported:  # not judged: SUMO's for now
                     rows[[j for j, v in enumerate(last_ids) if v in teleported]] = -1
                 here = rows >= 0
@@ -404,10 +406,11 @@ class Loop:
                 plan_step = k
 
             # ---- write back ----
-            last_ids, last_xy = [], last_xy[:0]
+            last_ids, last_xy, last_slots = [], last_xy[:0], last_slots[:0]
             if plan is not None and len(plan.rows):
-                last_ids, last_xy = self._write(act, frame, plan, plan_row, k - plan_step, learned_now, taken, finished,
-                                                survey)  # fmt: skip
+                last_ids, last_xy, last_slots = self._write(act, frame, plan, plan_row, k - plan_step, learned_now,
+                                                            taken, finished, survey)  # fmt: skip
+            last_admitted = table.admitted[last_slots]
             laps.lap("write")
 
             # ---- SUMO step and events ----
@@ -500,11 +503,12 @@ class Loop:
         return safety.free_ahead(lane, pos, self.table.length[frame.slot])[rows[on]]
 
     def _write(self, act, frame, plan, plan_row, age, learned_now, taken, finished,
-               survey: _Survey) -> tuple[list[str], np.ndarray]:  # fmt: skip
+               survey: _Survey) -> tuple[list[str], np.ndarray, np.ndarray]:  # fmt: skip
         """Move every learned vehicle to the next pose of its plan (its advance along the heading from the plan's
         mean acceleration over `track_s`, its sideways step as planned; guarded unless --no-safety); returns the
-        ids of the vehicles moved and their targets [n, 2] (box centre, net coordinates)."""
-        nothing = ([], np.zeros((0, 2)))
+        ids of the vehicles moved, their targets [n, 2] (box centre, net coordinates) and their rows [n] of
+        the vehicle table."""
+        nothing = ([], np.zeros((0, 2)), np.zeros(0, dtype=np.int64))
         st, table, ev, t_s = self.stats, self.table, self.events, frame.time_s
         if age >= plan.xy.shape[1]:
             rows = np.flatnonzero(learned_now & (plan_row >= 0))
@@ -541,11 +545,12 @@ class Loop:
         xy = frame.xy[fr]  # [n, 2] box centre now
         d = target - xy  # [n, 2]
         yaw = frame.yaw[fr]  # [n] current heading
-        lateral = -np.sin(yaw) * d[:, 0] + np.cos(yaw) * d[:, 1]  # [n] m, left positive
+        heading = safety.unit_heading(yaw)  # [n, 2] its unit vectors
+        lateral = -heading[:, 1] * d[:, 0] + heading[:, 0] * d[:, 1]  # [n] m, left positive
         # the plan LOOKAHEAD_STEPS ahead decides whether the vehicle is leaving its lane's centre line
         # (a lane change in progress is placed step by step; a single step's drift is too small to see)
         ahead = to_net(plan.xy[pr, min(age + LOOKAHEAD_STEPS, plan.xy.shape[1] - 1)], self.map.origin) - xy
-        lateral_ahead = -np.sin(yaw) * ahead[:, 0] + np.cos(yaw) * ahead[:, 1]  # [n] m, left positive
+        lateral_ahead = -heading[:, 1] * ahead[:, 0] + heading[:, 0] * ahead[:, 1]  # [n] m, left positive
         lanes = act.plan_lanes(loc, lateral, lateral_ahead, frame.speed[fr])
         for j in np.flatnonzero(lanes.release & loc.present):
             act.release(vids[j])
@@ -568,10 +573,9 @@ class Loop:
         sel = np.flatnonzero(keep)
         if not len(sel):
             return nothing
-        fr, pr, target, yaw, xy = fr[sel], pr[sel], target[sel], yaw[sel], xy[sel]
+        fr, pr, target, yaw, xy, heading = fr[sel], pr[sel], target[sel], yaw[sel], xy[sel], heading[sel]
         ids = pick(vids, sel)
         speed = plan.speed[pr, age].astype(np.float64)  # [n]
-        heading = np.stack([np.cos(yaw), np.sin(yaw)], -1)  # [n, 2] unit vectors of the current headings
         track = min(round(self.cfg.track_s / self.dt), plan.xy.shape[1] - age)  # plan steps ahead followed
         if track > 1:  # the step's advance along the heading from the plan's mean acceleration (its lateral stays)
             ahead = np.einsum("ij,ij->i", to_net(plan.xy[pr, age + track - 1], self.map.origin) - xy, heading)  # [n] m
@@ -595,7 +599,7 @@ class Loop:
                 emergency_decel=table.emergency_decel[slot], max_speed=np.minimum(table.max_speed[slot], allowed),
                 tau=table.tau[slot],
             )  # fmt: skip
-            target, backwards = safety.clamp_advance(xy, target, speed, self.dt, yaw)
+            target, backwards = safety.clamp_advance(xy, target, speed, self.dt, yaw, heading)
             ev.add("intervention", "reverse", t_s, _where(ids, backwards), frame.xy[fr[backwards]])
             for code in np.unique(cause[cause != safety.OK]):
                 hit = cause == code
@@ -610,7 +614,7 @@ class Loop:
             target, held, off = safety.keep_clear_placed(
                 xy, target, yaw, size[slot], frame.xy[others], frame.yaw[others], size[frame.slot[others]],
                 placed, shift, -loc.lat[sel],
-                hint_lane[sel] != cur_lane[sel],
+                hint_lane[sel] != cur_lane[sel], heading=heading,
             )  # fmt: skip
             hint_lane[sel[off]] = cur_lane[sel[off]]
             ev.add("intervention", "lane_change_blocked", t_s, _where(ids, off), frame.xy[fr[off]])
@@ -647,7 +651,7 @@ class Loop:
         st.learned_vehicle_steps += int(moved.sum())
         st.moves["along"] += int((moved & along[sel]).sum())
         st.moves["xy"] += int((moved & ~along[sel]).sum())
-        return moved_ids, target[moved]
+        return moved_ids, target[moved], slot[moved]
 
     def _signals_at_end(self, act: Actuator, frame, loc, sel: np.ndarray, within: np.ndarray) -> list[str]:
         """State character of the signal link at the end of each vehicle's lane towards its next route

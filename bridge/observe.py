@@ -188,6 +188,8 @@ class VehicleTable:
         hist: [C, 2 T_h, 4] f32, (x, y, yaw, speed), scene frame, ring over the time axis with every
             step in two columns (c and c + T_h): the last T_h steps are always one contiguous window.
         hist_valid: [C, 2 T_h] bool, the same layout.
+        admitted: [C] i64, the admission number of each row's vehicle (1, 2, ... in the order admitted):
+            tells a row's vehicle from the one that had the row before.
     """
 
     def __init__(self, t_history: int, origin: np.ndarray, capacity: int = 256):
@@ -196,6 +198,7 @@ class VehicleTable:
         self.slot_of: dict[str, int] = {}
         self._free: list[int] = []
         self.head = -1  # ring column of the current step
+        self._admissions = 0
         self._alloc(capacity)
 
     def _alloc(self, capacity: int) -> None:
@@ -219,6 +222,7 @@ class VehicleTable:
             setattr(self, name, grow(get(name), c, np.float64, 0.0))
         self.hist = grow(get("hist"), (c, 2 * t, 4), np.float32, 0.0)
         self.hist_valid = grow(get("hist_valid"), (c, 2 * t), bool, False)
+        self.admitted = grow(get("admitted"), c, np.int64, 0)
         self._free.extend(range(capacity - 1, n_old - 1, -1))
 
     @property
@@ -232,6 +236,8 @@ class VehicleTable:
         s = self._free.pop()
         v = api.vehicle
         self.slot_of[vid] = s
+        self._admissions += 1
+        self.admitted[s] = self._admissions
         self.length[s] = v.getLength(vid)
         self.width[s] = v.getWidth(vid)
         self.size[s] = self.length[s], self.width[s]
@@ -264,6 +270,13 @@ class VehicleTable:
         self.hist_valid[slot, h] = True
         self.hist[:, h + self.t_history] = self.hist[:, h]  # (the step's second copy)
         self.hist_valid[:, h + self.t_history] = self.hist_valid[:, h]
+
+    def rows_now(self, frame_slot: np.ndarray, slots: np.ndarray, admitted: np.ndarray) -> np.ndarray:
+        """Rows [n] in the frame whose vehicles have rows `frame_slot` [A] of the vehicles that had rows `slots`
+        [n] when their admission numbers were `admitted` [n] (-1: gone since; without an id lookup)."""
+        row_of = np.full(self.capacity, -1, dtype=np.int64)
+        row_of[frame_slot] = np.arange(len(frame_slot))
+        return np.where(self.admitted[slots] == admitted, row_of[slots], -1)
 
     def previous_speed(self, slot: np.ndarray) -> np.ndarray:
         """Speed [A] f32 (m/s) of `slot` [A] at the step before the current one (NaN where not seen then)."""

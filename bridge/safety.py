@@ -364,14 +364,16 @@ def guard_speed(
 
 
 def clamp_advance(
-    xy_now: np.ndarray, xy_plan: np.ndarray, speed: np.ndarray, dt: float, yaw_now: np.ndarray
+    xy_now: np.ndarray, xy_plan: np.ndarray, speed: np.ndarray, dt: float, yaw_now: np.ndarray,
+    heading: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Shorten each planned displacement [n, 2] to at most speed * dt, keeping its direction, and
     drop any backward component along the current heading yaw_now [n] (road vehicles do not reverse;
     SUMO would place a target behind the vehicle behind it on its route). Returns the targets [n, 2]
-    and whether a backward component beyond REVERSE_TOLERANCE_M was dropped [n]."""
+    and whether a backward component beyond REVERSE_TOLERANCE_M was dropped [n]. `heading` [n, 2]:
+    the unit vectors of `yaw_now`, where the caller has them (`unit_heading`)."""
     d = xy_plan - xy_now  # [n, 2]
-    heading = np.stack([np.cos(yaw_now), np.sin(yaw_now)], -1)  # [n, 2]
+    heading = unit_heading(yaw_now) if heading is None else heading  # [n, 2]
     along = (d * heading).sum(1)  # [n] m
     back = along < 0.0
     d[back] -= along[back, None] * heading[back]
@@ -395,7 +397,13 @@ def sumo_lane_shift(along: np.ndarray, hint_lane: np.ndarray, lane: np.ndarray, 
     return placed, np.where(along, 0.0, (hint_lane - lane) * width - lat)
 
 
-def placed_by_sumo(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, lane_shift: np.ndarray) -> np.ndarray:
+def unit_heading(yaw: np.ndarray) -> np.ndarray:
+    """Unit vectors [n, 2] of the headings `yaw` [n] (rad, counter-clockwise from +x)."""
+    return np.stack([np.cos(yaw), np.sin(yaw)], -1)
+
+
+def placed_by_sumo(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, lane_shift: np.ndarray,
+                   heading: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
     """Where SUMO puts a box [n, 2] that `moveToXY` sends to `target` with a lane hint: SUMO's lane model
     (no sublane) sets the vehicle on the hint lane's centre line, so the box lands `lane_shift` [n] m
     left of its position now (the hint lane's centre; a lane width for a whole change, however little
@@ -404,30 +412,33 @@ def placed_by_sumo(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, lane
 
     Measured: the boxes checked at the plan's partly shifted point came clear, while SUMO placed the
     changing vehicle a lane width over, into its new neighbour (the three SUMO collisions of the
-    one-hour grid soak)."""
-    heading = np.stack([np.cos(yaw), np.sin(yaw)], -1)  # [n, 2]
-    left = np.stack([-np.sin(yaw), np.cos(yaw)], -1)  # [n, 2]
+    one-hour grid soak). `heading` [n, 2]: `unit_heading(yaw)`, where the caller has it."""
+    heading = unit_heading(yaw) if heading is None else heading  # [n, 2]
+    left = np.stack([-heading[:, 1], heading[:, 0]], -1)  # [n, 2]
     lon = ((target - xy_now) * heading).sum(1)  # [n] m
     return xy_now + lon[:, None] * heading + lane_shift[:, None] * left
 
 
 def keep_clear_placed(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, size: np.ndarray,
                       xy_rest: np.ndarray, yaw_rest: np.ndarray, size_rest: np.ndarray, placed: np.ndarray,
-                      lane_shift: np.ndarray, own_shift: np.ndarray,
-                      changing: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+                      lane_shift: np.ndarray, own_shift: np.ndarray, changing: np.ndarray,
+                      heading: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """`keep_clear` for moves checked where SUMO will put them: the moves `placed` [n] (bool) land
     `lane_shift` [n] m left of where they are now (`placed_by_sumo`), the others at their target. SUMO
     makes a lane change (`changing` [n]) whole or not at all, so a shortened one would still jump the
     full width: a change that conflicts is called off and every move checked again, the called-off
     ones on their own lane (`own_shift` [n] m). Returns the targets [n, 2], which moves were shortened
-    [n] and which lane changes were called off [n].
+    [n] and which lane changes were called off [n]. `heading` [n, 2]: `unit_heading(yaw)`, where the
+    caller has it.
 
     Both checks share one `BoxPairs`, found for the longer of each vehicle's two possible moves (measured
     at 500 vehicles replanning every 5 steps: the re-check ran on 65 % of the steps, and searched the
     same boxes again)."""
 
+    heading = unit_heading(yaw) if heading is None else heading
+
     def at(shift: np.ndarray) -> np.ndarray:  # [n, 2] where each box lands
-        return np.where(placed[:, None], placed_by_sumo(xy_now, target, yaw, shift), target)
+        return np.where(placed[:, None], placed_by_sumo(xy_now, target, yaw, shift, heading), target)
 
     first = at(lane_shift)
     move = np.linalg.norm(first - xy_now, axis=1)  # [n] m
