@@ -314,7 +314,8 @@ class Actuator:
         lanes = list(map(self._row_info.__getitem__, rows.tolist()))
         nl = self._next_lanes[vr]
         nl[~present] = 0
-        return Located.of(present, lanes, rows, columns, pos, lat, ri, self._route_len[vr], nl, self._next_limit[vr], vr)
+        return Located.of(present, lanes, rows, columns, pos, lat, ri, self._route_len[vr], nl, self._next_limit[vr],
+                          vr)  # fmt: skip
 
     def _route_indices(self, vids: list[str], vr: np.ndarray, rows: np.ndarray, edge: np.ndarray) -> np.ndarray:
         """Route index [n] of each vehicle (all present; rows `vr` [n] of the per-vehicle state), on the lanes

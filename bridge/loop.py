@@ -662,7 +662,8 @@ class Loop:
         for vehicles on a junction, their next light 179 m or more ahead). "" where none of this is
         known: SUMO is asked."""
         link_char, signalled, chars = self.signals.link_char, self.signals.signalled_lanes, frame.signal_chars
-        lanes, next_edges = act.lane_ids(loc.lane_row[sel]), act.next_edges_at(loc.row[sel])  # ("": off lane, route's end)
+        # ("": off lane, or the route's end)
+        lanes, next_edges = act.lane_ids(loc.lane_row[sel]), act.next_edges_at(loc.row[sel])
         out = []
         for lane, nxt, end, reach in zip(lanes, next_edges, loc.to_end[sel].tolist(), within.tolist()):
             state = ""
@@ -698,7 +699,8 @@ class Loop:
         for, with no calls); OWN_SIGNAL_UNKNOWN for the others (SUMO's, or gone)."""
         out = np.full(frame.num_vehicles, OWN_SIGNAL_UNKNOWN, dtype=np.int64)
         here, vids, rows = survey.present()
-        out[rows] = self.signals.own_rows(act.lane_ids(survey.loc.lane_row[here]), act.next_edges_at(survey.loc.row[here]))
+        loc = survey.loc
+        out[rows] = self.signals.own_rows(act.lane_ids(loc.lane_row[here]), act.next_edges_at(loc.row[here]))
         return out
 
     def _route_points(self, act: Actuator, frame, survey: _Survey) -> tuple[np.ndarray, np.ndarray]:

@@ -272,8 +272,9 @@ class VehicleTable:
         self.hist_valid[:, h + self.t_history] = self.hist_valid[:, h]
 
     def rows_now(self, frame_slot: np.ndarray, slots: np.ndarray, admitted: np.ndarray) -> np.ndarray:
-        """Rows [n] in the frame whose vehicles have rows `frame_slot` [A] of the vehicles that had rows `slots`
-        [n] when their admission numbers were `admitted` [n] (-1: gone since; without an id lookup)."""
+        """Each vehicle's row [n] in the current frame (whose vehicles sit in rows `frame_slot` [A] of this
+        table), for the vehicles that sat in rows `slots` [n] with admission numbers `admitted` [n] (-1:
+        gone since). No id lookup."""
         row_of = np.full(self.capacity, -1, dtype=np.int64)
         row_of[frame_slot] = np.arange(len(frame_slot))
         return np.where(self.admitted[slots] == admitted, row_of[slots], -1)

@@ -82,7 +82,8 @@ class RouteAhead:
         """The links of `lane` onto `edge`: (to lane, via lane), in SUMO's order (kept per lane and edge)."""
         got = self._links_onto.get((lane, edge))
         if got is None:
-            got = self._links_onto[lane, edge] = tuple(k for k in self._links_of(lane) if k[0].rpartition("_")[0] == edge)
+            got = tuple(k for k in self._links_of(lane) if k[0].rpartition("_")[0] == edge)
+            self._links_onto[lane, edge] = got
         return got
 
     def _towards(self, lane: str, edge: str) -> str:
@@ -131,7 +132,8 @@ class RouteAhead:
             cur = nxt
         return seq
 
-    def _path(self, lane: str, pos_m: float, route: Sequence[str], route_index: int) -> tuple[np.ndarray, float, float, dict]:
+    def _path(self, lane: str, pos_m: float, route: Sequence[str],
+              route_index: int) -> tuple[np.ndarray, float, float, dict]:  # fmt: skip
         """Samples [_KEPT, 2] (scene frame) of the route from a vehicle's place on `lane` (`pos_m`
         along it, SUMO's length), the m of them that are on the route, that place (geometric m), and
         where each lane of the path starts along it: (lane id, route index) -> geometric m."""
