@@ -1,9 +1,13 @@
+from pathlib import Path
+
 import numpy as np
 
 from bridge.actuate import Actuator
 from bridge.loop import Loop
 from bridge.scenario import load_scenario
 from bridge.session import SessionOptions, SumoSession
+
+NETWORKS = Path(__file__).resolve().parents[2] / "networks"
 
 
 class _Counting:
@@ -72,3 +76,41 @@ def test_route_indices_are_asked_of_sumo_only_when_a_vehicles_edge_changes_and_a
             located += len(ids)
         assert located > 2000
         assert len(asked.sent) < 0.1 * located
+
+
+def test_the_per_vehicle_rows_follow_the_vehicles_taken_and_a_reused_row_starts_clean():
+    """Over 900 steps of the roundabout, each new vehicle taken and commanded, the longest-held handed back
+    every 10 steps (it drives on as SUMO's and leaves) and each one gone forgotten: the actuator's
+    per-vehicle rows never outnumber twice the most vehicles taken at once (they are reused, not grown
+    with the run), and a vehicle that gets the row of one handed back keeps none of its state (no
+    command, its own route, its own route index)."""
+    scenario = load_scenario(NETWORKS / "roundabout" / "roundabout.sumocfg")
+    with SumoSession(SessionOptions(config=scenario.config, out_dir=None)) as sim:
+        api = sim.api
+        act = Actuator(api)
+        errors, taken, seen, most, reused = Loop._traci_errors(), [], set(), 0, 0
+        freed: set[int] = set()
+        for k in range(900):
+            sim.step()
+            ids = set(api.vehicle.getIDList())
+            for vid in [v for v in taken if v not in ids]:
+                taken.remove(vid)
+                act.forget(vid)
+            if k % 10 == 0 and taken:
+                freed.add(act._row_of[taken[0]])
+                act.release(taken.pop(0))
+            for vid in sorted(ids - seen):
+                act.take(vid)
+                taken.append(vid)
+                row = act._row_of[vid]
+                if row in freed:  # a row that held another vehicle
+                    freed.discard(row)
+                    reused += 1
+                    assert np.isnan(act.commanded([vid])[0]), vid
+                    assert act.routes_at(np.array([row])) == [tuple(api.vehicle.getRoute(vid))]
+            seen |= ids
+            most = max(most, len(taken))
+            loc = act.locate(taken, errors)
+            assert loc.route_index.tolist() == [api.vehicle.getRouteIndex(v) for v in taken]
+            assert act.advance_all(taken, np.full(len(taken), 5.0), errors) == []
+        assert reused >= 10 and len(act._route_len) <= 2 * most + 1, (reused, len(act._route_len), most)
