@@ -709,8 +709,9 @@ class Loop:
         `route.route_points` asks SUMO for, with no calls); no points for the others (SUMO's, or gone)."""
         loc = survey.loc
         here, vids, rows = survey.present()
-        got = self.routes.points(vids, act.lane_ids(loc.lane_row[here]), loc.pos[here], act.routes_at(loc.row[here]),
-                                 loc.route_index[here])  # fmt: skip
+        rows_here = loc.lane_row[here]
+        got = self.routes.points(vids, act.lane_ids(rows_here), loc.pos[here], act.routes_at(loc.row[here]),
+                                 loc.route_index[here], lane_keys=rows_here)  # fmt: skip
         if len(rows) == frame.num_vehicles:  # every vehicle (rows are in order): the points as they are
             return got
         xy = np.zeros((frame.num_vehicles, NUM_ROUTE_POINTS, 2), dtype=np.float32)

@@ -25,14 +25,21 @@ PATH_SAMPLES = 512  # samples kept per vehicle (a path reaches this many SAMPLE_
 _AHEAD = np.asarray(ROUTE_AHEAD_M, dtype=np.float64)  # [R] m
 _REACH_M = float(_AHEAD[-1])
 _AHEAD_SAMPLES = np.round(_AHEAD / SAMPLE_M).astype(np.int64)  # [R] (ROUTE_AHEAD_M are whole samples apart: tested)
-_KEPT = PATH_SAMPLES + 1  # samples kept per path: one beyond, which the last point's interpolation reads
+_KEPT = PATH_SAMPLES + 1  # samples made per path: one beyond, which the last point's interpolation reads
+# A path is kept while the vehicle is at most _STEPS - 2 samples past its first one (after that, its furthest
+# point would need samples beyond the path): each point of ROUTE_AHEAD_M is kept at each of those places
+_STEPS = PATH_SAMPLES - int(_AHEAD_SAMPLES[-1]) + 1
+_AT = np.arange(_STEPS)[:, None] + _AHEAD_SAMPLES  # [_STEPS, R] the sample of point r, k samples along the path
 
 
 class RouteAhead:
     """Route points of vehicles, in the scene frame (network coordinates minus `origin`).
 
-    Per vehicle it keeps one path ([_KEPT, 2] samples) in a slot; slots of vehicles not asked
-    for in a call are freed, so memory follows the vehicles present, not the length of the run.
+    Per vehicle it keeps one path in a slot: the route points at each whole sample along it ([_STEPS, R, 2],
+    point-major, so that a query reads two rows of R points per vehicle, not 2 R scattered samples: after
+    the model's inference evicts the caches, the scattered reads cost ~0.6 ms a step at 500 vehicles).
+    Slots of vehicles not asked for in a call are freed, so memory follows the vehicles present, not the
+    length of the run.
     """
 
     def __init__(self, api, origin: np.ndarray):
@@ -45,6 +52,7 @@ class RouteAhead:
         self._toward: dict[tuple[str, str], str] = {}  # (lane, edge) -> `_towards`
         self._lane_id: dict[str, int] = {"": 0}  # lane -> id (0: off any lane), in the order met
         self._scale_of = np.zeros(1)  # [lane ids] geometric length / SUMO's length of each lane (0: "")
+        self._id_of_key = np.full(0, -1, dtype=np.int64)  # [keys] lane id of each `lane_keys` value (-1: not yet)
         self._slot: dict[str, int] = {}  # vehicle -> slot
         self._spare: list[int] = []  # freed slots
         self._used = 0  # slots handed out so far (the rest of the arrays is spare capacity)
@@ -53,7 +61,7 @@ class RouteAhead:
         self._slot_lane = np.zeros(0, dtype=np.int64)  # [C]
         self._ri = np.zeros(0, dtype=np.int64)  # [C]
         self._route: list[Sequence[str] | None] = []
-        self._xy = np.zeros((0, _KEPT, 2), dtype=np.float32)  # [C, _KEPT, 2] scene frame
+        self._xy = np.zeros((0, _STEPS, len(_AHEAD), 2), dtype=np.float32)  # [C, _STEPS, R, 2] scene frame
         self._reach = np.zeros(0)  # [C] m of valid path from its first sample
         self._start = np.zeros(0)  # [C] m, geometric position on the lane of the first sample
         self._base = np.zeros(0)  # [C] m, where the lane the vehicle was last seen on begins on its path
@@ -134,9 +142,9 @@ class RouteAhead:
 
     def _path(self, lane: str, pos_m: float, route: Sequence[str],
               route_index: int) -> tuple[np.ndarray, float, float, dict]:  # fmt: skip
-        """Samples [_KEPT, 2] (scene frame) of the route from a vehicle's place on `lane` (`pos_m`
-        along it, SUMO's length), the m of them that are on the route, that place (geometric m), and
-        where each lane of the path starts along it: (lane id, route index) -> geometric m."""
+        """The route points [_STEPS, R, 2] (scene frame) at each whole sample along the route from a vehicle's
+        place on `lane` (`pos_m` along it, SUMO's length), the m of the route from there, that place
+        (geometric m), and where each lane of the path starts along it: (lane id, route index) -> geometric m."""
         start = pos_m * self._scale_of[self._lane_id[lane]]
         lanes = self.lanes_ahead(lane, route, route_index, start + (PATH_SAMPLES - 1) * SAMPLE_M)
         pieces = [self._shape(x)[0] for x, _ in lanes]
@@ -156,15 +164,18 @@ class RouteAhead:
         start = min(start, float(cum[-1]))
         s = start + np.arange(_KEPT) * SAMPLE_M  # [_KEPT] m
         xy = np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], -1) - self.origin
-        return xy.astype(np.float32), float(cum[-1]) - start, start, begins
+        return xy.astype(np.float32)[_AT], float(cum[-1]) - start, start, begins
 
     # ---- per query ------------------------------------------------------------------------------
     def points(self, vids: Sequence[str], lanes: Sequence[str], pos: np.ndarray, routes: Sequence[Sequence[str]],
-               route_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+               route_index: np.ndarray,
+               lane_keys: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
         """`SceneTensors.agent_route` [n, R, 2] f32 and its validity [n, R] of the vehicles `vids` [n] on
         `lanes` [n] ("": off any lane, no points) at `pos` [n] m (SUMO's lane position, front bumper) on
         `routes` [n] at `route_index` [n]. A vehicle's path is made again only where its lane, route
-        index or route changed, or it drove so far along it that the samples run short."""
+        index or route changed, or it drove so far along it that the samples run short. `lane_keys` [n]
+        (optional): a number >= 0 per lane, the same for a lane in every call (`Located.lane_row`), which
+        finds the lanes without a lookup by id (measured at 500 vehicles in the loop: ~0.1 ms a step)."""
         n = len(vids)
         slots = np.fromiter(map(self._slot.get, vids, itertools.repeat(-1)), np.int64, n)  # [n]
         new = np.flatnonzero(slots < 0).tolist()
@@ -172,10 +183,22 @@ class RouteAhead:
             self._free(vids)
         for j in new:
             slots[j] = self._slot[vids[j]] = self._new_slot()
-        lane = np.fromiter(map(self._lane_id.get, lanes, itertools.repeat(-1)), np.int64, n)  # [n] ids
-        for j in np.flatnonzero(lane < 0).tolist():  # a lane met for the first time
-            self._shape(lanes[j])
-            lane[j] = self._lane_id[lanes[j]]
+        if lane_keys is None:
+            lane = np.fromiter(map(self._lane_id.get, lanes, itertools.repeat(-1)), np.int64, n)  # [n] ids
+        else:
+            if n and lane_keys.max() >= len(self._id_of_key):
+                grow = np.full(max(2 * len(self._id_of_key), int(lane_keys.max()) + 1), -1, dtype=np.int64)
+                grow[: len(self._id_of_key)] = self._id_of_key
+                self._id_of_key = grow
+            lane = self._id_of_key[lane_keys]  # [n] ids
+        for j in np.flatnonzero(lane < 0).tolist():  # a lane (or its key) met for the first time
+            got = self._lane_id.get(lanes[j])
+            if got is None:
+                self._shape(lanes[j])
+                got = self._lane_id[lanes[j]]
+            lane[j] = got
+            if lane_keys is not None:
+                self._id_of_key[lane_keys[j]] = got
         geo = np.asarray(pos, dtype=np.float64) * self._scale_of[lane]  # [n] m, geometric position on the lane
         sl = slots.tolist()
         same = (self._slot_lane[slots] == lane) & (self._ri[slots] == route_index)  # [n] where last seen
@@ -211,13 +234,12 @@ class RouteAhead:
         q = s / SAMPLE_M  # [n] samples
         first = q.astype(np.int64)  # [n]
         f = (q - first).astype(np.float32)[:, None, None]  # [n, 1, 1]
-        # (a path keeps one sample more than PATH_SAMPLES: the one after the last a point can fall on)
-        at = (slots * _KEPT + first)[:, None] + _AHEAD_SAMPLES  # [n, R] rows of flat
-        np.minimum(at, (slots * _KEPT + _KEPT - 2)[:, None], out=at)  # (beyond the path: not valid)
-        # each sample's (x, y) read as one complex64: one gather and one multiply per point, not two
+        # (kept paths have first <= _STEPS - 2: see `redo`)
+        at = slots * _STEPS + first  # [n] rows of flat
+        # each point's (x, y) read as one complex64: one gather and one multiply per point, not two
         # (measured at 500 vehicles: 59 us against 110)
-        flat = self._xy.reshape(-1).view(np.complex64)  # [C * _KEPT]
-        a, b = np.take(flat, at), np.take(flat, at + 1)  # [n, R] x2
+        flat = self._xy.reshape(-1, len(_AHEAD) * 2).view(np.complex64)  # [C * _STEPS, R]
+        a, b = np.take(flat, at, axis=0), np.take(flat, at + 1, axis=0)  # [n, R] x2
         b -= a
         b *= f[..., 0]  # (a real factor: each part scaled alone)
         b += a  # a + (b - a) f
@@ -231,7 +253,7 @@ class RouteAhead:
         c = self._used
         if c == len(self._reach):  # full: double
             grow = max(64, c)
-            self._xy = np.concatenate([self._xy, np.zeros((grow, _KEPT, 2), np.float32)])
+            self._xy = np.concatenate([self._xy, np.zeros((grow, *self._xy.shape[1:]), np.float32)])
             self._reach = np.concatenate([self._reach, np.full(grow, -1.0)])
             self._start = np.concatenate([self._start, np.zeros(grow)])
             self._base = np.concatenate([self._base, np.zeros(grow)])

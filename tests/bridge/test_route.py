@@ -148,3 +148,27 @@ def test_a_vehicle_driving_on_along_its_path_keeps_it_until_it_leaves_it(grid_cf
     assert entries >= 3 * len(seen) and kept.made <= 1.5 * len(seen), (len(seen), entries, kept.made)
     assert np.array_equal(valid, valid0)
     np.testing.assert_allclose(xy, xy0, atol=0.36)  # (1 m samples cut a lane shape's corners: see above)
+
+
+def test_lanes_found_by_key_give_the_points_of_lanes_found_by_id():
+    """`points` given a number per lane (`lane_keys`, as the loop passes the actuator's lane rows) gives
+    the points it gives from the lane ids alone, step by step as lanes are first met."""
+    scenario = load_scenario(NETWORKS / "roundabout" / "roundabout.sumocfg")
+    key_of: dict[str, int] = {"": 0}
+    with SumoSession(SessionOptions(config=scenario.config, out_dir=None)) as sim:
+        api = sim.api
+        by_id, by_key = RouteAhead(api, np.zeros(2)), RouteAhead(api, np.zeros(2))
+        compared = 0
+        for _ in range(400):
+            sim.step()
+            ids = list(api.vehicle.getIDList())
+            lanes = [api.vehicle.getLaneID(v) for v in ids]
+            pos = np.array([api.vehicle.getLanePosition(v) for v in ids])
+            routes = [tuple(api.vehicle.getRoute(v)) for v in ids]
+            ri = np.array([api.vehicle.getRouteIndex(v) for v in ids], dtype=np.int64)
+            keys = np.array([key_of.setdefault(lane, len(key_of) * 7) for lane in lanes], dtype=np.int64)
+            xy0, valid0 = by_id.points(ids, lanes, pos, routes, ri)
+            xy1, valid1 = by_key.points(ids, lanes, pos, routes, ri, lane_keys=keys)
+            assert np.array_equal(valid0, valid1) and np.array_equal(xy0, xy1)
+            compared += int(valid0.sum())
+    assert compared > 10_000 and len(key_of) > 20
