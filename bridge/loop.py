@@ -56,6 +56,11 @@ RING_STEPS = 4096
 LOOKAHEAD_STEPS = round(AHEAD_S / STEP_S)  # plan steps ahead that show a lane change in progress
 
 
+def _grown(a: np.ndarray, n: int) -> np.ndarray:
+    """`a` [k] extended with zeros to [n]."""
+    return np.concatenate([a, np.zeros(n - len(a), dtype=a.dtype)])
+
+
 def _where(ids: list[str], mask: np.ndarray) -> list[str]:
     """The ids [n] where `mask` [n] is set."""
     return pick(ids, np.flatnonzero(mask)) if mask.any() else []
@@ -298,6 +303,8 @@ class Loop:
                        lateral=float(option("lateral-resolution")) > 0 or float(option("lanechange.duration")) > 0)
         active_collisions: set[tuple[str, str]] = set()  # pairs in contact at the last step
         chosen: dict[str, bool] = {}
+        chose = np.zeros(0, dtype=bool)  # [C] `chosen` of each vehicle table row's vehicle
+        self._learned_at = np.zeros(0, dtype=np.int64)  # [C] its admission number once it was moved (`_write`)
         taken: set[str] = set()  # under our control right now
         finished: set[str] = set()  # released at their route's end: SUMO's for good
         plan: Plan | None = None
@@ -332,10 +339,13 @@ class Loop:
                     chosen.pop(vid)
                     finished.discard(vid)
             table = obs.table
+            if len(chose) < table.capacity:  # (the table grew)
+                chose = _grown(chose, table.capacity)
+                self._learned_at = _grown(self._learned_at, table.capacity)
             if len(chosen) < len(ids):
                 for j in [j for j, vid in enumerate(ids) if vid not in chosen]:  # first seen
                     s = frame.slot[j]
-                    chosen[ids[j]] = self.selector.chooses(ids[j], table.vtype[s], table.vclass[s])
+                    chosen[ids[j]] = chose[s] = self.selector.chooses(ids[j], table.vtype[s], table.vclass[s])
                     st.seen.add(ids[j])
             # a vehicle SUMO has just teleported is SUMO's until its history is continuous again: the
             # jump in it is no motion the model knows (measured over an hour of a jammed grid: SUMO
@@ -363,7 +373,7 @@ class Loop:
             st.vehicle_m += float(speeds.sum()) * self.dt
 
             # ---- plan ----
-            learned_now = np.fromiter(map(chosen.__getitem__, ids), dtype=bool, count=len(ids))
+            learned_now = chose[frame.slot]  # [A]
             if finished or teleported:
                 learned_now &= np.fromiter((v not in finished and v not in teleported for v in ids), bool, len(ids))
             if self.tap is not None:
@@ -647,11 +657,15 @@ class Loop:
             ev.add("handback", "vanished", t_s, [ids[j] for j in vanished], frame.xy[fr[vanished]])
             ev.add("handback", "move_failed", t_s, [ids[j] for j in refused], frame.xy[fr[refused]])
         moved_ids = _where(ids, moved) if failed else ids
-        st.learned.update(moved_ids)
+        ms = slot[moved]  # [m] table rows of the vehicles moved
+        first = np.flatnonzero(self._learned_at[ms] != table.admitted[ms])  # moved for the first time
+        if len(first):
+            st.learned.update(pick(moved_ids, first))
+            self._learned_at[ms[first]] = table.admitted[ms[first]]
         st.learned_vehicle_steps += int(moved.sum())
         st.moves["along"] += int((moved & along[sel]).sum())
         st.moves["xy"] += int((moved & ~along[sel]).sum())
-        return moved_ids, target[moved], slot[moved]
+        return moved_ids, target[moved], ms
 
     def _signals_at_end(self, act: Actuator, frame, loc, sel: np.ndarray, within: np.ndarray) -> list[str]:
         """State character of the signal link at the end of each vehicle's lane towards its next route
