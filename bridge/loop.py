@@ -360,7 +360,7 @@ class Loop:
                 if teleported:  # not judged: SUMO's for now
                     rows[[j for j, v in enumerate(last_ids) if v in teleported]] = -1
                 here = rows >= 0
-                err = np.linalg.norm(frame.xy[rows[here]] - last_xy[here], axis=1)
+                err = safety.row_norms(frame.xy[rows[here]] - last_xy[here])
                 self._hand_back_rows(act, taken, frame, rows[here][err > cfg.snap_tolerance_m], "snapped")
             # emergency braking: deceleration at or beyond the vehicle type's emergency limit
             speeds = frame.speed
@@ -628,7 +628,7 @@ class Loop:
             )  # fmt: skip
             hint_lane[sel[off]] = cur_lane[sel[off]]
             ev.add("intervention", "lane_change_blocked", t_s, _where(ids, off), frame.xy[fr[off]])
-            speed = np.where(held, np.minimum(speed, np.linalg.norm(target - xy, axis=1) / self.dt), speed)
+            speed = np.where(held, np.minimum(speed, safety.row_norms(target - xy) / self.dt), speed)
             ev.add("intervention", "box_overlap", t_s, _where(ids, held), frame.xy[fr[held]])
         # a speed command advances the vehicle along its lane by the target's component along its heading
         advance = np.maximum(np.einsum("ij,ij->i", target - xy, heading), 0.0) / self.dt
