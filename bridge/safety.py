@@ -298,8 +298,10 @@ def free_ahead(lane: np.ndarray, pos: np.ndarray, length: np.ndarray) -> np.ndar
 
 def pick(seq: Sequence, rows: np.ndarray) -> list:
     """The items of `seq` at `rows` [k] (positions into `seq`), a new list: a plain copy where `rows` is
-    every position in order (with every vehicle learned, most of the loop's picks are)."""
-    if len(rows) == len(seq) and np.array_equal(rows, np.arange(len(seq))):
+    every position in order (with every vehicle learned, most of the loop's picks are; told by its ends
+    and its order: 2.5 us at 500 vehicles against 7.5 for `np.array_equal` with an `arange`)."""
+    n = len(seq)
+    if len(rows) == n and (n == 0 or (rows[0] == 0 and rows[-1] == n - 1 and (rows[1:] > rows[:-1]).all())):
         return list(seq)
     return list(map(seq.__getitem__, rows.tolist()))
 

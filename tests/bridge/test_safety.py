@@ -599,3 +599,14 @@ def test_box_pairs_found_for_longer_moves_give_every_move_the_same_answer():
     shared, shared_held = safety.keep_clear(xy[:n], target, pairs=pairs, **kw)
     np.testing.assert_array_equal(shared, own)
     np.testing.assert_array_equal(shared_held, own_held)
+
+
+def test_pick_gives_the_items_at_the_rows_asked_for_whatever_their_order():
+    """`pick` copies the list when the rows are every position in order, and otherwise gives the items
+    at the rows asked for: in another order, repeated, a few, or none."""
+    seq = ["a", "b", "c", "d"]
+    for rows, want in [([0, 1, 2, 3], seq), ([0, 2, 1, 3], ["a", "c", "b", "d"]), ([0, 0, 2, 3], ["a", "a", "c", "d"]),
+                       ([3, 2, 1, 0], ["d", "c", "b", "a"]), ([1, 3], ["b", "d"]), ([], [])]:  # fmt: skip
+        got = safety.pick(seq, np.asarray(rows, dtype=np.int64))
+        assert got == want and got is not seq, rows
+    assert safety.pick([], np.zeros(0, dtype=np.int64)) == []
