@@ -37,7 +37,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
-from model.metrics import centres_overlap, centres_separation, pair_axes, pair_extents
+from model.metrics import centres_overlap, centres_separation, pair_axes, pair_extents, pair_turns
 
 # cause codes of a guarded step
 OK, LEADER, SIGNAL, ACCEL, DECEL, SPEED, JUNCTION = 0, 1, 2, 3, 4, 5, 6
@@ -501,17 +501,20 @@ class BoxPairs:
         i, j = i[keep], j[keep]
         # the boxes only move, never turn: each pair's axes and extents hold for every try
         axes = pair_axes(yaw_all[i], yaw_all[j])  # [N, 4, 2]
-        grown = pair_extents(axes, grown_all[i], grown_all[j])  # [N, 4] m
+        turns = pair_turns(axes)  # (the same for both extents)
+        grown = pair_extents(axes, grown_all[i], grown_all[j], turns)  # [N, 4] m
         close = centres_overlap(xy0[j] - xy0[i], axes, grown)  # [N] too close already where they stand
         # a close pair is checked without the margin, but the two must part by CLOSE_PART_M a step until they
         # are CLOSE_KEEP_M apart: checked exactly, two cars creeping past each other on a junction touched by
         # up to 4 mm where SUMO placed them on their curved lanes (the bundled grid and highway, 3,000 steps:
         # 5 and 1 such onsets), and kept only at their gap, a pair at the highway's merge still touched (1 mm)
-        exact = pair_extents(axes, size_all[i], size_all[j])  # [N, 4] m
+        exact = pair_extents(axes, size_all[i], size_all[j], turns)  # [N, 4] m
         apart = centres_separation(xy0[j] - xy0[i], axes, exact)  # [N] m, how far apart they are now
-        keep_apart = np.clip(apart + CLOSE_PART_M, 0.0, CLOSE_KEEP_M)[:, None]
+        keep_apart = np.minimum(np.maximum(apart + CLOSE_PART_M, 0.0), CLOSE_KEEP_M)[:, None]  # (np.clip's values)
         extents = np.where(close[:, None], exact + keep_apart, grown)
-        moved = len(np.unique(np.concatenate([i, j[j < n]])))
+        in_pair = np.zeros(n, dtype=bool)
+        in_pair[i], in_pair[j[j < n]] = True, True
+        moved = int(in_pair.sum())
         return BoxPairs(n, i, j, axes, extents, moved)
 
 

@@ -43,6 +43,7 @@ __all__ = [
     "box_overlaps",
     "pair_axes",
     "pair_extents",
+    "pair_turns",
     "centres_overlap",
     "centres_separation",
     "collided_agents",
@@ -408,13 +409,19 @@ def pair_axes(yaw_i: np.ndarray, yaw_j: np.ndarray) -> np.ndarray:
     return axes
 
 
-def pair_extents(axes: np.ndarray, size_i: np.ndarray, size_j: np.ndarray) -> np.ndarray:
+def pair_turns(axes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """|cos| and |sin| [N] of the angle between the headings of each pair of boxes, from their
+    `pair_axes` [N, 4, 2] (what `pair_extents` needs of the axes)."""
+    return np.abs((axes[:, 0] * axes[:, 2]).sum(1)), np.abs((axes[:, 1] * axes[:, 2]).sum(1))
+
+
+def pair_extents(axes: np.ndarray, size_i: np.ndarray, size_j: np.ndarray,
+                 turns: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:  # fmt: skip
     """[N, 4] m: half the extent of box i plus half that of box j (size [N, 2] (length, width) m) along
     each of their `pair_axes` [N, 4, 2]. It depends on the boxes' headings and sizes only, so it holds
-    wherever their centres move without turning."""
+    wherever their centres move without turning. `turns`: `pair_turns(axes)`, where the caller has them."""
     hi, hj = 0.5 * size_i, 0.5 * size_j  # [N, 2]
-    cos_d = np.abs((axes[:, 0] * axes[:, 2]).sum(1))  # [N] |cos| of the angle between the headings
-    sin_d = np.abs((axes[:, 1] * axes[:, 2]).sum(1))  # [N] |sin|
+    cos_d, sin_d = pair_turns(axes) if turns is None else turns  # [N] each
     out = np.empty((len(axes), 4))
     out[:, 0] = hi[:, 0] + hj[:, 0] * cos_d + hj[:, 1] * sin_d  # along i's heading
     out[:, 1] = hi[:, 1] + hj[:, 0] * sin_d + hj[:, 1] * cos_d  # along i's left
