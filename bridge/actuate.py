@@ -30,7 +30,7 @@ import math
 import numpy as np
 import traci.constants as tc
 
-from bridge.safety import pick
+from bridge.safety import every_row, pick
 from bridge.session import VehicleCalls
 
 log = logging.getLogger(__name__)
@@ -118,7 +118,7 @@ class Located:
 
     def subset(self, idx: np.ndarray) -> Located:
         """The rows `idx` [m] (positions into these arrays; all of them in order: this one itself)."""
-        if len(idx) == len(self.present) and np.array_equal(idx, np.arange(len(idx))):
+        if every_row(idx, len(self.present)):
             return self
         arrays = {f.name: getattr(self, f.name)[idx] for f in dataclasses.fields(self) if f.name != "lanes"}
         return Located(lanes=list(map(self.lanes.__getitem__, idx.tolist())), **arrays)

@@ -530,8 +530,9 @@ class Loop:
             return nothing
         pr = plan_row[fr]  # [n] plan rows
         ok = plan.valid[pr, age]
-        self._hand_back_rows(act, taken, frame, fr[~ok], "non_finite")
-        fr, pr = fr[ok], pr[ok]
+        if not ok.all():
+            self._hand_back_rows(act, taken, frame, fr[~ok], "non_finite")
+            fr, pr = fr[ok], pr[ok]
         pos = survey.pos_of[fr]  # [n] positions in the survey (every vehicle with a plan was surveyed)
         if len(pos) and pos.min() < 0:  # a -1 would silently index the survey's last vehicle
             raise RuntimeError("bridge: a vehicle to be moved was not surveyed")
@@ -547,10 +548,12 @@ class Loop:
             now = set(act.api.vehicle.getIDList())
             gone |= np.fromiter((v not in now for v in vids), bool, len(vids))
             loc = dataclasses.replace(loc, present=~gone)
-        ev.add("handback", "vanished", t_s, _where(vids, gone), frame.xy[fr[gone]])
-        taken.difference_update(_where(vids, gone))
+        if gone.any():
+            ev.add("handback", "vanished", t_s, _where(vids, gone), frame.xy[fr[gone]])
+            taken.difference_update(_where(vids, gone))
         no_lane = loc.present & ~loc.on_lane
-        self._hand_back_rows(act, taken, frame, fr[no_lane], "no_lane")
+        if no_lane.any():
+            self._hand_back_rows(act, taken, frame, fr[no_lane], "no_lane")
         target = to_net(plan.xy[pr, age], self.map.origin)  # [n, 2] box centre, net coordinates
         xy = frame.xy[fr]  # [n, 2] box centre now
         d = target - xy  # [n, 2]

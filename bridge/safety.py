@@ -88,7 +88,7 @@ class Surroundings:
 
     def subset(self, idx: np.ndarray) -> Surroundings:
         """The rows `idx` [m] (positions into these arrays; all of them in order: this one itself)."""
-        if len(idx) == len(self.leader_gap) and np.array_equal(idx, np.arange(len(idx))):
+        if every_row(idx, len(self.leader_gap)):
             return self
         return Surroundings(self.leader_gap[idx], self.leader_speed[idx], self.stop_dist[idx],
                             None if self.sumo_speed is None else self.sumo_speed[idx],
@@ -296,12 +296,17 @@ def free_ahead(lane: np.ndarray, pos: np.ndarray, length: np.ndarray) -> np.ndar
     return out
 
 
+def every_row(rows: np.ndarray, n: int) -> bool:
+    """Whether `rows` [k] is every position 0 .. n - 1 in order (with every vehicle learned, most of the
+    loop's selections are): told by its length, ends and order, 2.5 us at 500 vehicles against 7.5 for
+    `np.array_equal` with an `arange`."""
+    return len(rows) == n and (n == 0 or bool(rows[0] == 0 and rows[-1] == n - 1 and (rows[1:] > rows[:-1]).all()))
+
+
 def pick(seq: Sequence, rows: np.ndarray) -> list:
     """The items of `seq` at `rows` [k] (positions into `seq`), a new list: a plain copy where `rows` is
-    every position in order (with every vehicle learned, most of the loop's picks are; told by its ends
-    and its order: 2.5 us at 500 vehicles against 7.5 for `np.array_equal` with an `arange`)."""
-    n = len(seq)
-    if len(rows) == n and (n == 0 or (rows[0] == 0 and rows[-1] == n - 1 and (rows[1:] > rows[:-1]).all())):
+    every position in order (`every_row`)."""
+    if every_row(rows, len(seq)):
         return list(seq)
     return list(map(seq.__getitem__, rows.tolist()))
 
@@ -407,7 +412,10 @@ def row_norms(d: np.ndarray) -> np.ndarray:
 
 def unit_heading(yaw: np.ndarray) -> np.ndarray:
     """Unit vectors [n, 2] of the headings `yaw` [n] (rad, counter-clockwise from +x)."""
-    return np.stack([np.cos(yaw), np.sin(yaw)], -1)
+    out = np.empty((len(yaw), 2))
+    np.cos(yaw, out=out[:, 0])
+    np.sin(yaw, out=out[:, 1])
+    return out
 
 
 def placed_by_sumo(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, lane_shift: np.ndarray,
