@@ -360,8 +360,9 @@ class Loop:
                 if teleported:  # not judged: SUMO's for now
                     rows[[j for j, v in enumerate(last_ids) if v in teleported]] = -1
                 here = rows >= 0
-                err = safety.row_norms(frame.xy[rows[here]] - last_xy[here])
-                self._hand_back_rows(act, taken, frame, rows[here][err > cfg.snap_tolerance_m], "snapped")
+                snapped = safety.row_norms(frame.xy[rows[here]] - last_xy[here]) > cfg.snap_tolerance_m
+                if snapped.any():
+                    self._hand_back_rows(act, taken, frame, rows[here][snapped], "snapped")
             # emergency braking: deceleration at or beyond the vehicle type's emergency limit
             speeds = frame.speed
             # (the history keeps speeds in f32: hence the tolerance, far below any type's decel limits)
