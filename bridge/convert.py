@@ -27,16 +27,25 @@ def wrap_angle(a: np.ndarray) -> np.ndarray:
     return np.pi - np.mod(np.pi - np.asarray(a), 2.0 * np.pi)
 
 
-def front_to_centre(front_xy: np.ndarray, yaw: np.ndarray, length: np.ndarray) -> np.ndarray:
-    """Front-bumper centre [A, 2] (m) -> box centre [A, 2] (m), same frame; yaw [A] rad, length [A] m."""
-    half = 0.5 * np.asarray(length)
-    return np.asarray(front_xy) - np.stack([np.cos(yaw) * half, np.sin(yaw) * half], axis=-1)
+def unit_heading(yaw: np.ndarray) -> np.ndarray:
+    """Unit vectors [A, 2] of the headings `yaw` [A] (rad, counter-clockwise from +x)."""
+    out = np.empty((len(yaw), 2))
+    np.cos(yaw, out=out[:, 0])
+    np.sin(yaw, out=out[:, 1])
+    return out
+
+
+def front_to_centre(front_xy: np.ndarray, yaw: np.ndarray, length: np.ndarray,
+                    heading: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+    """Front-bumper centre [A, 2] (m) -> box centre [A, 2] (m), same frame; yaw [A] rad, length [A] m;
+    `heading` [A, 2]: `unit_heading(yaw)`, where the caller has it."""
+    heading = unit_heading(yaw) if heading is None else heading
+    return np.asarray(front_xy) - heading * (0.5 * np.asarray(length))[..., None]
 
 
 def centre_to_front(centre_xy: np.ndarray, yaw: np.ndarray, length: np.ndarray) -> np.ndarray:
     """Box centre [A, 2] (m) -> front-bumper centre [A, 2] (m), same frame."""
-    half = 0.5 * np.asarray(length)
-    return np.asarray(centre_xy) + np.stack([np.cos(yaw) * half, np.sin(yaw) * half], axis=-1)
+    return np.asarray(centre_xy) + unit_heading(yaw) * (0.5 * np.asarray(length))[..., None]
 
 
 def to_scene(net_xy: np.ndarray, origin: np.ndarray) -> np.ndarray:

@@ -559,7 +559,7 @@ class Loop:
         xy = frame.xy[fr]  # [n, 2] box centre now
         d = target - xy  # [n, 2]
         yaw = frame.yaw[fr]  # [n] current heading
-        heading = safety.unit_heading(yaw)  # [n, 2] its unit vectors
+        heading = frame.heading[fr]  # [n, 2] its unit vectors
         lateral = -heading[:, 1] * d[:, 0] + heading[:, 0] * d[:, 1]  # [n] m, left positive
         # the plan LOOKAHEAD_STEPS ahead decides whether the vehicle is leaving its lane's centre line
         # (a lane change in progress is placed step by step; a single step's drift is too small to see)

@@ -20,6 +20,7 @@ from bridge.convert import (
     signal_chars_to_state,
     sumo_angle_to_yaw,
     to_scene,
+    unit_heading,
     vclass_to_agent_type,
 )
 from bridge.network import MapTensors
@@ -37,6 +38,7 @@ class Frame:
         slot: [A] i64, each vehicle's row in the History.
         xy: [A, 2] f64, m, box centre, network coordinates.
         yaw: [A] f64, rad, counter-clockwise from +x.
+        heading: [A, 2] f64, the unit vectors of `yaw` (None when made: computed from `yaw`).
         speed: [A] f64, m/s.
         signal_state: [S] i64, SignalState of each controlled link.
         signal_chars: SUMO's state strings of every traffic light, concatenated (SignalLayout order).
@@ -53,10 +55,13 @@ class Frame:
     signal_state: np.ndarray
     signal_chars: str = ""
     id_set: frozenset[str] | None = dataclasses.field(default=None, repr=False, compare=False)
+    heading: np.ndarray | None = dataclasses.field(default=None, repr=False, compare=False)
 
     def __post_init__(self):
         if self.id_set is None:
             object.__setattr__(self, "id_set", frozenset(self.ids))
+        if self.heading is None:
+            object.__setattr__(self, "heading", unit_heading(self.yaw))
 
     @property
     def num_vehicles(self) -> int:
@@ -332,7 +337,8 @@ class Observer:
         angle = np.fromiter(map(v.getAngle, ids), dtype=np.float64, count=len(ids))  # [A] deg
         speed = np.fromiter(map(v.getSpeed, ids), dtype=np.float64, count=len(ids))  # [A]
         yaw = sumo_angle_to_yaw(angle)
-        xy = front_to_centre(front, yaw, table.length[slot])
+        heading = unit_heading(yaw)  # [A, 2]
+        xy = front_to_centre(front, yaw, table.length[slot], heading)
         table.push(slot, xy, yaw, speed)
         now = api.simulation.getTime()
         # every light, every step: a program can also change off its own schedule (a WAUT, a TraCI
@@ -340,7 +346,7 @@ class Observer:
         state, chars = self.signals.state(self.trafficlight)
         self._signal_head = (self._signal_head + 1) % self._signal_ring.shape[1]
         self._signal_ring[:, self._signal_head] = state
-        return Frame(now, ids, slot, xy, yaw, speed, state, chars, id_set=current)
+        return Frame(now, ids, slot, xy, yaw, speed, state, chars, id_set=current, heading=heading)
 
     def signal_history(self) -> np.ndarray:
         """SignalState [S, T_h] of every link over the history, oldest first (a new array)."""

@@ -37,6 +37,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
+from bridge.convert import unit_heading
 from model.metrics import centres_overlap, centres_separation, pair_axes, pair_extents, pair_turns
 
 # cause codes of a guarded step
@@ -408,14 +409,6 @@ def row_norms(d: np.ndarray) -> np.ndarray:
     """Lengths [n] of the vectors `d` [n, 2]: `np.linalg.norm(d, axis=1)`, the same values, without its
     checks (4.3 us against 13.9 at 500 vehicles)."""
     return np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
-
-
-def unit_heading(yaw: np.ndarray) -> np.ndarray:
-    """Unit vectors [n, 2] of the headings `yaw` [n] (rad, counter-clockwise from +x)."""
-    out = np.empty((len(yaw), 2))
-    np.cos(yaw, out=out[:, 0])
-    np.sin(yaw, out=out[:, 1])
-    return out
 
 
 def placed_by_sumo(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, lane_shift: np.ndarray,
