@@ -233,15 +233,15 @@ class RouteAhead:
         # the points are whole samples apart (`_AHEAD_SAMPLES`): one sample and one fraction per vehicle
         q = s / SAMPLE_M  # [n] samples
         first = q.astype(np.int64)  # [n]
-        f = (q - first).astype(np.float32)[:, None, None]  # [n, 1, 1]
-        # (kept paths have first <= _STEPS - 2: see `redo`)
-        at = slots * _STEPS + first  # [n] rows of flat
+        f = (q - first).astype(np.float32)[:, None]  # [n, 1]
+        # (kept paths have first <= _STEPS - 2, see `redo`; the bound keeps any other read in its own slot)
+        at = slots * _STEPS + np.minimum(first, _STEPS - 2)  # [n] rows of flat
         # each point's (x, y) read as one complex64: one gather and one multiply per point, not two
         # (measured at 500 vehicles: 59 us against 110)
         flat = self._xy.reshape(-1, len(_AHEAD) * 2).view(np.complex64)  # [C * _STEPS, R]
         a, b = np.take(flat, at, axis=0), np.take(flat, at + 1, axis=0)  # [n, R] x2
         b -= a
-        b *= f[..., 0]  # (a real factor: each part scaled alone)
+        b *= f  # (a real factor: each part scaled alone)
         b += a  # a + (b - a) f
         xy = b.view(np.float32).reshape(n, len(_AHEAD), 2)  # [n, R, 2] f32
         xy *= valid[..., None]  # (0 where not valid)
