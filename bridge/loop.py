@@ -302,9 +302,12 @@ class Loop:
         act = Actuator(api, euler=str(option("step-method.ballistic")).lower() != "true",
                        lateral=float(option("lateral-resolution")) > 0 or float(option("lanechange.duration")) > 0)
         active_collisions: set[tuple[str, str]] = set()  # pairs in contact at the last step
-        chosen: dict[str, bool] = {}
-        chose = np.zeros(0, dtype=bool)  # [C] `chosen` of each vehicle table row's vehicle
-        self._learned_at = np.zeros(0, dtype=np.int64)  # [C] its admission number once it was moved (`_write`)
+        # per vehicle table row: the selector's choice for the row's vehicle, the admission number of the
+        # vehicle it was made for (a row whose vehicle was admitted since holds a new one, not yet chosen), and
+        # that of the vehicle once it was moved (`_write`)
+        chosen = np.zeros(0, dtype=bool)  # [C]
+        chosen_at = np.zeros(0, dtype=np.int64)  # [C]
+        self._learned_at = np.zeros(0, dtype=np.int64)  # [C]
         taken: set[str] = set()  # under our control right now
         finished: set[str] = set()  # released at their route's end: SUMO's for good
         plan: Plan | None = None
@@ -334,19 +337,19 @@ class Loop:
                 for vid in [v for v in taken if v not in current]:
                     taken.discard(vid)
                     act.forget(vid)
-            if not chosen.keys() <= current:
-                for vid in [v for v in chosen if v not in current]:
-                    chosen.pop(vid)
-                    finished.discard(vid)
+            if not finished <= current:
+                finished &= current
             table = obs.table
-            if len(chose) < table.capacity:  # (the table grew)
-                chose = _grown(chose, table.capacity)
+            if len(chosen) < table.capacity:  # (the table grew)
+                chosen = _grown(chosen, table.capacity)
+                chosen_at = _grown(chosen_at, table.capacity)
                 self._learned_at = _grown(self._learned_at, table.capacity)
-            if len(chosen) < len(ids):
-                for j in [j for j, vid in enumerate(ids) if vid not in chosen]:  # first seen
-                    s = frame.slot[j]
-                    chosen[ids[j]] = chose[s] = self.selector.chooses(ids[j], table.vtype[s], table.vclass[s])
-                    st.seen.add(ids[j])
+            admitted = table.admitted[frame.slot]  # [A]
+            for j in np.flatnonzero(chosen_at[frame.slot] != admitted).tolist():  # first seen
+                s = frame.slot[j]
+                chosen[s] = self.selector.chooses(ids[j], table.vtype[s], table.vclass[s])
+                chosen_at[s] = admitted[j]
+                st.seen.add(ids[j])
             # a vehicle SUMO has just teleported is SUMO's until its history is continuous again: the
             # jump in it is no motion the model knows (measured over an hour of a jammed grid: SUMO
             # collisions 28 -> 3; 24 of the 28 were our placements, mostly of just-teleported vehicles)
@@ -374,7 +377,7 @@ class Loop:
             st.vehicle_m += float(speeds.sum()) * self.dt
 
             # ---- plan ----
-            learned_now = chose[frame.slot]  # [A]
+            learned_now = chosen[frame.slot]  # [A]
             if finished or teleported:
                 learned_now &= np.fromiter((v not in finished and v not in teleported for v in ids), bool, len(ids))
             if self.tap is not None:
@@ -592,8 +595,8 @@ class Loop:
         speed = plan.speed[pr, age].astype(np.float64)  # [n]
         track = min(round(self.cfg.track_s / self.dt), plan.xy.shape[1] - age)  # plan steps ahead followed
         if track > 1:  # the step's advance along the heading from the plan's mean acceleration (its lateral stays)
-            ahead = np.einsum("ij,ij->i", to_net(plan.xy[pr, age + track - 1], self.map.origin) - xy, heading)  # [n] m
-            speed = tracked_speed(frame.speed[fr], ahead, track * self.dt, self.dt)
+            ahead_m = np.einsum("ij,ij->i", to_net(plan.xy[pr, age + track - 1], self.map.origin) - xy, heading)  # [n]
+            speed = tracked_speed(frame.speed[fr], ahead_m, track * self.dt, self.dt)
             target = target + heading * (speed * self.dt - np.einsum("ij,ij->i", target - xy, heading))[:, None]
         # The box is turned by the vehicle's current heading, not the plan's: the plan's heading of a
         # (nearly) standing vehicle is the direction of a millimetre of noise, and turning the box by it
