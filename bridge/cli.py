@@ -25,6 +25,9 @@ def _add_run(sub) -> argparse.ArgumentParser:
     p.add_argument("--replan-every", type=int, dest="replan_every", help="run the model every K steps")
     p.add_argument("--track-s", type=float, dest="track_s",
                    help="follow the plan's mean acceleration over this many seconds (default 1; 0: its next step)")
+    p.add_argument("--candidates", type=int,
+                   help="samples per learned vehicle at each replan; it follows the furthest one the safety layer "
+                        "accepts (default 2; 1: the model's one sample)")
     p.add_argument("--gui", action="store_true", default=None, help="run sumo-gui over TraCI")
     p.add_argument("--port", type=int, help="use TraCI on this port instead of libsumo")
     p.add_argument("--out", help="output folder (default runs/latest)")
@@ -45,7 +48,7 @@ def _cmd_run(args) -> int:
     from bridge.loop import Loop
 
     names = ("scenario", "policy", "checkpoint", "learned", "steps", "end", "seed", "replan_every", "track_s",
-             "gui", "port", "out", "fcd", "safety", "threads", "device", "sampling_steps", "noise_scale")  # fmt: skip
+             "candidates", "gui", "port", "out", "fcd", "safety", "threads", "device", "sampling_steps", "noise_scale")  # fmt: skip
     cfg = run_config(args.config, {n: getattr(args, n) for n in names})
     loop = Loop(cfg)
     summary = loop.run()

@@ -11,6 +11,7 @@ import yaml
 from bridge.errors import InputError
 
 MAX_TRACK_S = 8.0  # s, the longest `track_s`: the model's plan horizon (T_f = 80 steps of 0.1 s)
+MAX_CANDIDATES = 16  # the most samples a replan draws for each learned vehicle (`candidates`)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -29,6 +30,10 @@ class RunConfig:
         track_s: each step the vehicle takes the plan's mean acceleration over this many seconds ahead
             (the constant acceleration that reaches the plan's point `track_s` ahead along the heading);
             0: the plan's next step itself. See `tracked_speed` in bridge/loop.py for why.
+        candidates: samples the model draws for every learned vehicle at each replan; each vehicle
+            follows the one whose step the safety layer accepts unchanged and that drives it furthest
+            (1: the model's one sample). Needs the safety layer; a policy with one plan per scene
+            (sumo, cv) ignores it. See `Loop._choose` for why.
         gui: run sumo-gui over TraCI.
         port: connect to SUMO over TraCI on this port instead of libsumo.
         out: output folder.
@@ -54,6 +59,7 @@ class RunConfig:
     seed: int = 0
     replan_every: int = 1
     track_s: float = 1.0
+    candidates: int = 2
     gui: bool = False
     port: int | None = None
     out: str = "runs/latest"
@@ -78,6 +84,8 @@ class RunConfig:
             raise InputError(source, f"replan_every must be at least 1, got {self.replan_every}")
         if not 0.0 <= self.track_s <= MAX_TRACK_S:
             raise InputError(source, f"track_s must be within 0..{MAX_TRACK_S:g} (the plan's horizon), got {self.track_s}")
+        if not 1 <= self.candidates <= MAX_CANDIDATES:
+            raise InputError(source, f"candidates must be within 1..{MAX_CANDIDATES}, got {self.candidates}")
         if self.sampling_steps is not None and self.sampling_steps < 1:
             raise InputError(source, f"sampling_steps must be at least 1, got {self.sampling_steps}")
         if self.noise_scale is not None and not 0.0 <= self.noise_scale <= 1.0:

@@ -41,7 +41,7 @@ from bridge.events import EventLog
 from bridge.monitor import ClosedLoopMonitor
 from bridge.network import load_map
 from bridge.observe import Observer
-from bridge.policies import Plan, Policy, make_policy
+from bridge.policies import Plan, Policy, Samples, make_policy
 from bridge.route import RouteAhead
 from bridge.safety import pick
 from bridge.scenario import load_scenario
@@ -236,6 +236,9 @@ class Loop:
                 "%s steps at %g s; running it (and any native baseline) at the model's %g s step",
                 self.scenario.config.name, self.scenario.step_length_s, self.dt,
             )  # fmt: skip
+        # samples drawn for each learned vehicle at a replan: more than one only where they differ and the
+        # safety layer can judge them (`_choose`)
+        self.candidates = cfg.candidates if self.policy.stochastic and cfg.safety else 1
         self.map = load_map(self.scenario.net_file)
         self.out = Path(cfg.out)
         self.stats = RunStats()
@@ -411,8 +414,13 @@ class Loop:
                 # SUMO's id list changes before it (2.6 % of vehicle-steps on the grid, 6 % on the highway,
                 # natively). Noise keyed by vehicle id instead was tried (seventeenth stop, README "A colder
                 # sampler") and not kept: no better, and slower on the highway
-                plan = self.policy.plan(scene, seed=cfg.seed)
-                laps.lap("infer")
+                if self.candidates > 1:
+                    samples = self.policy.samples(scene, seed=cfg.seed, k=self.candidates)
+                    laps.lap("infer")
+                    plan = self._choose(act, frame, samples, survey)  # (timed with the write)
+                else:
+                    plan = self.policy.plan(scene, seed=cfg.seed)
+                    laps.lap("infer")
                 st.replans += 1
                 plan_ids, plan_of = ids, None
                 plan_row = np.full(len(ids), -1, dtype=np.int64)  # [A]
@@ -609,13 +617,7 @@ class Loop:
             within = np.full(len(ids), np.inf)  # (every light on the lane's end is wanted)
             safety.let_go(act.vehicle, ids, env, speed,
                           lambda r: self._signals_at_end(act, frame, loc, sel[r], within[r]))  # fmt: skip
-            allowed = safety.allowed_speed(loc.speed_limit[sel], loc.next_speed_limit[sel], loc.to_end[sel],
-                                           table.decel[slot], table.speed_factor[slot])  # fmt: skip
-            speed, cause = safety.guard_speed(
-                speed_now, speed, env, self.dt, accel=table.accel[slot], decel=table.decel[slot],
-                emergency_decel=table.emergency_decel[slot], max_speed=np.minimum(table.max_speed[slot], allowed),
-                tau=table.tau[slot],
-            )  # fmt: skip
+            speed, cause = self._guard(speed_now, speed, env, loc, sel, slot)
             target, backwards = safety.clamp_advance(xy, target, speed, self.dt, yaw, heading)
             ev.add("intervention", "reverse", t_s, _where(ids, backwards), frame.xy[fr[backwards]])
             for code in np.unique(cause[cause != safety.OK]):
@@ -673,6 +675,61 @@ class Loop:
         st.moves["along"] += int((moved & along[sel]).sum())
         st.moves["xy"] += int((moved & ~along[sel]).sum())
         return moved_ids, target[moved], ms
+
+    def _guard(self, speed_now: np.ndarray, speed: np.ndarray, env: safety.Surroundings, loc: Located,
+               at: np.ndarray, slot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """The safety layer's answer to the speeds [n] (m/s) planned this step for the vehicles at `at` [n]
+        (positions in `loc`; table rows `slot` [n]; speeds now `speed_now` [n]; what lies ahead `env` [n]):
+        the speed [n] it lets each drive and the cause code [n] of any correction (`safety.guard_speed`)."""
+        t = self.table
+        allowed = safety.allowed_speed(loc.speed_limit[at], loc.next_speed_limit[at], loc.to_end[at], t.decel[slot],
+                                       t.speed_factor[slot])  # fmt: skip
+        return safety.guard_speed(
+            speed_now, speed, env, self.dt, accel=t.accel[slot], decel=t.decel[slot],
+            emergency_decel=t.emergency_decel[slot], max_speed=np.minimum(t.max_speed[slot], allowed), tau=t.tau[slot],
+        )  # fmt: skip
+
+    def _choose(self, act: Actuator, frame, samples: Samples, survey: _Survey) -> Plan:
+        """Each learned vehicle's plan among the model's K samples: the one whose first step (tracked over
+        `track_s`, as `_write` tracks it) the safety layer accepts unchanged and that drives the vehicle
+        furthest; where the layer accepts none of them, the one it changes least; sample 0 where the
+        vehicle is not on a lane (`safety.fastest_accepted`).
+
+        Why: the model hedges the moment a standing car moves off (README, "The bundled checkpoint": 1.0 %
+        of its samples start a standing car within 1 s, against 7.8 % in the data), and with one sample a
+        car freed at a green light or behind a leader that drives on waits for a start that comes late. Of
+        two samples, one more often starts; the layer's check keeps the choice from the samples that run a
+        light, close on a leader or speed. Measured with the bundled checkpoint, every vehicle learned,
+        1,500 steps of the four bundled networks (README, "Two samples"): mean speed 25-46 % higher with
+        2 samples than with 1, the corrections about the same or fewer."""
+        choice = np.zeros(len(samples.rows), dtype=np.int64)  # [A_p]
+        pos = survey.pos_of[samples.rows]  # [A_p] positions in the survey (-1: not surveyed)
+        on = np.flatnonzero(pos >= 0)  # [m] plan rows judged
+        k, m = samples.xy.shape[0], len(on)
+        if m == 0 or k == 1:
+            return samples.take(choice)
+        fr, at = samples.rows[on], pos[on]  # [m] frame rows, survey positions
+        xy, heading, speed_now, slot = frame.xy[fr], frame.heading[fr], frame.speed[fr], frame.slot[fr]
+        track = min(round(self.cfg.track_s / self.dt), samples.xy.shape[2])
+        if track > 1:
+            ahead = to_net(samples.xy[:, on, track - 1], self.map.origin) - xy  # [K, m, 2]
+            speed = tracked_speed(speed_now, np.einsum("kij,ij->ki", ahead, heading), track * self.dt, self.dt)
+        else:
+            speed = samples.speed[:, on, 0].astype(np.float64)  # [K, m]
+        valid = samples.valid[:, on, 0] & samples.valid[:, on, max(track, 1) - 1]  # [K, m]
+        loc = survey.loc.subset(at)
+        env = survey.env.subset(at)
+        if env.held is not None:  # a vehicle our command holds: SUMO's link says whether it may move off
+            within = np.full(m, np.inf)
+            safety.let_go(act.vehicle, pick(survey.vids, at), env, np.where(valid, speed, 0.0).max(0),
+                          lambda r: self._signals_at_end(act, frame, loc, r, within[r]))  # fmt: skip
+            survey.env.sumo_speed[at] = env.sumo_speed  # (the write does not ask again)
+        tile = np.tile(np.arange(m), k)  # [K * m] each vehicle once per sample
+        guarded, cause = self._guard(speed_now[tile], speed.ravel(), env.subset(tile), loc, tile, slot[tile])
+        best = safety.fastest_accepted(speed, guarded.reshape(k, m), cause.reshape(k, m), valid)  # [m]
+        judged = loc.present & loc.on_lane
+        choice[on[judged]] = best[judged]
+        return samples.take(choice)
 
     def _signals_at_end(self, act: Actuator, frame, loc, sel: np.ndarray, within: np.ndarray) -> list[str]:
         """State character of the signal link at the end of each vehicle's lane towards its next route
@@ -787,6 +844,7 @@ class Loop:
             "scenario_step_length_s": self.scenario.step_length_s,
             "replan_every": self.cfg.replan_every,
             "track_s": self.cfg.track_s,
+            "candidates": self.candidates,
             "steps": st.steps,
             "sim_time_s": round(sim_time, 6),
             "wall_s": round(wall_s, 3),

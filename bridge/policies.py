@@ -44,8 +44,34 @@ class Plan:
     valid: np.ndarray
 
 
+@dataclasses.dataclass(frozen=True)
+class Samples:
+    """K sampled plans of the predicted agents, scene frame: the loop takes one of them for each agent
+    (`Loop._choose`).
+
+    Attributes:
+        rows: [A_p] i64, index of each planned agent in the scene's agent axis.
+        xy: [K, A_p, T, 2] f32 or f64, box centre (m), steps 1..T after now.
+        yaw: [K, A_p, T] f32 or f64, rad.
+        speed: [K, A_p, T] f32 or f64, m/s.
+        valid: [K, A_p, T] bool, finite and usable.
+    """
+
+    rows: np.ndarray
+    xy: np.ndarray
+    yaw: np.ndarray
+    speed: np.ndarray
+    valid: np.ndarray
+
+    def take(self, choice: np.ndarray) -> Plan:
+        """The plan made of sample `choice[i]` for agent i (`choice` [A_p] i64)."""
+        a = np.arange(len(self.rows))
+        return Plan(self.rows, self.xy[choice, a], self.yaw[choice, a], self.speed[choice, a], self.valid[choice, a])
+
+
 class Policy:
-    """Base class: `plan(scene)` for the agents marked `predicted`."""
+    """Base class: `plan(scene)` for the agents marked `predicted`; `samples(scene, k)` where the policy
+    can draw more than one plan (`stochastic`)."""
 
     name = "base"
     drives = True  # False: the policy never moves a vehicle (the native run)
@@ -58,9 +84,16 @@ class Policy:
     # the surveyed vehicles are still there; False promises it never does (the policies here, and a
     # subclass of them unless it says True), which spares that check (~0.1 ms a step at 500 vehicles)
     calls_sumo = True
+    # True: `samples` draws k different plans (the model); False: the policy has one plan per scene
+    stochastic = False
 
     def plan(self, scene: SceneTensors, seed: int) -> Plan:
         raise NotImplementedError
+
+    def samples(self, scene: SceneTensors, seed: int, k: int) -> Samples:
+        """k plans of the predicted agents; a policy that is not `stochastic` has one, whatever k."""
+        p = self.plan(scene, seed)
+        return Samples(p.rows, p.xy[None], p.yaw[None], p.speed[None], p.valid[None])
 
 
 class SumoPolicy(Policy):
@@ -100,6 +133,7 @@ class TSDiTPolicy(Policy):
 
     name = "tsdit"
     calls_sumo = False
+    stochastic = True
 
     def __init__(self, checkpoint: Path, device: str = "cpu", threads: int | None = None,
                  sampling_steps: int | None = None, noise_scale: float | None = None):  # fmt: skip
@@ -114,16 +148,20 @@ class TSDiTPolicy(Policy):
         self.reads_route = bool(self.model.cfg.route_ahead)
 
     def plan(self, scene: SceneTensors, seed: int) -> Plan:
+        return self.samples(scene, seed, 1).take(np.zeros(int(scene.predicted.sum()), dtype=np.int64))
+
+    def samples(self, scene: SceneTensors, seed: int, k: int) -> Samples:
+        """One `generate` call for k samples of every predicted agent."""
         rows = torch.nonzero(scene.predicted).flatten()
         gen = torch.Generator().manual_seed(seed)
-        traj = self.model.generate(scene, num_samples=1, generator=gen)
-        xy = traj.xy[0, rows].numpy()  # [A_p, T_f, 2] f32
-        return Plan(
+        traj = self.model.generate(scene, num_samples=k, generator=gen)
+        xy = traj.xy[:, rows].numpy()  # [K, A_p, T_f, 2] f32
+        return Samples(
             rows.numpy(),
             xy,
-            traj.yaw[0, rows].numpy(),
-            traj.speed[0, rows].numpy(),
-            traj.valid[0, rows].numpy() & np.isfinite(xy).all(-1),
+            traj.yaw[:, rows].numpy(),
+            traj.speed[:, rows].numpy(),
+            traj.valid[:, rows].numpy() & np.isfinite(xy).all(-1),
         )
 
 

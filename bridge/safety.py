@@ -257,7 +257,8 @@ def let_go(v, ids: list[str], env: Surroundings, speed_plan: np.ndarray,
     call)."""
     if env.held is None:
         return
-    ask = np.flatnonzero(env.held & (speed_plan > TOLERANCE_MPS))  # [k]
+    # (one let go already, by the choice among the model's samples, is not asked again)
+    ask = np.flatnonzero(env.held & (speed_plan > TOLERANCE_MPS) & (env.sumo_speed < np.inf))  # [k]
     if len(ask) and signal_at_end is not None:
         ask = ask[[not is_red(c) for c in signal_at_end(ask)]]
     if len(ask):
@@ -369,6 +370,20 @@ def guard_speed(
     # the physical floor: never brake harder than the type's emergency deceleration
     clamp(np.maximum(speed_now - emergency_decel * dt, 0.0), DECEL, below=False)
     return np.maximum(v, 0.0), cause
+
+
+def fastest_accepted(speed: np.ndarray, guarded: np.ndarray, cause: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Which of K candidate speeds [K, n] (m/s) each vehicle takes, given the layer's answer to each
+    (`guarded` [K, n] m/s and `cause` [K, n] codes from `guard_speed`; `valid` [K, n]: the candidate
+    is usable): the fastest the layer accepts unchanged (cause OK) and, where it accepts none, the
+    one it changes least (ties: the lowest index). Returns [n] i64 indices into K."""
+    accepted = valid & (cause == OK)  # [K, n]
+    best = np.where(accepted, speed, -np.inf).argmax(0)  # [n]
+    none = ~accepted.any(0)
+    if none.any():
+        change = np.where(valid, np.abs(guarded - speed), np.inf)[:, none]  # [K, n_none]
+        best[none] = change.argmin(0)
+    return best
 
 
 def clamp_advance(

@@ -149,6 +149,52 @@ def test_a_start_that_each_plan_puts_a_little_later_comes_only_when_the_loop_fol
     assert restarts(1.0) >= 5
 
 
+def test_each_learned_vehicle_follows_the_fastest_of_its_samples_that_the_safety_layer_accepts(grid_cfg, tmp_path):
+    """A policy with three samples a replan: keep the speed, gain 1 m/s^2, gain 30 m/s^2 (beyond every car's
+    limit). Of them each car takes the fastest the layer lets through unchanged: no step is corrected for its
+    acceleration (the reckless sample alone is corrected at a good share of steps), and the cars drive
+    faster than with the first sample alone (constant speed never regains what the layer takes from it)."""
+    import numpy as np
+    import torch
+
+    from bridge.policies import ConstantVelocityPolicy, Samples
+
+    class Gains(ConstantVelocityPolicy):
+        stochastic = True
+
+        def __init__(self, gains):
+            super().__init__()
+            self.gains = np.array(gains)  # [K] m/s^2
+
+        def samples(self, scene, seed, k):
+            rows = torch.nonzero(scene.predicted).flatten().numpy()  # [A_p]
+            now = scene.agent_state[rows, -1].double().numpy()  # [A_p, 4]
+            t = np.arange(1, 81) * scene.dt  # [T] s
+            gain = self.gains[:k, None, None]  # [K, 1, 1]
+            s = now[None, :, 3, None] * t + 0.5 * gain * t**2  # [K, A_p, T] m along the heading
+            heading = np.stack([np.cos(now[:, 2]), np.sin(now[:, 2])], -1)  # [A_p, 2]
+            xy = now[None, :, None, :2] + s[..., None] * heading[None, :, None]  # [K, A_p, T, 2]
+            speed = now[None, :, 3, None] + gain * t  # [K, A_p, T]
+            yaw = np.broadcast_to(now[None, :, 2:3], speed.shape)
+            return Samples(rows, xy, yaw, speed, np.ones(speed.shape, bool))
+
+        def plan(self, scene, seed):
+            return self.samples(scene, seed, 1).take(np.zeros(int(scene.predicted.sum()), dtype=np.int64))
+
+    def run(name, gains, candidates):
+        cfg = RunConfig(scenario=str(grid_cfg), policy="cv", steps=600, candidates=candidates, fcd=False,
+                        out=str(tmp_path / name), progress=False).validate()  # fmt: skip
+        s = Loop(cfg, policy=Gains(gains)).run()
+        return s, s["events"]["interventions"].get("accel_limit", 0) / s["learned_vehicle_steps"]
+
+    chosen, chosen_accel = run("chosen", (0.0, 1.0, 30.0), 3)
+    first, _ = run("first", (0.0, 1.0, 30.0), 1)
+    _, reckless_accel = run("reckless", (30.0,), 1)
+    assert chosen["candidates"] == 3 and first["candidates"] == 1
+    assert chosen_accel == 0.0 and reckless_accel > 0.05
+    assert chosen["traffic"]["mean_speed_mps"] > 1.2 * first["traffic"]["mean_speed_mps"]  # (measured: 6.05 against 4.74)
+
+
 def test_ratio_selection_is_deterministic_and_seeded():
     ids = [f"veh{i}" for i in range(2000)]
     a = [LearnedSelector.parse("ratio:0.3", seed=1).chooses(v, "car", "passenger") for v in ids]

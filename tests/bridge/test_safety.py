@@ -66,6 +66,21 @@ def test_acceleration_and_speed_limits_apply():
     assert cause.tolist() == [safety.ACCEL, safety.SPEED]
 
 
+def test_of_several_samples_the_fastest_the_layer_accepts_is_taken_else_the_one_it_changes_least():
+    # vehicles (columns): one where the layer accepts samples 0 and 2 (2 is faster), one where it accepts
+    # none (sample 1 is changed least), one whose only accepted sample is unusable, one with a tie
+    speed = np.array([[3.0, 9.0, 1.0, 5.0],
+                      [8.0, 6.0, 2.0, 5.0],
+                      [5.0, 7.0, 9.0, 5.0]])  # fmt: skip
+    guarded = np.array([[3.0, 4.0, 1.0, 5.0],
+                        [4.0, 5.5, 1.5, 5.0],
+                        [5.0, 4.0, 2.0, 5.0]])  # fmt: skip
+    cause = np.where(guarded == speed, safety.OK, safety.LEADER)
+    valid = np.ones((3, 4), bool)
+    valid[0, 2] = False
+    assert safety.fastest_accepted(speed, guarded, cause, valid).tolist() == [2, 1, 1, 0]
+
+
 def test_advance_is_shortened_along_its_direction():
     out, back = safety.clamp_advance(np.array([[0.0, 0.0]]), np.array([[3.0, 4.0]]), np.array([10.0]), 0.1,
                                      np.array([np.arctan2(4.0, 3.0)]))  # fmt: skip
