@@ -27,7 +27,7 @@ def _add_run(sub) -> argparse.ArgumentParser:
                    help="follow the plan's mean acceleration over this many seconds (default 1; 0: its next step)")
     p.add_argument("--candidates", type=int,
                    help="samples per learned vehicle at each replan; it follows the furthest one the safety layer "
-                        "accepts (default 2; 1: the model's one sample)")
+                        "accepts (default 1: the model's one sample)")
     p.add_argument("--gui", action="store_true", default=None, help="run sumo-gui over TraCI")
     p.add_argument("--port", type=int, help="use TraCI on this port instead of libsumo")
     p.add_argument("--out", help="output folder (default runs/latest)")

@@ -32,8 +32,9 @@ class RunConfig:
             0: the plan's next step itself. See `tracked_speed` in bridge/loop.py for why.
         candidates: samples the model draws for every learned vehicle at each replan; each vehicle
             follows the one whose step the safety layer accepts unchanged and that drives it furthest
-            (1: the model's one sample). Needs the safety layer; a policy with one plan per scene
-            (sumo, cv) ignores it. See `Loop._choose` for why.
+            (1, the default: the model's one sample). Needs the safety layer; a policy with one plan per
+            scene (sumo, cv) ignores it. See `Loop._choose` for why, and README "More samples" for why
+            it is not the default yet.
         gui: run sumo-gui over TraCI.
         port: connect to SUMO over TraCI on this port instead of libsumo.
         out: output folder.
@@ -59,7 +60,7 @@ class RunConfig:
     seed: int = 0
     replan_every: int = 1
     track_s: float = 1.0
-    candidates: int = 2
+    candidates: int = 1
     gui: bool = False
     port: int | None = None
     out: str = "runs/latest"

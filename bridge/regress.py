@@ -9,6 +9,7 @@ A suite (YAML, paths relative to the suite file):
     learned: all                       # optional selector (bridge/select.py)
     replan_every: 1                    # optional
     track_s: null                      # optional: seconds of each plan followed (null: the run's default)
+    candidates: null                   # optional, for tsdit: samples per learned vehicle (null: the run's default)
     checkpoint: null                   # optional, for tsdit
     sampling_steps: null               # optional, for tsdit: the sampler's DDIM steps (null: the checkpoint's)
     noise_scale: null                  # optional, for tsdit: its start-noise scale, 0..1 (null: the checkpoint's)
@@ -53,7 +54,7 @@ from bridge.errors import InputError
 log = logging.getLogger(__name__)
 
 BASELINE_FORMAT = 1
-SUITE_KEYS = {"name", "description", "steps", "seeds", "policies", "learned", "replan_every", "track_s",
+SUITE_KEYS = {"name", "description", "steps", "seeds", "policies", "learned", "replan_every", "track_s", "candidates",
               "checkpoint", "sampling_steps", "noise_scale", "scenarios", "metrics"}  # fmt: skip
 TOLERANCE_KEYS = {"abs", "rel", "worse"}
 POLICIES = ("sumo", "cv", "tsdit")
@@ -97,6 +98,7 @@ class Case:
     sampling_steps: int | None = None  # the model sampler's DDIM steps (None: the checkpoint's)
     noise_scale: float | None = None  # the model sampler's start-noise scale (None: the checkpoint's)
     track_s: float | None = None  # seconds of each plan the loop follows (None: RunConfig's default)
+    candidates: int | None = None  # the model's samples per learned vehicle (None: RunConfig's default)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -164,6 +166,12 @@ def load_suite(path: str | Path) -> Suite:
     if track_s is not None and (isinstance(track_s, bool) or not isinstance(track_s, (int, float))
                                 or not 0.0 <= track_s <= MAX_TRACK_S):  # fmt: skip
         raise InputError(src, f"'track_s' must be a number within 0..{MAX_TRACK_S:g}, got {track_s!r}")
+    from bridge.config import MAX_CANDIDATES
+
+    candidates = data.get("candidates")
+    if candidates is not None and (not isinstance(candidates, int) or isinstance(candidates, bool)
+                                   or not 1 <= candidates <= MAX_CANDIDATES):  # fmt: skip
+        raise InputError(src, f"'candidates' must be an integer within 1..{MAX_CANDIDATES}, got {candidates!r}")
     ckpt = data.get("checkpoint")
     if ckpt is not None:
         ckpt = str((p.parent / str(ckpt)).resolve())
@@ -210,7 +218,7 @@ def load_suite(path: str | Path) -> Suite:
     cases = tuple(
         Case(f"{label}-{pol}-s{seed}", str(f), seed, pol, steps, learned, replan, ckpt,
              sampling_steps=sampling_steps, noise_scale=None if noise_scale is None else float(noise_scale),
-             track_s=None if track_s is None else float(track_s))
+             track_s=None if track_s is None else float(track_s), candidates=candidates)
         for label, f in scenarios
         for pol in policies
         for seed in seeds
@@ -227,6 +235,8 @@ def run_case(case: Case, out_dir: str) -> dict:
     from bridge.monitor import run_with_monitor
 
     track = {} if case.track_s is None else {"track_s": case.track_s}
+    if case.candidates is not None:
+        track["candidates"] = case.candidates
     cfg = RunConfig(
         scenario=case.scenario, policy=case.policy, checkpoint=case.checkpoint, learned=case.learned,
         steps=case.steps, seed=case.seed, replan_every=case.replan_every, out=out_dir, fcd=False,

@@ -125,6 +125,11 @@ def test_a_tracking_horizon_beyond_the_plan_exits_2_naming_it(grid_cfg, tmp_path
     assert "track_s must be within 0..8 (the plan's horizon), got 9.0" in _err(capsys)
 
 
+def test_a_number_of_candidates_outside_1_to_16_exits_2_naming_it(grid_cfg, tmp_path, capsys):
+    assert main(["run", str(grid_cfg), "--candidates", "0", "--steps", "5", "--out", str(tmp_path)]) == 2
+    assert "candidates must be within 1..16, got 0" in _err(capsys)
+
+
 def test_a_start_noise_scale_outside_0_to_1_exits_2_naming_it(grid_cfg, tmp_path, capsys):
     assert main(["run", str(grid_cfg), "--noise-scale", "1.5", "--steps", "5", "--out", str(tmp_path)]) == 2
     assert "noise_scale must be within 0..1, got 1.5" in _err(capsys)

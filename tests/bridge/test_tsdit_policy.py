@@ -18,6 +18,7 @@ def test_bundled_checkpoint_drives_the_grid_without_collisions(grid_cfg, tmp_pat
     s = _run(grid_cfg, tmp_path, steps=400, seed=0)
     assert s["checkpoint"] == str(default_checkpoint())
     assert s["sampling_steps"] == load_checkpoint(default_checkpoint())[0].cfg.sampling_steps
+    assert s["candidates"] == RunConfig.candidates == 1  # the model's one sample (more: --candidates)
     assert s["learned_vehicle_steps"] > 1000
     assert s["events"]["collisions"] == 0 and s["events"]["teleports"] == 0
     mon = json.loads((tmp_path / "monitor.json").read_text())
