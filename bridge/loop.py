@@ -699,9 +699,9 @@ class Loop:
         of its samples start a standing car within 1 s, against 7.8 % in the data), and with one sample a
         car freed at a green light or behind a leader that drives on waits for a start that comes late. Of
         two samples, one more often starts; the layer's check keeps the choice from the samples that run a
-        light, close on a leader or speed. Measured with the bundled checkpoint, every vehicle learned,
-        1,500 steps of the four bundled networks (README, "Two samples"): mean speed 25-46 % higher with
-        2 samples than with 1, the corrections about the same or fewer."""
+        light, close on a leader or speed. Measured with the bundled checkpoint, every vehicle learned, the
+        four bundled networks (README, "More samples"): over 1,500 steps 14-60 % faster with 2 samples than
+        with 1; over 3,000 steps the traffic still locks up (-24 to +83 % with 2 or 4 samples)."""
         choice = np.zeros(len(samples.rows), dtype=np.int64)  # [A_p]
         pos = survey.pos_of[samples.rows]  # [A_p] positions in the survey (-1: not surveyed)
         on = np.flatnonzero(pos >= 0)  # [m] plan rows judged

@@ -65,6 +65,8 @@ class Samples:
 
     def take(self, choice: np.ndarray) -> Plan:
         """The plan made of sample `choice[i]` for agent i (`choice` [A_p] i64)."""
+        if self.xy.shape[0] == 1:  # (one sample: views, no copy)
+            return Plan(self.rows, self.xy[0], self.yaw[0], self.speed[0], self.valid[0])
         a = np.arange(len(self.rows))
         return Plan(self.rows, self.xy[choice, a], self.yaw[choice, a], self.speed[choice, a], self.valid[choice, a])
 
