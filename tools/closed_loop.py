@@ -6,7 +6,7 @@ Each run is `tsdit-sumo run` (through bridge.loop) with `--learned all`, in its 
 closed_loop.json and closed_loop.md into --out:
 
     python tools/closed_loop.py [--steps 3000] [--checkpoint PATH] [--sampling-steps N] [--noise-scale S]
-                                [--track-s S] [--replan-every K] [--out runs/closed-loop] [-j 2] [--networks grid ...]
+                                [--track-s S] [--replan-every K] [--candidates K] [--out runs/closed-loop] [-j 2] [--networks grid ...]
                                 [--policies tsdit ...]
 
 `--policies` picks rows from sumo, cv, tsdit and tsdit-nosafety; the native `sumo` run of each network,
