@@ -390,9 +390,18 @@ class Actuator:
             self._columns = tuple(np.concatenate([c, np.array(a, dtype=c.dtype)]) for c, a in zip(self._columns, added))
         return self._columns
 
-    def plan_lanes(self, loc: Located, lateral: np.ndarray, lateral_ahead: np.ndarray, speed: np.ndarray) -> LanePlan:
+    def plan_lanes(self, loc: Located, lateral: np.ndarray, lateral_ahead: np.ndarray, speed: np.ndarray,
+                   length: np.ndarray) -> LanePlan:  # fmt: skip
         """The lane decision for moves whose targets lie `lateral` [n] m left of each vehicle now, and
-        whose plans lie `lateral_ahead` [n] m left a second later."""
+        whose plans lie `lateral_ahead` [n] m left a second later (vehicles `length` [n] m long).
+
+        A vehicle that has driven less than its length onto a normal lane is moved along it and stays on
+        it, unless its route needs another lane before the end: SUMO keeps the lanes its back is still on,
+        and takes its heading from its back to its front, only while it drives the vehicle itself. A
+        `moveToXY` drops them, and the next step the vehicle points along the new lane. Measured on the
+        grid: a 12 m bus just out of a right turn, moved by `moveToXY` because its turned body put the
+        plan's point beside the lane, went 35 -> 90 -> 37 degrees in two steps, and its box swung 5 m
+        into a car crossing behind it."""
         n = len(loc.present)
         internal, on_lane, to_end = loc.internal, loc.on_lane, loc.to_end
         lane = loc.lane_index
@@ -401,7 +410,8 @@ class Actuator:
         normal = on_lane & ~internal
         nearest = lane + np.round(offset / width).astype(np.int64)  # [n] the lane nearest the target
         # (np.minimum / np.maximum: the same as np.clip, 2.8 us against 5.9 at 500 vehicles)
-        want = np.where(normal, np.minimum(np.maximum(nearest, 0), count - 1), -1)
+        entering = normal & (loc.pos < length)  # [n] its back still on the lanes behind
+        want = np.where(normal, np.where(entering, lane, np.minimum(np.maximum(nearest, 0), count - 1)), -1)
         near_end = normal & (to_end < DECISION_MIN_M + DECISION_TIME_S * speed)
         release = near_end & (loc.route_index == loc.route_len - 1) & (loc.route_len > 0)
         required = np.zeros(n, dtype=bool)
@@ -422,7 +432,7 @@ class Actuator:
         # lane already drives)
         stays = to_end > speed * AHEAD_S + AHEAD_MARGIN_M
         drift = np.maximum(np.abs(offset), np.where(stays, np.abs(loc.lat + lateral_ahead), 0.0))  # [n] m
-        along = on_lane & (internal | ((want == lane) & (drift < ALONG_LAT_M))) & self.euler
+        along = on_lane & (internal | ((want == lane) & ((drift < ALONG_LAT_M) | entering))) & self.euler
         return LanePlan(want, required, release, along, normal, loc.lanes)
 
     def commanded(self, vids: list[str]) -> np.ndarray:

@@ -576,7 +576,7 @@ class Loop:
         # (a lane change in progress is placed step by step; a single step's drift is too small to see)
         ahead = to_net(plan.xy[pr, min(age + LOOKAHEAD_STEPS, plan.xy.shape[1] - 1)], self.map.origin) - xy
         lateral_ahead = -heading[:, 1] * ahead[:, 0] + heading[:, 0] * ahead[:, 1]  # [n] m, left positive
-        lanes = act.plan_lanes(loc, lateral, lateral_ahead, frame.speed[fr])
+        lanes = act.plan_lanes(loc, lateral, lateral_ahead, frame.speed[fr], table.length[frame.slot[fr]])
         for j in np.flatnonzero(lanes.release & loc.present):
             act.release(vids[j])
             taken.discard(vids[j])
