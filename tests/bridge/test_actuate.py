@@ -114,3 +114,51 @@ def test_the_per_vehicle_rows_follow_the_vehicles_taken_and_a_reused_row_starts_
             assert loc.route_index.tolist() == [api.vehicle.getRouteIndex(v) for v in taken]
             assert act.advance_all(taken, np.full(len(taken), 5.0), errors) == []
         assert reused >= 10 and len(act._route_len) <= 2 * most + 1, (reused, len(act._route_len), most)
+
+
+
+def _turn(a: float, b: float) -> float:
+    """Degrees between two headings."""
+    return abs((a - b + 180.0) % 360.0 - 180.0)
+
+
+def test_a_truck_not_yet_wholly_on_its_lane_is_moved_along_it_since_a_move_to_xy_would_turn_it(grid_cfg):
+    """SUMO takes a vehicle's heading from its back to its front while it keeps the lanes the back is on.
+    A `moveToXY` onto the new lane drops them: a 12 m truck just out of a turn then points along the new
+    lane at once. So `plan_lanes` moves such a vehicle along its lane even with its plan's point beside
+    it (a turned body puts it there), while one wholly on its lane is moved sideways as planned."""
+    scenario = load_scenario(grid_cfg)
+    errors = Loop._traci_errors()
+    with SumoSession(SessionOptions(config=scenario.config, out_dir=None)) as sim:
+        api, act = sim.api, Actuator(sim.api)
+        v, found = api.vehicle, None
+        for _ in range(3000):  # a truck whose front has just left a junction after a turn
+            sim.step()
+            for vid in v.getIDList():
+                lane = v.getLaneID(vid)
+                if (v.getLength(vid) > 10.0 and not lane.startswith(":") and 0.2 < v.getLanePosition(vid) < 3.0
+                        and v.getSpeed(vid) > 1.0):  # fmt: skip
+                    heading = v.getAngle(vid)  # degrees clockwise from north
+                    (x0, y0), (x1, y1) = api.lane.getShape(lane)[:2]
+                    along = np.degrees(np.arctan2(x1 - x0, y1 - y0)) % 360.0  # the lane's, the same way
+                    if _turn(heading, along) > 20.0:
+                        found = (vid, lane, heading, along)
+                        break
+            if found:
+                break
+        assert found, "no truck came out of a turn"
+        vid, lane, heading, lane_dir = found
+        act.take(vid)
+        loc = act.locate([vid], errors)
+        length = np.array([v.getLength(vid)])
+        beside = np.array([1.0])  # m left of the vehicle: more than ALONG_LAT_M
+        plan = act.plan_lanes(loc, beside, beside, np.array([v.getSpeed(vid)]), length)
+        assert plan.along[0] and plan.hint_lane[0] == loc.lane_index[0]
+        wholly = act.plan_lanes(loc, beside, beside, np.array([v.getSpeed(vid)]), np.array([0.1]))
+        assert not wholly.along[0]
+        # what the rule avoids: the same truck placed with moveToXY at its own front points along the lane
+        x, y = v.getPosition(vid)
+        v.moveToXY(vid, lane.rsplit("_", 1)[0], int(lane.rsplit("_", 1)[1]), x, y, act.invalid_angle, 1)
+        sim.step()
+        turned = v.getAngle(vid)
+        assert _turn(turned, lane_dir) < 2.0 and _turn(turned, heading) > 18.0
