@@ -399,7 +399,7 @@ class Actuator:
         it, unless its route needs another lane before the end: SUMO keeps the lanes its back is still on,
         and takes its heading from its back to its front, only while it drives the vehicle itself. A
         `moveToXY` drops them, and the next step the vehicle points along the new lane. Measured on the
-        grid: a 12 m bus just out of a right turn, moved by `moveToXY` because its turned body put the
+        grid: a 12 m truck just out of a right turn, moved by `moveToXY` because its turned body put the
         plan's point beside the lane, went 35 -> 90 -> 37 degrees in two steps, and its box swung 5 m
         into a car crossing behind it."""
         n = len(loc.present)

@@ -700,8 +700,9 @@ class Loop:
         car freed at a green light or behind a leader that drives on waits for a start that comes late. Of
         two samples, one more often starts; the layer's check keeps the choice from the samples that run a
         light, close on a leader or speed. Measured with the bundled checkpoint, every vehicle learned, the
-        four bundled networks (README, "More samples"): over 1,500 steps 14-60 % faster with 2 samples than
-        with 1; over 3,000 steps the traffic still locks up (-24 to +83 % with 2 or 4 samples)."""
+        four bundled networks over 3,000 steps (README, "More samples"): mean speed -6 to +43 % against 1
+        sample with 2 samples, +16 to +93 % with 4, the corrections about the same; the traffic still
+        locks up."""
         choice = np.zeros(len(samples.rows), dtype=np.int64)  # [A_p]
         pos = survey.pos_of[samples.rows]  # [A_p] positions in the survey (-1: not surveyed)
         on = np.flatnonzero(pos >= 0)  # [m] plan rows judged
