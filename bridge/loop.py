@@ -701,8 +701,8 @@ class Loop:
         two samples, one more often starts; the layer's check keeps the choice from the samples that run a
         light, close on a leader or speed. Measured with the bundled checkpoint, every vehicle learned, the
         four bundled networks over 3,000 steps (README, "More samples"): mean speed -6 to +43 % against 1
-        sample with 2 samples, +16 to +93 % with 4, the corrections about the same; the traffic still
-        locks up."""
+        sample with 2 samples, +16 to +93 % with 4, corrections 0.3-2.5 % of learned steps (1 sample:
+        0.3-1.8 %); the traffic still locks up."""
         choice = np.zeros(len(samples.rows), dtype=np.int64)  # [A_p]
         pos = survey.pos_of[samples.rows]  # [A_p] positions in the survey (-1: not surveyed)
         on = np.flatnonzero(pos >= 0)  # [m] plan rows judged
