@@ -116,7 +116,6 @@ def test_the_per_vehicle_rows_follow_the_vehicles_taken_and_a_reused_row_starts_
         assert reused >= 10 and len(act._route_len) <= 2 * most + 1, (reused, len(act._route_len), most)
 
 
-
 def _turn(a: float, b: float) -> float:
     """Degrees between two headings."""
     return abs((a - b + 180.0) % 360.0 - 180.0)
