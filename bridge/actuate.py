@@ -409,8 +409,8 @@ class Actuator:
         offset = loc.lat + lateral  # [n] m, the target's offset from the current lane's centre line
         normal = on_lane & ~internal
         nearest = lane + np.round(offset / width).astype(np.int64)  # [n] the lane nearest the target
-        # (np.minimum / np.maximum: the same as np.clip, 2.8 us against 5.9 at 500 vehicles)
         entering = normal & (loc.pos < length)  # [n] its back still on the lanes behind
+        # (np.minimum / np.maximum: the same as np.clip, 2.8 us against 5.9 at 500 vehicles)
         want = np.where(normal, np.where(entering, lane, np.minimum(np.maximum(nearest, 0), count - 1)), -1)
         near_end = normal & (to_end < DECISION_MIN_M + DECISION_TIME_S * speed)
         release = near_end & (loc.route_index == loc.route_len - 1) & (loc.route_len > 0)
