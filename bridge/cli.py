@@ -28,6 +28,9 @@ def _add_run(sub) -> argparse.ArgumentParser:
     p.add_argument("--candidates", type=int,
                    help="samples per learned vehicle at each replan; it follows the furthest one the safety layer "
                         "accepts (default 1: the model's one sample)")
+    p.add_argument("--move-off", dest="move_off", action="store_true", default=None,
+                   help="the safety layer starts a standing learned vehicle that is free to go and whose plan waits "
+                        "(counted as a move_off intervention)")
     p.add_argument("--gui", action="store_true", default=None, help="run sumo-gui over TraCI")
     p.add_argument("--port", type=int, help="use TraCI on this port instead of libsumo")
     p.add_argument("--out", help="output folder (default runs/latest)")
@@ -48,7 +51,7 @@ def _cmd_run(args) -> int:
     from bridge.loop import Loop
 
     names = ("scenario", "policy", "checkpoint", "learned", "steps", "end", "seed", "replan_every", "track_s",
-             "candidates", "gui", "port", "out", "fcd", "safety", "threads", "device", "sampling_steps", "noise_scale")  # fmt: skip
+             "candidates", "move_off", "gui", "port", "out", "fcd", "safety", "threads", "device", "sampling_steps", "noise_scale")  # fmt: skip
     cfg = run_config(args.config, {n: getattr(args, n) for n in names})
     loop = Loop(cfg)
     summary = loop.run()

@@ -35,6 +35,11 @@ class RunConfig:
             (1, the default: the model's one sample). Needs the safety layer; a policy with one plan per
             scene (sumo, cv) ignores it. See `Loop._choose` for why, and README "More samples" for why
             it is not the default yet.
+        move_off: the safety layer starts a learned vehicle that stands (on a junction's lane: that
+            creeps) where nothing ahead holds it and its plan gains less than half its type's
+            acceleration: it gets that acceleration for the step, counted as a `move_off`
+            intervention. Needs the safety layer. See `safety.move_off` for the rule and why, and
+            README "Starting standing cars" for why it is not the default.
         gui: run sumo-gui over TraCI.
         port: connect to SUMO over TraCI on this port instead of libsumo.
         out: output folder.
@@ -61,6 +66,7 @@ class RunConfig:
     replan_every: int = 1
     track_s: float = 1.0
     candidates: int = 1
+    move_off: bool = False
     gui: bool = False
     port: int | None = None
     out: str = "runs/latest"

@@ -615,14 +615,16 @@ class Loop:
             speed_now = frame.speed[fr]  # [n] m/s
             env = survey.env.subset(pos[sel])
             within = np.full(len(ids), np.inf)  # (every light on the lane's end is wanted)
-            safety.let_go(act.vehicle, ids, env, speed,
+            start = speed_now + table.accel[slot] * self.dt  # [n] m/s, a start at the type's acceleration
+            max_speed = self._max_speed(loc, sel, slot)
+            # (with move_off a standing vehicle asks its link as if it planned to start: the layer may start it)
+            below = np.where(loc.internal[sel], safety.JUNCTION_CLEAR_MPS, safety.MOVE_OFF_BELOW_MPS)  # [n] m/s
+            ask = np.where(speed_now < below, np.maximum(speed, start), speed) if self.cfg.move_off else speed
+            safety.let_go(act.vehicle, ids, env, ask,
                           lambda r: self._signals_at_end(act, frame, loc, sel[r], within[r]))  # fmt: skip
-            speed, cause = self._guard(speed_now, speed, env, loc, sel, slot)
+            speed, cause = self._guard(speed_now, speed, env, slot, max_speed)
             target, backwards = safety.clamp_advance(xy, target, speed, self.dt, yaw, heading)
             ev.add("intervention", "reverse", t_s, _where(ids, backwards), frame.xy[fr[backwards]])
-            for code in np.unique(cause[cause != safety.OK]):
-                hit = cause == code
-                ev.add("intervention", safety.CAUSES[int(code)], t_s, _where(ids, hit), frame.xy[fr[hit]])
             rest = np.ones(frame.num_vehicles, dtype=bool)
             rest[fr] = False
             others = np.flatnonzero(rest)
@@ -630,11 +632,26 @@ class Loop:
             # the boxes are checked where SUMO will put them
             placed, shift = safety.sumo_lane_shift(along[sel], hint_lane[sel], cur_lane[sel], loc.width[sel],
                                                    loc.lat[sel])  # fmt: skip
-            target, held, off = safety.keep_clear_placed(
-                xy, target, yaw, size[slot], frame.xy[others], frame.yaw[others], size[frame.slot[others]],
-                placed, shift, -loc.lat[sel],
-                hint_lane[sel] != cur_lane[sel], heading=heading,
-            )  # fmt: skip
+
+            def boxes(to: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # `keep_clear_placed` of the moves to `to`
+                return safety.keep_clear_placed(
+                    xy, to, yaw, size[slot], frame.xy[others], frame.yaw[others], size[frame.slot[others]],
+                    placed, shift, -loc.lat[sel], hint_lane[sel] != cur_lane[sel], heading=heading,
+                )  # fmt: skip
+
+            if self.cfg.move_off:
+                kick = safety.move_off(speed_now, speed, start, env, below, accel=table.accel[slot], decel=table.decel[slot],
+                                       tau=table.tau[slot], max_speed=max_speed, dt=self.dt)  # fmt: skip
+                if kick.any():  # started only where the box check lets the start through
+                    started = target.copy()
+                    started[kick] = xy[kick] + heading[kick] * (start[kick] * self.dt)[:, None]
+                    kick &= ~boxes(started)[1]
+                    speed[kick], cause[kick], target[kick] = start[kick], safety.OK, started[kick]
+                ev.add("intervention", "move_off", t_s, _where(ids, kick), frame.xy[fr[kick]])
+            for code in np.unique(cause[cause != safety.OK]):
+                hit = cause == code
+                ev.add("intervention", safety.CAUSES[int(code)], t_s, _where(ids, hit), frame.xy[fr[hit]])
+            target, held, off = boxes(target)
             hint_lane[sel[off]] = cur_lane[sel[off]]
             ev.add("intervention", "lane_change_blocked", t_s, _where(ids, off), frame.xy[fr[off]])
             speed = np.where(held, np.minimum(speed, safety.row_norms(target - xy) / self.dt), speed)
@@ -676,17 +693,23 @@ class Loop:
         st.moves["xy"] += int((moved & ~along[sel]).sum())
         return moved_ids, target[moved], ms
 
-    def _guard(self, speed_now: np.ndarray, speed: np.ndarray, env: safety.Surroundings, loc: Located,
-               at: np.ndarray, slot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-        """The safety layer's answer to the speeds [n] (m/s) planned this step for the vehicles at `at` [n]
-        (positions in `loc`; table rows `slot` [n]; speeds now `speed_now` [n]; what lies ahead `env` [n]):
-        the speed [n] it lets each drive and the cause code [n] of any correction (`safety.guard_speed`)."""
+    def _max_speed(self, loc: Located, at: np.ndarray, slot: np.ndarray) -> np.ndarray:
+        """The fastest speed [n] (m/s) the vehicles at `at` [n] (positions in `loc`; table rows `slot` [n]) may
+        drive: their type's limit and the traffic rules' (`safety.allowed_speed`)."""
         t = self.table
         allowed = safety.allowed_speed(loc.speed_limit[at], loc.next_speed_limit[at], loc.to_end[at], t.decel[slot],
                                        t.speed_factor[slot])  # fmt: skip
+        return np.minimum(t.max_speed[slot], allowed)
+
+    def _guard(self, speed_now: np.ndarray, speed: np.ndarray, env: safety.Surroundings, slot: np.ndarray,
+               max_speed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """The safety layer's answer to the speeds [n] (m/s) planned this step for vehicles of table rows `slot`
+        [n] (speeds now `speed_now` [n]; what lies ahead `env` [n]; their `_max_speed` [n]): the speed [n] it
+        lets each drive and the cause code [n] of any correction (`safety.guard_speed`)."""
+        t = self.table
         return safety.guard_speed(
             speed_now, speed, env, self.dt, accel=t.accel[slot], decel=t.decel[slot],
-            emergency_decel=t.emergency_decel[slot], max_speed=np.minimum(t.max_speed[slot], allowed), tau=t.tau[slot],
+            emergency_decel=t.emergency_decel[slot], max_speed=max_speed, tau=t.tau[slot],
         )  # fmt: skip
 
     def _choose(self, act: Actuator, frame, samples: Samples, survey: _Survey) -> Plan:
@@ -726,7 +749,8 @@ class Loop:
                           lambda r: self._signals_at_end(act, frame, loc, r, within[r]))  # fmt: skip
             survey.env.sumo_speed[at] = env.sumo_speed  # (the write does not ask again)
         tile = np.tile(np.arange(m), k)  # [K * m] each vehicle once per sample
-        guarded, cause = self._guard(speed_now[tile], speed.ravel(), env.subset(tile), loc, tile, slot[tile])
+        guarded, cause = self._guard(speed_now[tile], speed.ravel(), env.subset(tile), slot[tile],
+                                     self._max_speed(loc, tile, slot[tile]))  # fmt: skip
         best = safety.fastest_accepted(speed, guarded.reshape(k, m), cause.reshape(k, m), valid)  # [m]
         judged = loc.present & loc.on_lane
         choice[on[judged]] = best[judged]
@@ -846,6 +870,7 @@ class Loop:
             "replan_every": self.cfg.replan_every,
             "track_s": self.cfg.track_s,
             "candidates": self.candidates,
+            "move_off": self.cfg.move_off and self.cfg.safety,
             "steps": st.steps,
             "sim_time_s": round(sim_time, 6),
             "wall_s": round(wall_s, 3),

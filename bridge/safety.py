@@ -62,7 +62,10 @@ LEADER_SLACK_M = 1.0  # the leader search reaches this far beyond the longest ga
 BOX_MARGIN_M = 0.3
 CLOSE_KEEP_M = 0.05  # two boxes within the margin already keep this gap, or part towards it ...
 CLOSE_PART_M = 0.005  # ... by at least this much a step (m)
-HOLD_FRACTIONS = (0.5, 0.0)  # a move that would come too close is shortened to these parts, in turn
+HOLD_FRACTIONS = (0.5, 0.0)
+MOVE_OFF_BELOW_MPS = 0.5  # `move_off`: a vehicle slower than this stands ...
+MOVE_OFF_FREE_MPS = 3.0  # ... and is free to go where nothing ahead would keep it below this
+JUNCTION_CLEAR_MPS = 3.0  # `move_off`: on a junction's internal lane a vehicle slower than this is started  # a move that would come too close is shortened to these parts, in turn
 
 
 @dataclasses.dataclass(frozen=True)
@@ -370,6 +373,37 @@ def guard_speed(
     # the physical floor: never brake harder than the type's emergency deceleration
     clamp(np.maximum(speed_now - emergency_decel * dt, 0.0), DECEL, below=False)
     return np.maximum(v, 0.0), cause
+
+
+def move_off(speed_now: np.ndarray, speed: np.ndarray, start: np.ndarray, env: Surroundings, below: np.ndarray, *,
+             accel: np.ndarray, decel: np.ndarray, tau: np.ndarray, max_speed: np.ndarray, dt: float) -> np.ndarray:
+    """[n] bool: the standing vehicles the layer starts itself, at `start` [n] m/s (the caller's: the
+    type's acceleration `accel` [n] over the step `dt` from `speed_now` [n]). Each:
+    - stands: slower than `below` [n] m/s (MOVE_OFF_BELOW_MPS; JUNCTION_CLEAR_MPS on a junction's internal
+      lane, which SUMO's drivers leave without stopping, but at a junction's inner waiting point);
+    - waits by its own plan: its guarded `speed` [n] gains less than half of `accel` over the step;
+    - is free to go: no stop line, point to yield at or speed limit (`max_speed` [n]) would keep it below
+      MOVE_OFF_FREE_MPS; its leader is as far, or rolls (MOVE_OFF_BELOW_MPS or faster) with room for
+      `start` (its Krauss safe speed, with `decel` and `tau` [n]); and near a junction SUMO's own driver
+      goes on (as `guard_speed` reads `sumo_speed`: a car our command holds goes where its link is
+      open, `let_go`).
+
+    Why: the model hedges the moment a standing car moves off (README, "The bundled checkpoint": 1.0 %
+    of its samples start a standing car within 1 s, against 7.8 % in the data), and in closed loop a
+    start that comes a little late at every step never comes: queues discharge slowly and the traffic
+    locks up. SUMO's own drivers start as soon as their leader rolls or their light turns green. On a
+    junction the model also slows cars to a creep (measured on the grid: a car going straight slowed
+    from 2.3 to 0.1 m/s in the middle of a junction, free ahead); a car that stays there blocks the
+    crossing traffic, and learned cars held against each other by the box check lock the junction."""
+    zero = np.zeros(len(speed_now))
+    free = (np.asarray(max_speed) >= MOVE_OFF_FREE_MPS) & (safe_speed(env.stop_dist, zero, decel, tau) >= MOVE_OFF_FREE_MPS)
+    if env.yield_dist is not None:
+        free &= safe_speed(env.yield_dist, zero, decel, tau) >= MOVE_OFF_FREE_MPS
+    behind = safe_speed(env.leader_gap, env.leader_speed, decel, tau)  # [n] m/s (inf: no leader)
+    free &= (behind >= MOVE_OFF_FREE_MPS) | ((env.leader_speed >= MOVE_OFF_BELOW_MPS) & (behind >= start))
+    if env.sumo_speed is not None:
+        free &= env.sumo_speed >= np.maximum(speed_now - TOLERANCE_MPS, MOVING_MPS)
+    return free & (speed_now < below) & (speed < speed_now + 0.5 * accel * dt)
 
 
 def fastest_accepted(speed: np.ndarray, guarded: np.ndarray, cause: np.ndarray, valid: np.ndarray) -> np.ndarray:

@@ -6,7 +6,7 @@ Each run is `tsdit-sumo run` (through bridge.loop) with `--learned all`, in its 
 closed_loop.json and closed_loop.md into --out:
 
     python tools/closed_loop.py [--steps 3000] [--checkpoint PATH] [--sampling-steps N] [--noise-scale S]
-                                [--track-s S] [--replan-every K] [--candidates K] [--out runs/closed-loop] [-j 2] [--networks grid ...]
+                                [--track-s S] [--replan-every K] [--candidates K] [--move-off] [--out runs/closed-loop] [-j 2] [--networks grid ...]
                                 [--policies tsdit ...]
 
 `--policies` picks rows from sumo, cv, tsdit and tsdit-nosafety; the native `sumo` run of each network,
@@ -32,7 +32,7 @@ ROWS = {"sumo": ("sumo", True), "cv": ("cv", True), "tsdit": ("tsdit", True), "t
 
 
 def _one(args: tuple) -> dict:
-    network, policy, safety, steps, checkpoint, out, seed, sampling_steps, noise_scale, track_s, replan_every, candidates = args
+    network, policy, safety, steps, checkpoint, out, seed, sampling_steps, noise_scale, track_s, replan_every, candidates, move_off = args
     from bridge.loop import Loop
 
     name = f"{network}-{policy}{'' if safety else '-nosafety'}"
@@ -40,7 +40,7 @@ def _one(args: tuple) -> dict:
                     checkpoint=checkpoint, learned="all", steps=steps, seed=seed, out=str(Path(out) / name),
                     fcd=False, progress=False, threads=1, safety=safety, sampling_steps=sampling_steps,
                     noise_scale=noise_scale, track_s=track_s, replan_every=replan_every,
-                    candidates=candidates)  # fmt: skip
+                    candidates=candidates, move_off=move_off)  # fmt: skip
     s = Loop(cfg).run()
     mon = json.loads((Path(cfg.out) / "monitor.json").read_text())
     return {"name": name, "network": network, "policy": policy, "safety": safety, "summary": s, "monitor": mon}
@@ -87,11 +87,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--replan-every", type=int, default=RunConfig.replan_every, help="run the model every K steps")
     ap.add_argument("--candidates", type=int, default=RunConfig.candidates,
                     help="the model's samples per learned vehicle at each replan (1: one sample)")
+    ap.add_argument("--move-off", action=argparse.BooleanOptionalAction, default=RunConfig.move_off,
+                    help="the safety layer starts standing learned vehicles that are free to go")
     args = ap.parse_args(argv)
     asked = {"sumo", *args.policies}  # the native run: every row is compared with it
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     jobs = [(n, p, safe, args.steps, args.checkpoint, args.out, args.seed, args.sampling_steps, args.noise_scale, args.track_s,
-             args.replan_every, args.candidates)
+             args.replan_every, args.candidates, args.move_off)
             for n in args.networks for row, (p, safe) in ROWS.items() if row in asked]  # fmt: skip
     ctx = multiprocessing.get_context("spawn")
     with cf.ProcessPoolExecutor(max_workers=args.jobs, mp_context=ctx) as pool:
@@ -100,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = [_row(r, native[r["network"]]) for r in results]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "closed_loop.json").write_text(json.dumps({"steps": args.steps, "seed": args.seed, "sampling_steps": args.sampling_steps, "noise_scale": args.noise_scale, "track_s": args.track_s, "replan_every": args.replan_every, "candidates": args.candidates, "rows": rows}, indent=2) + "\n")
+    (out / "closed_loop.json").write_text(json.dumps({"steps": args.steps, "seed": args.seed, "sampling_steps": args.sampling_steps, "noise_scale": args.noise_scale, "track_s": args.track_s, "replan_every": args.replan_every, "candidates": args.candidates, "move_off": args.move_off, "rows": rows}, indent=2) + "\n")
     cols = ["network", "policy", "vehicles", "learned_vehicle_steps", "collisions_sumo", "collisions_box",
             "collisions_per_1000_vkm", "red_light_per_1000_vkm", "offroad_per_1000_vkm", "teleports",
             "fixes_pct_of_learned_steps", "mean_speed_mps", "mean_speed_vs_native_pct", "throughput_veh_per_h",

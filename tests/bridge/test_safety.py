@@ -81,6 +81,29 @@ def test_of_several_samples_the_fastest_the_layer_accepts_is_taken_else_the_one_
     assert safety.fastest_accepted(speed, guarded, cause, valid).tolist() == [2, 1, 1, 0]
 
 
+def test_the_layer_starts_a_standing_vehicle_only_where_nothing_ahead_holds_it_and_its_plan_waits():
+    # vehicles: free; a standing leader 3 m ahead; a red stop line 2 m ahead; SUMO's driver waits at a
+    # junction; already moving; a plan that starts by itself; a 2 m/s speed limit; free and barely
+    # rolling, with SUMO's driver going on at the command; a leader 3 m ahead rolling at 1 m/s; one
+    # rolling as slowly as the car itself; on a junction's lane at 2 m/s, slowing (`below` 3 m/s there)
+    n = 11
+    inf = np.full(n, np.inf)
+    gap, lead, stop, sumo = inf.copy(), np.zeros(n), inf.copy(), inf.copy()
+    gap[1], stop[2], sumo[3], sumo[7] = 3.0, 2.0, 0.0, 0.3
+    gap[8], lead[8], gap[9], lead[9] = 3.0, 1.0, 3.0, 0.3
+    env = safety.Surroundings(gap, lead, stop, sumo, np.zeros(n, bool), inf.copy())
+    speed_now = np.array([0.0, 0.0, 0.0, 0.0, 4.0, 0.0, 0.0, 0.3, 0.0, 0.0, 2.0])
+    plan = np.array([0.0, 0.0, 0.0, 0.0, 4.0, 0.2, 0.0, 0.3, 0.0, 0.0, 1.9])  # m/s (a start at 2.6 m/s^2 gains 0.26)
+    max_speed = np.full(n, 13.9)
+    max_speed[6] = 2.0
+    accel = np.full(n, 2.6)
+    below = np.full(n, safety.MOVE_OFF_BELOW_MPS)
+    below[10] = safety.JUNCTION_CLEAR_MPS
+    kick = safety.move_off(speed_now, plan, speed_now + accel * 0.1, env, below, accel=accel, decel=np.full(n, 4.5),
+                           tau=np.ones(n), max_speed=max_speed, dt=0.1)  # fmt: skip
+    assert kick.tolist() == [True, False, False, False, False, False, False, True, True, False, True]
+
+
 def test_advance_is_shortened_along_its_direction():
     out, back = safety.clamp_advance(np.array([[0.0, 0.0]]), np.array([[3.0, 4.0]]), np.array([10.0]), 0.1,
                                      np.array([np.arctan2(4.0, 3.0)]))  # fmt: skip
