@@ -34,6 +34,7 @@ import numpy as np
 
 from bridge import safety
 from bridge.actuate import AHEAD_S, ALONG_LAT_M, Actuator, Located
+from bridge.crossing import Crossings
 from bridge.config import RunConfig
 from bridge.convert import centre_to_front, to_net
 from bridge.errors import InputError, SimulationError
@@ -245,6 +246,12 @@ class Loop:
         self.events: EventLog | None = None
         self.signals = None  # the SignalLayout, once SUMO runs
         self._minor_links: dict[tuple[str, str], bool] = {}  # (lane, next edge) -> minor link, unsignalised lanes
+        self._crossings: Crossings | None = None  # the junction topology of the crossing rule, once SUMO runs
+        # the crossing rule's crossings: each one's foe lanes as rows of the actuator's lane columns, and all of
+        # them one after the other (None: made again at the next query)
+        self._crossing_of: dict[tuple[int, str], int] = {}
+        self._crossing_foes: list[np.ndarray] = []
+        self._crossing_index: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self.interrupted = False
         self.exit_code = 0
 
@@ -487,6 +494,7 @@ class Loop:
                 table, fr = self.table, rows[on]
                 slot, ids, speed_now = frame.slot[fr], pick(vids, on), frame.speed[fr]
                 top = np.minimum(table.max_speed[slot], speed_now + table.accel[slot] * self.dt)  # [m'] m/s
+                everyone = len(rows) == frame.num_vehicles and bool(loc.present.all())  # every vehicle located
                 got = safety.read_surroundings(
                     act.vehicle, ids, frame.speed_of, speed_now, table.decel[slot],
                     loc.to_end[on], top, table.tau[slot],
@@ -494,7 +502,8 @@ class Loop:
                     min_gap=table.min_gap[slot], longest=float(table.length[frame.slot].max()),
                     free_ahead=self._free_ahead(act, frame, rows, loc, on, errors),
                     commanded=act.commanded_at(loc.row[on]), dawdle=table.sigma[slot] * table.accel[slot] * self.dt,
-                    minor_at_end=lambda r: self._minor_at_end(act, api, loc, on[r]), dt=self.dt,
+                    minor_at_end=lambda r: self._minor_at_end(act, api, loc, on[r]),
+                    crossing_wait=lambda r: self._crossing_wait(act, api, loc, on[r], everyone), dt=self.dt,
                 )  # fmt: skip
                 env.leader_gap[on], env.leader_speed[on] = got.leader_gap, got.leader_speed
                 env.stop_dist[on], env.sumo_speed[on], env.held[on] = got.stop_dist, got.sumo_speed, got.held
@@ -795,6 +804,53 @@ class Loop:
                 minor[key] = bool(prio) and not prio[0]
             out.append(minor[key])
         return np.asarray(out, dtype=bool)
+
+    def _crossing_wait(self, act: Actuator, api, loc, sel: np.ndarray, everyone: bool) -> np.ndarray:
+        """`safety.read_surroundings`' crossing_wait [k] m for the located vehicles at `sel` [k]: from a
+        normal lane, its end where the junction lane the vehicle enters towards its route's next edge has
+        a foe with a vehicle on it; on a junction lane that ends at an inner waiting point, that point where
+        the lane after it has one (`bridge.crossing`); inf elsewhere. `everyone`: `loc` holds every vehicle
+        in the simulation, whose lanes then tell which lanes are taken (no calls); else SUMO is asked
+        how many vehicles are on each foe lane, once a step."""
+        if self._crossings is None:
+            self._crossings = Crossings(api.lane)
+        cx = self._crossings
+        known = self._crossing_of  # (lane row, next edge) -> crossing (-1: none)
+        keys = list(zip(loc.lane_row[sel].tolist(), act.next_edges_at(loc.row[sel])))
+        ids = np.fromiter(map(known.get, keys, itertools.repeat(-2)), np.int64, len(keys))  # [k]
+        for j in np.flatnonzero(ids == -2).tolist():  # met for the first time
+            lane, nxt = act.lane_ids(np.array([keys[j][0]]))[0], keys[j][1]
+            ahead = (cx.after_wait(lane) if lane.startswith(":") else cx.entered(lane, nxt) if nxt else "") if lane else ""
+            if ahead:
+                self._crossing_foes.append(act.lane_rows(list(cx.foes(ahead))))
+                self._crossing_index = None  # (made again below)
+            ids[j] = known[keys[j]] = len(self._crossing_foes) - 1 if ahead else -1
+        out = np.full(len(sel), np.inf)
+        at = np.flatnonzero(ids >= 0)
+        if not len(at):
+            return out
+        if self._crossing_index is None:  # every crossing's foe rows, one after the other
+            sizes = np.fromiter(map(len, self._crossing_foes), np.int64, len(self._crossing_foes))
+            self._crossing_index = (np.concatenate(self._crossing_foes), np.cumsum(sizes) - sizes, sizes)
+        flat, first, sizes = self._crossing_index
+        if everyone:
+            taken = np.zeros(max(int(loc.lane_row.max(initial=0)), int(flat.max(initial=0))) + 1, dtype=bool)
+            taken[loc.lane_row] = True
+            taken[0] = False  # (row 0: off any lane)
+        else:
+            rows = np.unique(flat)
+            taken = np.zeros(int(rows.max(initial=0)) + 1, dtype=bool)
+            taken[rows] = [api.lane.getLastStepVehicleNumber(x) > 0 for x in act.lane_ids(rows)]
+        # (a crossing without foes reads its neighbour's first one, masked: reduceat takes no empty segment)
+        busy = np.logical_or.reduceat(taken[flat], np.minimum(first, len(flat) - 1)) & (sizes > 0) if len(flat) \
+            else np.zeros(len(sizes), dtype=bool)  # fmt: skip
+        hit = at[busy[ids[at]]]  # [h] positions in sel
+        if len(hit):
+            sel_hit = sel[hit]
+            length = np.array([loc.lanes[i].length if loc.internal[i] else 0.0 for i in sel_hit.tolist()])
+            dist = np.where(loc.internal[sel_hit], length - loc.pos[sel_hit], loc.to_end[sel_hit])
+            out[hit] = dist - safety.STOP_MARGIN_M
+        return out
 
     def _own_signals(self, act: Actuator, frame, survey: _Survey) -> np.ndarray:
         """`SceneTensors.agent_signal` [A] of the frame's vehicles: each surveyed one's own stop line,

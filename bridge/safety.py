@@ -116,7 +116,8 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
                       signal_at_end: Callable[[np.ndarray, np.ndarray], list[str]] | None = None, *,
                       min_gap: np.ndarray, longest: float, free_ahead: np.ndarray | None = None,
                       commanded: np.ndarray | None = None, dawdle: np.ndarray | None = None,
-                      minor_at_end: Callable[[np.ndarray], np.ndarray] | None = None, dt: float = 0.1) -> Surroundings:  # fmt: skip
+                      minor_at_end: Callable[[np.ndarray], np.ndarray] | None = None,
+                      crossing_wait: Callable[[np.ndarray], np.ndarray] | None = None, dt: float = 0.1) -> Surroundings:  # fmt: skip
     """One getLeader per vehicle, looking as far as a leader could slow it; SUMO's junction speed for
     those near the end of their lane; the junction's foes and signal for those that could reach its
     stop line too fast to stop. `v` is SUMO's vehicle domain (`api.vehicle`, or the
@@ -159,6 +160,11 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
     that can reach such a link asks it (`getNextLinks`' isOpen, ~22 us a call) and, where it is
     closed and the vehicle can still stop braking at its comfortable deceleration over the step `dt`
     (s), stops before it. Standing vehicles are `held` and ask their link in `let_go`.
+
+    `crossing_wait(rows)` [k] m (None: not checked): for the vehicles at `rows` near a junction, the
+    distance to the point before which each must wait because another vehicle is on a junction lane
+    crossing or merging with the one it enters next (`bridge.crossing`; inf: none). A vehicle that can
+    still stop there, as at a closed minor link, does.
     """
     n = len(ids)
     gap = np.full(n, np.inf)
@@ -243,6 +249,14 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
                                  bool, len(at))  # fmt: skip
             hit = rows[at[closed]]
             yld[hit] = np.minimum(yld[hit], dist[at[closed]])
+    if crossing_wait is not None and len(rows):
+        wait = crossing_wait(rows)  # [k] m
+        at = np.flatnonzero(np.isfinite(wait))
+        if len(at):
+            r = rows[at]
+            sp = np.asarray(speed)[r]
+            calm = safe_speed(wait[at], np.zeros(len(at)), decel[r], tau[r]) >= sp - decel[r] * dt
+            yld[r[calm]] = np.minimum(yld[r[calm]], wait[at[calm]])
     return Surroundings(gap, lspeed, stop, sumo_speed, held, yld)
 
 
