@@ -1,10 +1,10 @@
-"""Which junction lanes a learned vehicle crosses next, and whether another vehicle is on one of their foes.
+"""Which junction lane a learned vehicle enters next, and its foes (the safety layer's crossing rule).
 
 Learned vehicles do not meet each other in SUMO's junction model: measured on the grid with every vehicle
 learned, `getJunctionFoes` listed no foe for a car turning left across an oncoming learned car, before it
 entered the junction and on the junction, and the lane's link read open the whole time. Both cars drove
-in, the box check held each against the other, and the junction locked (README, "Starting standing
-cars"). So the safety layer keeps its own rule, in the spirit of SUMO's: a vehicle does not drive onto a
+in, the box check held each against the other, and the junction locked (README, "The safety
+layer"). So the safety layer keeps its own rule, in the spirit of SUMO's: a vehicle does not drive onto a
 junction lane (an internal lane) while another vehicle is on a lane of that junction that crosses or
 merges with it (SUMO's internal foes, `lane.getInternalFoes`). A left turn with an inner waiting point
 is two internal lanes: the vehicle enters the first while its foes are clear, waits at its end, and
@@ -16,8 +16,6 @@ and step (`lane.getLastStepVehicleNumber`), only for the vehicles near a junctio
 """
 
 from __future__ import annotations
-
-from collections.abc import Callable
 
 
 class Crossings:

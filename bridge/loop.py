@@ -34,9 +34,9 @@ import numpy as np
 
 from bridge import safety
 from bridge.actuate import AHEAD_S, ALONG_LAT_M, Actuator, Located
-from bridge.crossing import Crossings
 from bridge.config import RunConfig
 from bridge.convert import centre_to_front, to_net
+from bridge.crossing import Crossings
 from bridge.errors import InputError, SimulationError
 from bridge.events import EventLog
 from bridge.monitor import ClosedLoopMonitor

@@ -29,7 +29,8 @@ def test_a_left_turn_crosses_the_junction_in_two_parts_with_a_waiting_point_betw
     assert cx.entered("right1C1_1", "nowhere") == ""
 
 
-def test_no_learned_car_drives_onto_a_junction_lane_it_could_still_wait_for_while_a_foe_of_it_is_taken(grid_cfg, tmp_path):
+def test_no_learned_car_drives_onto_a_junction_lane_it_could_still_wait_for_while_a_foe_of_it_is_taken(grid_cfg, tmp_path,
+                                                                                                       straight):
     """Every vehicle learned, each planning to gain 1.5 m/s^2 whatever lies ahead, over 1,500 steps of the
     grid. At each step, a car whose next junction lane (entered from its lane's end towards its route's
     next edge, or past the inner waiting point it is on) has a foe lane with a vehicle on it, and that
@@ -39,23 +40,8 @@ def test_no_learned_car_drives_onto_a_junction_lane_it_could_still_wait_for_whil
     from where the loop located every vehicle; where it did not locate them all (some are SUMO's), it
     asks SUMO: made to ask here too, it gives the same answer."""
     import numpy as np
-    import torch
 
     from bridge import safety
-    from bridge.policies import ConstantVelocityPolicy, Samples
-
-    class Eager(ConstantVelocityPolicy):
-        def plan(self, scene, seed):
-            rows = torch.nonzero(scene.predicted).flatten().numpy()  # [A_p]
-            now = scene.agent_state[rows, -1].double().numpy()  # [A_p, 4]
-            t = np.arange(1, 81) * scene.dt  # [T] s
-            s = now[:, 3, None] * t + 0.75 * t**2  # [A_p, T] m along the heading
-            heading = np.stack([np.cos(now[:, 2]), np.sin(now[:, 2])], -1)  # [A_p, 2]
-            xy = now[:, None, :2] + s[..., None] * heading[:, None]  # [A_p, T, 2]
-            speed = now[:, 3, None] + 1.5 * t
-            yaw = np.broadcast_to(now[:, 2:3], speed.shape)
-            one = Samples(rows, xy[None], yaw[None], speed[None], np.ones((1, *speed.shape), bool))
-            return one.take(np.zeros(len(rows), dtype=np.int64))
 
     def entries_it_had_to_wait_for(name: str, rule: bool, ask_sumo: bool = False) -> int:
         cx = Crossings(libsumo.lane)
@@ -83,7 +69,7 @@ def test_no_learned_car_drives_onto_a_junction_lane_it_could_still_wait_for_whil
 
         cfg = RunConfig(scenario=str(grid_cfg), policy="cv", steps=1500, fcd=False, out=str(tmp_path / name),
                         progress=False).validate()  # fmt: skip
-        loop = Loop(cfg, policy=Eager(), on_step=on_step)
+        loop = Loop(cfg, policy=straight(lambda v: v, lambda v: np.full(len(v), 1.5)), on_step=on_step)
         if not rule:
             loop._crossing_wait = lambda act, api, loc, sel, everyone: np.full(len(sel), np.inf)
         if ask_sumo:

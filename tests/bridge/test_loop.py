@@ -150,15 +150,15 @@ def test_a_start_that_each_plan_puts_a_little_later_comes_only_when_the_loop_fol
     assert restarts(1.0) >= 5
 
 
-def test_each_learned_vehicle_follows_the_fastest_of_its_samples_that_the_safety_layer_accepts(grid_cfg, tmp_path):
+def test_each_learned_vehicle_follows_the_fastest_of_its_samples_that_the_safety_layer_accepts(grid_cfg, tmp_path,
+                                                                                             straight_samples):
     """A policy with three samples a replan: keep the speed, gain 1 m/s^2, gain 30 m/s^2 (beyond every car's
     limit). Of them each car takes the fastest the layer lets through unchanged: no step is corrected for its
     acceleration (the reckless sample alone is corrected at a good share of steps), and the cars drive
     faster than with the first sample alone (constant speed never regains what the layer takes from it)."""
     import numpy as np
-    import torch
 
-    from bridge.policies import ConstantVelocityPolicy, Samples
+    from bridge.policies import ConstantVelocityPolicy
 
     class Gains(ConstantVelocityPolicy):
         stochastic = True
@@ -168,16 +168,7 @@ def test_each_learned_vehicle_follows_the_fastest_of_its_samples_that_the_safety
             self.gains = np.array(gains)  # [K] m/s^2
 
         def samples(self, scene, seed, k):
-            rows = torch.nonzero(scene.predicted).flatten().numpy()  # [A_p]
-            now = scene.agent_state[rows, -1].double().numpy()  # [A_p, 4]
-            t = np.arange(1, 81) * scene.dt  # [T] s
-            gain = self.gains[:k, None, None]  # [K, 1, 1]
-            s = now[None, :, 3, None] * t + 0.5 * gain * t**2  # [K, A_p, T] m along the heading
-            heading = np.stack([np.cos(now[:, 2]), np.sin(now[:, 2])], -1)  # [A_p, 2]
-            xy = now[None, :, None, :2] + s[..., None] * heading[None, :, None]  # [K, A_p, T, 2]
-            speed = now[None, :, 3, None] + gain * t  # [K, A_p, T]
-            yaw = np.broadcast_to(now[None, :, 2:3], speed.shape)
-            return Samples(rows, xy, yaw, speed, np.ones(speed.shape, bool))
+            return straight_samples(scene, lambda v: v, lambda v: self.gains[:k, None] + 0.0 * v)
 
         def plan(self, scene, seed):
             return self.samples(scene, seed, 1).take(np.zeros(int(scene.predicted.sum()), dtype=np.int64))
@@ -196,35 +187,21 @@ def test_each_learned_vehicle_follows_the_fastest_of_its_samples_that_the_safety
     assert chosen["traffic"]["mean_speed_mps"] > 1.2 * first["traffic"]["mean_speed_mps"]  # (measured: 6.05 against 4.74)
 
 
-def test_with_move_off_the_layer_starts_cars_whose_driver_never_moves_off_and_only_those(grid_cfg, tmp_path):
+def test_with_move_off_the_layer_starts_cars_whose_driver_never_moves_off_and_only_those(grid_cfg, tmp_path, straight):
     """A driver that gains 1 m/s^2 while it moves and never starts from standing (slower than 0.5 m/s). On
     its own, every car the lights or the queues stop stays there. With `move_off` the layer starts such a
     car where nothing ahead holds it, counted for each step it does; the traffic then keeps moving, with no
     collision."""
     import numpy as np
-    import torch
 
-    from bridge.policies import ConstantVelocityPolicy, Samples
-
-    class NeverStarts(ConstantVelocityPolicy):
-        def plan(self, scene, seed):
-            rows = torch.nonzero(scene.predicted).flatten().numpy()  # [A_p]
-            now = scene.agent_state[rows, -1].double().numpy()  # [A_p, 4]
-            t = np.arange(1, 81) * scene.dt  # [T] s
-            gain = np.where(now[:, 3] < safety.MOVE_OFF_BELOW_MPS, 0.0, 1.0)[:, None]  # [A_p, 1] m/s^2
-            v0 = np.where(now[:, 3] < safety.MOVE_OFF_BELOW_MPS, 0.0, now[:, 3])[:, None]
-            s = v0 * t + 0.5 * gain * t**2  # [A_p, T] m along the heading
-            heading = np.stack([np.cos(now[:, 2]), np.sin(now[:, 2])], -1)  # [A_p, 2]
-            xy = now[:, None, :2] + s[..., None] * heading[:, None]  # [A_p, T, 2]
-            speed = v0 + gain * t
-            yaw = np.broadcast_to(now[:, 2:3], speed.shape)
-            samples = Samples(rows, xy[None], yaw[None], speed[None], np.ones((1, *speed.shape), bool))
-            return samples.take(np.zeros(len(rows), dtype=np.int64))
+    def never_starts():
+        standing = lambda v: v < safety.MOVE_OFF_BELOW_MPS
+        return straight(lambda v: np.where(standing(v), 0.0, v), lambda v: np.where(standing(v), 0.0, 1.0))
 
     def run(name, move_off):
         cfg = RunConfig(scenario=str(grid_cfg), policy="cv", steps=900, move_off=move_off, fcd=False,
                         out=str(tmp_path / name), progress=False).validate()  # fmt: skip
-        return Loop(cfg, policy=NeverStarts()).run()
+        return Loop(cfg, policy=never_starts()).run()
 
     started, stuck = run("started", True), run("stuck", False)
     assert started["move_off"] and not stuck["move_off"]
