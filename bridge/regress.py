@@ -10,6 +10,7 @@ A suite (YAML, paths relative to the suite file):
     replan_every: 1                    # optional
     track_s: null                      # optional: seconds of each plan followed (null: the run's default)
     candidates: null                   # optional, for tsdit: samples per learned vehicle (null: the run's default)
+    move_off: false                    # optional: the safety layer starts standing learned cars (`run --move-off`)
     checkpoint: null                   # optional, for tsdit
     sampling_steps: null               # optional, for tsdit: the sampler's DDIM steps (null: the checkpoint's)
     noise_scale: null                  # optional, for tsdit: its start-noise scale, 0..1 (null: the checkpoint's)
@@ -55,7 +56,7 @@ log = logging.getLogger(__name__)
 
 BASELINE_FORMAT = 1
 SUITE_KEYS = {"name", "description", "steps", "seeds", "policies", "learned", "replan_every", "track_s", "candidates",
-              "checkpoint", "sampling_steps", "noise_scale", "scenarios", "metrics"}  # fmt: skip
+              "move_off", "checkpoint", "sampling_steps", "noise_scale", "scenarios", "metrics"}  # fmt: skip
 TOLERANCE_KEYS = {"abs", "rel", "worse"}
 POLICIES = ("sumo", "cv", "tsdit")
 
@@ -99,6 +100,7 @@ class Case:
     noise_scale: float | None = None  # the model sampler's start-noise scale (None: the checkpoint's)
     track_s: float | None = None  # seconds of each plan the loop follows (None: RunConfig's default)
     candidates: int | None = None  # the model's samples per learned vehicle (None: RunConfig's default)
+    move_off: bool = False  # the safety layer starts standing learned vehicles (RunConfig.move_off)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -172,6 +174,9 @@ def load_suite(path: str | Path) -> Suite:
     if candidates is not None and (not isinstance(candidates, int) or isinstance(candidates, bool)
                                    or not 1 <= candidates <= MAX_CANDIDATES):  # fmt: skip
         raise InputError(src, f"'candidates' must be an integer within 1..{MAX_CANDIDATES}, got {candidates!r}")
+    move_off = data.get("move_off", False)
+    if not isinstance(move_off, bool):
+        raise InputError(src, f"'move_off' must be true or false, got {move_off!r}")
     ckpt = data.get("checkpoint")
     if ckpt is not None:
         ckpt = str((p.parent / str(ckpt)).resolve())
@@ -218,7 +223,7 @@ def load_suite(path: str | Path) -> Suite:
     cases = tuple(
         Case(f"{label}-{pol}-s{seed}", str(f), seed, pol, steps, learned, replan, ckpt,
              sampling_steps=sampling_steps, noise_scale=None if noise_scale is None else float(noise_scale),
-             track_s=None if track_s is None else float(track_s), candidates=candidates)
+             track_s=None if track_s is None else float(track_s), candidates=candidates, move_off=move_off)
         for label, f in scenarios
         for pol in policies
         for seed in seeds
@@ -241,7 +246,7 @@ def run_case(case: Case, out_dir: str) -> dict:
         scenario=case.scenario, policy=case.policy, checkpoint=case.checkpoint, learned=case.learned,
         steps=case.steps, seed=case.seed, replan_every=case.replan_every, out=out_dir, fcd=False,
         progress=False, threads=case.threads, sampling_steps=case.sampling_steps, noise_scale=case.noise_scale,
-        **track,
+        move_off=case.move_off, **track,
     ).validate(case.name)  # fmt: skip
     summary = run_with_monitor(cfg)
     mon = Path(out_dir) / "monitor.json"

@@ -103,6 +103,7 @@ def test_missing_scenario_is_bad_input_in_one_line(tmp_path):
         ("steps: 10\nnoise_scale: 2\nscenarios: [grid/grid.sumocfg]\nmetrics: {vehicle_km: {rel: 1}}\n", "noise_scale"),
         ("steps: 10\ntrack_s: -1\nscenarios: [grid/grid.sumocfg]\nmetrics: {vehicle_km: {rel: 1}}\n", "track_s"),
         ("steps: 10\ncandidates: 0\nscenarios: [grid/grid.sumocfg]\nmetrics: {vehicle_km: {rel: 1}}\n", "candidates"),
+        ("steps: 10\nmove_off: 1\nscenarios: [grid/grid.sumocfg]\nmetrics: {vehicle_km: {rel: 1}}\n", "move_off"),
         ("steps: 10\nsampling_steps: 0\nscenarios: [grid/grid.sumocfg]\nmetrics: {vehicle_km: {rel: 1}}\n",
          "sampling_steps"),
     ],

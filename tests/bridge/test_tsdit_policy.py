@@ -19,6 +19,8 @@ def test_bundled_checkpoint_drives_the_grid_without_collisions(grid_cfg, tmp_pat
     assert s["checkpoint"] == str(default_checkpoint())
     assert s["sampling_steps"] == load_checkpoint(default_checkpoint())[0].cfg.sampling_steps
     assert s["candidates"] == RunConfig.candidates == 1  # the model's one sample (more: --candidates)
+    assert s["move_off"] is RunConfig.move_off is False  # the layer starts no car itself (--move-off does)
+    assert "move_off" not in s["events"]["interventions"]
     assert s["learned_vehicle_steps"] > 1000
     assert s["events"]["collisions"] == 0 and s["events"]["teleports"] == 0
     mon = json.loads((tmp_path / "monitor.json").read_text())
