@@ -821,8 +821,8 @@ class Loop:
         for j in np.flatnonzero(ids == -2).tolist():  # met for the first time
             lane, nxt = act.lane_ids(np.array([keys[j][0]]))[0], keys[j][1]
             ahead = (cx.after_wait(lane) if lane.startswith(":") else cx.entered(lane, nxt) if nxt else "") if lane else ""
-            if ahead:
-                self._crossing_foes.append(act.lane_rows(list(cx.foes(ahead))))
+            if ahead:  # (its own lane is never its foe: a car queued at an inner waiting point waits for others)
+                self._crossing_foes.append(act.lane_rows([f for f in cx.foes(ahead) if f != lane]))
                 self._crossing_index = None  # (made again below)
             ids[j] = known[keys[j]] = len(self._crossing_foes) - 1 if ahead else -1
         out = np.full(len(sel), np.inf)
@@ -837,9 +837,9 @@ class Loop:
             taken = np.zeros(max(int(loc.lane_row.max(initial=0)), int(flat.max(initial=0))) + 1, dtype=bool)
             taken[loc.lane_row] = True
             taken[0] = False  # (row 0: off any lane)
-        else:
-            rows = np.unique(flat)
-            taken = np.zeros(int(rows.max(initial=0)) + 1, dtype=bool)
+        else:  # the foe lanes of the crossings asked about now
+            rows = np.unique(np.concatenate([self._crossing_foes[c] for c in np.unique(ids[at]).tolist()]))
+            taken = np.zeros(int(flat.max(initial=0)) + 1, dtype=bool)
             taken[rows] = [api.lane.getLastStepVehicleNumber(x) > 0 for x in act.lane_ids(rows)]
         # (a crossing without foes reads its neighbour's first one, masked: reduceat takes no empty segment)
         busy = np.logical_or.reduceat(taken[flat], np.minimum(first, len(flat) - 1)) & (sizes > 0) if len(flat) \
