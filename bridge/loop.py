@@ -624,11 +624,12 @@ class Loop:
             speed_now = frame.speed[fr]  # [n] m/s
             env = survey.env.subset(pos[sel])
             within = np.full(len(ids), np.inf)  # (every light on the lane's end is wanted)
-            start = speed_now + table.accel[slot] * self.dt  # [n] m/s, a start at the type's acceleration
             max_speed = self._max_speed(loc, sel, slot)
-            # (with move_off a standing vehicle asks its link as if it planned to start: the layer may start it)
-            below = np.where(loc.internal[sel], safety.JUNCTION_CLEAR_MPS, safety.MOVE_OFF_BELOW_MPS)  # [n] m/s
-            ask = np.where(speed_now < below, np.maximum(speed, start), speed) if self.cfg.move_off else speed
+            ask = speed
+            if self.cfg.move_off:  # a standing vehicle asks its link as if it planned to start: the layer may start it
+                start = speed_now + table.accel[slot] * self.dt  # [n] m/s, a start at the type's acceleration
+                below = np.where(loc.internal[sel], safety.JUNCTION_CLEAR_MPS, safety.MOVE_OFF_BELOW_MPS)  # [n] m/s
+                ask = np.where(speed_now < below, np.maximum(speed, start), speed)
             safety.let_go(act.vehicle, ids, env, ask,
                           lambda r: self._signals_at_end(act, frame, loc, sel[r], within[r]))  # fmt: skip
             speed, cause = self._guard(speed_now, speed, env, slot, max_speed)

@@ -62,10 +62,10 @@ LEADER_SLACK_M = 1.0  # the leader search reaches this far beyond the longest ga
 BOX_MARGIN_M = 0.3
 CLOSE_KEEP_M = 0.05  # two boxes within the margin already keep this gap, or part towards it ...
 CLOSE_PART_M = 0.005  # ... by at least this much a step (m)
-HOLD_FRACTIONS = (0.5, 0.0)
+HOLD_FRACTIONS = (0.5, 0.0)  # a move that would come too close is shortened to these parts, in turn
 MOVE_OFF_BELOW_MPS = 0.5  # `move_off`: a vehicle slower than this stands ...
 MOVE_OFF_FREE_MPS = 3.0  # ... and is free to go where nothing ahead would keep it below this
-JUNCTION_CLEAR_MPS = 3.0  # `move_off`: on a junction's internal lane a vehicle slower than this is started  # a move that would come too close is shortened to these parts, in turn
+JUNCTION_CLEAR_MPS = 3.0  # `move_off`: on a junction's internal lane a vehicle slower than this is started
 
 
 @dataclasses.dataclass(frozen=True)
