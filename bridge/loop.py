@@ -628,7 +628,7 @@ class Loop:
             ask = speed
             if self.cfg.move_off:  # a standing vehicle asks its link as if it planned to start: the layer may start it
                 start = speed_now + table.accel[slot] * self.dt  # [n] m/s, a start at the type's acceleration
-                below = np.where(loc.internal[sel], safety.JUNCTION_CLEAR_MPS, safety.MOVE_OFF_BELOW_MPS)  # [n] m/s
+                below = np.where(self._clears(act, loc, sel), safety.JUNCTION_CLEAR_MPS, safety.MOVE_OFF_BELOW_MPS)  # [n]
                 ask = np.where(speed_now < below, np.maximum(speed, start), speed)
             safety.let_go(act.vehicle, ids, env, ask,
                           lambda r: self._signals_at_end(act, frame, loc, sel[r], within[r]))  # fmt: skip
@@ -805,6 +805,21 @@ class Loop:
                 minor[key] = bool(prio) and not prio[0]
             out.append(minor[key])
         return np.asarray(out, dtype=bool)
+
+    def _clears(self, act: Actuator, loc, sel: np.ndarray) -> np.ndarray:
+        """[n] bool: the located vehicles at `sel` [n] that are on a junction's internal lane without an inner
+        waiting point at its end (`move_off` keeps them moving: SUMO's drivers leave a junction without
+        stopping). On the first part of a turn that waits inside the junction a car may have to stop for the
+        crossing rule, so it is not started there (measured on the grid with `--move-off`, seed 1, 91 s: a
+        left-turner started on that part reached its waiting point at 3.6 m/s, too fast to stop for an
+        oncoming car, and the two locked the junction)."""
+        out = loc.internal[sel].copy()
+        at = np.flatnonzero(out)
+        if len(at):
+            cx = self._crossings or Crossings(act.api.lane)
+            self._crossings = cx
+            out[at] = [not cx.after_wait(lane) for lane in act.lane_ids(loc.lane_row[sel[at]])]
+        return out
 
     def _crossing_wait(self, act: Actuator, api, loc, sel: np.ndarray, everyone: bool) -> np.ndarray:
         """`safety.read_surroundings`' crossing_wait [k] m for the located vehicles at `sel` [k]: from a
