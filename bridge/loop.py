@@ -246,7 +246,7 @@ class Loop:
         self.events: EventLog | None = None
         self.signals = None  # the SignalLayout, once SUMO runs
         self._minor_links: dict[tuple[str, str], bool] = {}  # (lane, next edge) -> minor link, unsignalised lanes
-        self._crossings: Crossings | None = None  # the junction topology of the crossing rule, once SUMO runs
+        self._crossings: Crossings | None = None  # the junction topology of the crossing rule (`_drive`)
         # the crossing rule's crossings: each one's foe lanes as rows of the actuator's lane columns, and all of
         # them one after the other (None: made again at the next query)
         self._crossing_of: dict[tuple[int, str], int] = {}
@@ -307,6 +307,7 @@ class Loop:
         self.signals = obs.signals
         self.table = obs.table
         self.routes = RouteAhead(api, self.map.origin) if self.policy.reads_route else None
+        self._crossings = Crossings(api.lane)
         self.monitor = ClosedLoopMonitor(self.map, obs.signals, dt=self.dt) if cfg.monitor else None
         option = api.simulation.getOption
         act = Actuator(api, euler=str(option("step-method.ballistic")).lower() != "true",
@@ -649,19 +650,24 @@ class Loop:
                     placed, shift, -loc.lat[sel], hint_lane[sel] != cur_lane[sel], heading=heading,
                 )  # fmt: skip
 
+            checked = None  # `boxes` of the final targets, where the start's check already is that
             if self.cfg.move_off:
                 kick = safety.move_off(speed_now, speed, start, env, below, accel=table.accel[slot], decel=table.decel[slot],
                                        tau=table.tau[slot], max_speed=max_speed, dt=self.dt)  # fmt: skip
                 if kick.any():  # started only where the box check lets the start through
                     started = target.copy()
                     started[kick] = xy[kick] + heading[kick] * (start[kick] * self.dt)[:, None]
-                    kick &= ~boxes(started)[1]
+                    checked = boxes(started)
+                    blocked = kick & checked[1]
+                    kick &= ~blocked
                     speed[kick], cause[kick], target[kick] = start[kick], safety.OK, started[kick]
+                    if blocked.any():  # (those keep their plan: the targets changed, checked again below)
+                        checked = None
                 ev.add("intervention", "move_off", t_s, _where(ids, kick), frame.xy[fr[kick]])
             for code in np.unique(cause[cause != safety.OK]):
                 hit = cause == code
                 ev.add("intervention", safety.CAUSES[int(code)], t_s, _where(ids, hit), frame.xy[fr[hit]])
-            target, held, off = boxes(target)
+            target, held, off = boxes(target) if checked is None else checked
             hint_lane[sel[off]] = cur_lane[sel[off]]
             ev.add("intervention", "lane_change_blocked", t_s, _where(ids, off), frame.xy[fr[off]])
             speed = np.where(held, np.minimum(speed, safety.row_norms(target - xy) / self.dt), speed)
@@ -760,7 +766,7 @@ class Loop:
             survey.env.sumo_speed[at] = env.sumo_speed  # (the write does not ask again)
         tile = np.tile(np.arange(m), k)  # [K * m] each vehicle once per sample
         guarded, cause = self._guard(speed_now[tile], speed.ravel(), env.subset(tile), slot[tile],
-                                     self._max_speed(loc, tile, slot[tile]))  # fmt: skip
+                                     self._max_speed(loc, np.arange(m), slot)[tile])  # fmt: skip
         best = safety.fastest_accepted(speed, guarded.reshape(k, m), cause.reshape(k, m), valid)  # [m]
         judged = loc.present & loc.on_lane
         choice[on[judged]] = best[judged]
@@ -816,9 +822,7 @@ class Loop:
         out = loc.internal[sel].copy()
         at = np.flatnonzero(out)
         if len(at):
-            cx = self._crossings or Crossings(act.api.lane)
-            self._crossings = cx
-            out[at] = [not cx.after_wait(lane) for lane in act.lane_ids(loc.lane_row[sel[at]])]
+            out[at] = [not self._crossings.after_wait(lane) for lane in act.lane_ids(loc.lane_row[sel[at]])]
         return out
 
     def _crossing_wait(self, act: Actuator, api, loc, sel: np.ndarray, everyone: bool) -> np.ndarray:
@@ -828,8 +832,6 @@ class Loop:
         the lane after it has one (`bridge.crossing`); inf elsewhere. `everyone`: `loc` holds every vehicle
         in the simulation, whose lanes then tell which lanes are taken (no calls); else SUMO is asked
         how many vehicles are on each foe lane, once a step."""
-        if self._crossings is None:
-            self._crossings = Crossings(api.lane)
         cx = self._crossings
         known = self._crossing_of  # (lane row, next edge) -> crossing (-1: none)
         keys = list(zip(loc.lane_row[sel].tolist(), act.next_edges_at(loc.row[sel])))

@@ -31,16 +31,18 @@ NETWORKS = ("grid", "arterial", "highway", "roundabout")
 ROWS = {"sumo": ("sumo", True), "cv": ("cv", True), "tsdit": ("tsdit", True), "tsdit-nosafety": ("tsdit", False)}
 
 
+# the flags passed on to every run's RunConfig, as they are
+PASSED = ("steps", "checkpoint", "seed", "sampling_steps", "noise_scale", "track_s", "replan_every", "candidates",
+          "move_off")  # fmt: skip
+
+
 def _one(args: tuple) -> dict:
-    network, policy, safety, steps, checkpoint, out, seed, sampling_steps, noise_scale, track_s, replan_every, candidates, move_off = args
+    network, policy, safety, out, passed = args  # passed: the PASSED flags' values by name
     from bridge.loop import Loop
 
     name = f"{network}-{policy}{'' if safety else '-nosafety'}"
-    cfg = RunConfig(scenario=str(ROOT / "networks" / network / f"{network}.sumocfg"), policy=policy,
-                    checkpoint=checkpoint, learned="all", steps=steps, seed=seed, out=str(Path(out) / name),
-                    fcd=False, progress=False, threads=1, safety=safety, sampling_steps=sampling_steps,
-                    noise_scale=noise_scale, track_s=track_s, replan_every=replan_every,
-                    candidates=candidates, move_off=move_off)  # fmt: skip
+    cfg = RunConfig(scenario=str(ROOT / "networks" / network / f"{network}.sumocfg"), policy=policy, learned="all",
+                    out=str(Path(out) / name), fcd=False, progress=False, threads=1, safety=safety, **passed)  # fmt: skip
     s = Loop(cfg).run()
     mon = json.loads((Path(cfg.out) / "monitor.json").read_text())
     return {"name": name, "network": network, "policy": policy, "safety": safety, "summary": s, "monitor": mon}
@@ -92,9 +94,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     asked = {"sumo", *args.policies}  # the native run: every row is compared with it
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    jobs = [(n, p, safe, args.steps, args.checkpoint, args.out, args.seed, args.sampling_steps, args.noise_scale, args.track_s,
-             args.replan_every, args.candidates, args.move_off)
-            for n in args.networks for row, (p, safe) in ROWS.items() if row in asked]  # fmt: skip
+    passed = {k: getattr(args, k) for k in PASSED}
+    jobs = [(n, p, safe, args.out, passed) for n in args.networks for row, (p, safe) in ROWS.items() if row in asked]
     ctx = multiprocessing.get_context("spawn")
     with cf.ProcessPoolExecutor(max_workers=args.jobs, mp_context=ctx) as pool:
         results = list(pool.map(_one, jobs))
@@ -102,7 +103,8 @@ def main(argv: list[str] | None = None) -> int:
     rows = [_row(r, native[r["network"]]) for r in results]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "closed_loop.json").write_text(json.dumps({"steps": args.steps, "seed": args.seed, "sampling_steps": args.sampling_steps, "noise_scale": args.noise_scale, "track_s": args.track_s, "replan_every": args.replan_every, "candidates": args.candidates, "move_off": args.move_off, "rows": rows}, indent=2) + "\n")
+    settings = {k: passed[k] for k in PASSED if k != "checkpoint"}  # (the keys closed_loop.json has always had)
+    (out / "closed_loop.json").write_text(json.dumps({**settings, "rows": rows}, indent=2) + "\n")
     cols = ["network", "policy", "vehicles", "learned_vehicle_steps", "collisions_sumo", "collisions_box",
             "collisions_per_1000_vkm", "red_light_per_1000_vkm", "offroad_per_1000_vkm", "teleports",
             "fixes_pct_of_learned_steps", "mean_speed_mps", "mean_speed_vs_native_pct", "throughput_veh_per_h",

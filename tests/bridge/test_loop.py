@@ -168,7 +168,7 @@ def test_each_learned_vehicle_follows_the_fastest_of_its_samples_that_the_safety
             self.gains = np.array(gains)  # [K] m/s^2
 
         def samples(self, scene, seed, k):
-            return straight_samples(scene, lambda v: v, lambda v: self.gains[:k, None] + 0.0 * v)
+            return straight_samples(scene, lambda v: v, lambda v: self.gains[:k, None])
 
         def plan(self, scene, seed):
             return self.samples(scene, seed, 1).take(np.zeros(int(scene.predicted.sum()), dtype=np.int64))
