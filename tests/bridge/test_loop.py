@@ -184,7 +184,7 @@ def test_each_learned_vehicle_follows_the_fastest_of_its_samples_that_the_safety
     _, reckless_accel = run("reckless", (30.0,), 1)
     assert chosen["candidates"] == 3 and first["candidates"] == 1
     assert chosen_accel == 0.0 and reckless_accel > 0.05
-    assert chosen["traffic"]["mean_speed_mps"] > 1.2 * first["traffic"]["mean_speed_mps"]  # (measured: 6.05 against 4.74)
+    assert chosen["traffic"]["mean_speed_mps"] > 1.2 * first["traffic"]["mean_speed_mps"]  # (measured: 5.95 against 4.74)
 
 
 def test_with_move_off_the_layer_starts_cars_whose_driver_never_moves_off_and_only_those(grid_cfg, tmp_path, straight):
@@ -211,7 +211,7 @@ def test_with_move_off_the_layer_starts_cars_whose_driver_never_moves_off_and_on
     assert started["events"]["collisions"] == 0
     monitor = json.loads((tmp_path / "started" / "monitor.json").read_text())
     assert monitor["all"]["collisions"] == 0 and monitor["all"]["red_light_violations"] == 0
-    # (measured: 4.82 against 3.37 m/s, 360 against 160 veh/h; the rest wait at red lights and behind them)
+    # (measured: 5.45 against 3.37 m/s, 440 against 160 veh/h; the rest wait at red lights and behind them)
     assert started["traffic"]["mean_speed_mps"] > 1.2 * stuck["traffic"]["mean_speed_mps"]
     assert started["traffic"]["throughput_veh_per_h"] > 1.5 * stuck["traffic"]["throughput_veh_per_h"]
 
