@@ -86,6 +86,9 @@ class Located:
         next_speed_limit: m/s, the speed limit of the route's next edge (inf: none, or not taken).
         row: i64, each vehicle's row of the actuator's per-vehicle state (0: absent; `Actuator.routes_at`,
             `next_edges_at`, `commanded_at` read it).
+        left_row: i64, the junction lane the vehicle drove off last, as a row of `Actuator.lane_columns()`
+            (0: none, or it came from a normal lane): its back is still on it while `pos` is less than its
+            length. Known from where `Actuator.locate` found it before (0 where it was not located since).
     """
 
     present: np.ndarray
@@ -105,16 +108,17 @@ class Located:
     speed_limit: np.ndarray
     next_speed_limit: np.ndarray
     row: np.ndarray
+    left_row: np.ndarray
 
     @staticmethod
     def of(present, lanes, rows, columns, pos, lat, route_index, route_len, next_lanes, next_speed_limit,
-           vehicle_row) -> Located:  # fmt: skip
+           vehicle_row, left_row) -> Located:  # fmt: skip
         """Derive the per-lane arrays once (the write path reads them several times a step): `rows` [n]
         index `columns`, the per-lane arrays of `Actuator.lane_columns()`."""
         on_lane, internal, lane_index, length, width, count, limit = (c[rows] for c in columns)
         to_end = np.where(length > 0.0, length - pos, 0.0)
         return Located(present, lanes, rows, pos, lat, route_index, route_len, lane_index, on_lane, internal,
-                       to_end, width, count, next_lanes, limit, next_speed_limit, vehicle_row)  # fmt: skip
+                       to_end, width, count, next_lanes, limit, next_speed_limit, vehicle_row, left_row)  # fmt: skip
 
     def subset(self, idx: np.ndarray) -> Located:
         """The rows `idx` [m] (positions into these arrays; all of them in order: this one itself)."""
@@ -186,8 +190,12 @@ class Actuator:
         self._next_lanes = np.zeros(1, dtype=np.int64)  # [R] `Located.next_lanes` at that index
         self._next_edge: list[str] = [""]  # [R] the route's edge after that index ("": none)
         self._next_limit = np.full(1, math.inf)  # [R] that edge's speed limit (m/s; inf: none)
+        # the lane row each was on when last located, and the junction lane it drove off last (`Located.left_row`)
+        self._lane_at = np.zeros(1, dtype=np.int64)  # [R]
+        self._left = np.zeros(1, dtype=np.int64)  # [R]
 
-    _ROW_ARRAYS = ("_commanded", "_route_len", "_index_edge", "_index", "_next_lanes", "_next_limit")
+    _ROW_ARRAYS = ("_commanded", "_route_len", "_index_edge", "_index", "_next_lanes", "_next_limit", "_lane_at",
+                   "_left")  # fmt: skip
 
     def _new_row(self) -> int:
         if not self._spare:  # full: double (row 0 stays the defaults)
@@ -315,7 +323,18 @@ class Actuator:
         nl = self._next_lanes[vr]
         nl[~present] = 0
         return Located.of(present, lanes, rows, columns, pos, lat, ri, self._route_len[vr], nl, self._next_limit[vr],
-                          vr)  # fmt: skip
+                          vr, self._left_lanes(vr, rows, present, columns[1]))  # fmt: skip
+
+    def _left_lanes(self, vr: np.ndarray, rows: np.ndarray, present: np.ndarray, internal: np.ndarray) -> np.ndarray:
+        """`Located.left_row` [n] of the vehicles at rows `vr` [n] of the per-vehicle state, found on the lanes at
+        `rows` [n] (`internal`: the lane columns' internal flags), and remembered for the next call."""
+        here = np.flatnonzero(present & (vr > 0))
+        r, now = vr[here], rows[here]
+        was = self._lane_at[r]
+        off = np.flatnonzero((now != was) & (was > 0))  # drove onto another lane since
+        self._left[r[off]] = np.where(internal[was[off]], was[off], 0)
+        self._lane_at[r] = now
+        return self._left[vr] * present
 
     def _route_indices(self, vids: list[str], vr: np.ndarray, rows: np.ndarray, edge: np.ndarray) -> np.ndarray:
         """Route index [n] of each vehicle (all present; rows `vr` [n] of the per-vehicle state), on the lanes

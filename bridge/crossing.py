@@ -10,12 +10,33 @@ merges with it (SUMO's internal foes, `lane.getInternalFoes`). A left turn with 
 is two internal lanes: the vehicle enters the first while its foes are clear, waits at its end, and
 goes on while the second's foes are clear.
 
+A vehicle whose link gives way (a minor link: SUMO's state `g`, `m` or `s`; the link at an inner
+waiting point always is one) also waits while a learned vehicle arrives on a major link (`G`, `M`)
+within `safety.YIELD_HORIZON_S` whose way through the junction (`path`) takes one of those foe lanes.
+At a priority junction SUMO does list such an arriving car among the waiting car's junction foes, but
+yielding to it there stops the car short of the conflict point, past its waiting point, with its box in
+the arriving car's way; the arriving car, which has the right of way, lists no foe. Measured on the
+arterial with `--move-off` (seed 0, 164 s): a left-turner crept on from its waiting point while an
+oncoming learned car was 8 m from the junction at 11.5 m/s, and the two stood locked in the junction
+for the rest of the run. A vehicle whose way has an inner waiting point waits for arrivals at that
+point, not before the junction, as in SUMO. It does not wait for an arriving vehicle that can still
+stop comfortably and whose own junction lane has the waiting vehicle's lane as a foe: that one waits
+for it by the rule above (on the bundled grid the first part of a left turn is a foe of the oncoming
+lanes), and waiting for each other would lock both.
+
 The topology is read once per lane. Which lanes are taken comes from the lanes the loop located every
-vehicle on, where it located every vehicle (every one learned); else SUMO is asked once per foe lane
-and step (`lane.getLastStepVehicleNumber`), only for the vehicles near a junction.
+vehicle on, where it located every vehicle (every one learned), counting the junction lane a vehicle
+drove off while its back is still on it (measured: a left-turner touched the back of a 12 m truck that
+had just left the junction, a SUMO collision); else SUMO is asked once per foe lane and step
+(`lane.getLastStepVehicleNumber`), only for the vehicles near a junction. The arriving vehicles are the
+learned ones the loop located (SUMO's own drivers register their approach, and SUMO's junction model
+makes the learned vehicle's own driver wait for them: `safety.read_surroundings`).
 """
 
 from __future__ import annotations
+
+MINOR = frozenset("gms")  # link states that give way to arrivals on major links (SUMO's LinkState)
+MAJOR = frozenset("GM")  # link states with the right of way
 
 
 class Crossings:
@@ -24,26 +45,53 @@ class Crossings:
 
     def __init__(self, lane):
         self.lane = lane
-        self._entered: dict[tuple[str, str], str] = {}  # (normal lane, next edge) -> the internal lane entered ("": none)
-        self._after_wait: dict[str, str] = {}  # internal lane -> the internal lane after its inner waiting point ("")
+        # (normal lane, next edge) -> the internal lane entered ("": none) and the link's state when first read
+        self._entered: dict[tuple[str, str], tuple[str, str]] = {}
+        # internal lane -> the internal lane after its inner waiting point ("") and that link's state
+        self._after_wait: dict[str, tuple[str, str]] = {}
         self._foes: dict[str, tuple[str, ...]] = {}  # internal lane -> its internal foe lanes
 
-    def entered(self, lane: str, next_edge: str) -> str:
-        """The internal lane a vehicle enters from the end of normal `lane` towards `next_edge` ("": none known)."""
+    def _entry(self, lane: str, next_edge: str) -> tuple[str, str]:
         key = (lane, next_edge)
         got = self._entered.get(key)
         if got is None:
-            vias = [str(link[4]) for link in self.lane.getLinks(lane) if str(link[0]).rpartition("_")[0] == next_edge]
-            got = self._entered[key] = vias[0] if vias else ""
+            links = [link for link in self.lane.getLinks(lane) if str(link[0]).rpartition("_")[0] == next_edge]
+            got = self._entered[key] = (str(links[0][4]), str(links[0][5])) if links else ("", "")
         return got
+
+    def _wait(self, internal: str) -> tuple[str, str]:
+        got = self._after_wait.get(internal)
+        if got is None:
+            links = [link for link in self.lane.getLinks(internal) if str(link[4]).startswith(":")]
+            got = self._after_wait[internal] = (str(links[0][4]), str(links[0][5])) if links else ("", "")
+        return got
+
+    def entered(self, lane: str, next_edge: str) -> str:
+        """The internal lane a vehicle enters from the end of normal `lane` towards `next_edge` ("": none known)."""
+        return self._entry(lane, next_edge)[0]
+
+    def entry_state(self, lane: str, next_edge: str) -> str:
+        """The state of the link from the end of normal `lane` towards `next_edge` as SUMO gave it when first
+        read: a signal's state changes since (read the light instead), any other link's stays."""
+        return self._entry(lane, next_edge)[1]
 
     def after_wait(self, internal: str) -> str:
         """The internal lane after the inner waiting point at the end of `internal` ("": it has none)."""
-        got = self._after_wait.get(internal)
-        if got is None:
-            vias = [str(link[4]) for link in self.lane.getLinks(internal) if str(link[4]).startswith(":")]
-            got = self._after_wait[internal] = vias[0] if vias else ""
-        return got
+        return self._wait(internal)[0]
+
+    def wait_state(self, internal: str) -> str:
+        """The state of the link at the inner waiting point at the end of `internal` ("": none; SUMO's give way,
+        `m`)."""
+        return self._wait(internal)[1]
+
+    def path(self, lane: str, next_edge: str) -> tuple[str, ...]:
+        """The internal lanes a vehicle drives from the end of normal `lane` towards `next_edge`: the one it
+        enters and each one after an inner waiting point."""
+        out, internal = [], self.entered(lane, next_edge)
+        while internal and internal not in out:
+            out.append(internal)
+            internal = self.after_wait(internal)
+        return tuple(out)
 
     def foes(self, internal: str) -> tuple[str, ...]:
         got = self._foes.get(internal)

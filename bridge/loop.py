@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bridge import safety
+from bridge import crossing, safety
 from bridge.actuate import AHEAD_S, ALONG_LAT_M, Actuator, Located
 from bridge.config import RunConfig
 from bridge.convert import centre_to_front, to_net
@@ -85,6 +85,20 @@ def tracked_speed(speed_now: np.ndarray, ahead_m: np.ndarray, horizon_s: float, 
 def _plan_rows(plan_of: dict[str, int], ids) -> np.ndarray:
     """Each vehicle's row in the plan [A] (-1: none)."""
     return np.fromiter(map(plan_of.get, ids, itertools.repeat(-1)), np.int64, len(ids))
+
+
+_STATE_NEVER, _STATE_ALWAYS = -2, -1  # `_link_states` codes of a link whose state is never / always one asked for
+
+
+def _link_states(code: np.ndarray, chars: str, states: frozenset[str]) -> np.ndarray:
+    """[n] bool: whether each link's state is one of `states`, from its code [n]: _STATE_NEVER, _STATE_ALWAYS
+    (a link without a signal, whose state stays), or the index of its signal's character in `chars`
+    (the frame's signal states)."""
+    out = code == _STATE_ALWAYS
+    lit = np.flatnonzero(code >= 0)
+    if len(lit):
+        out[lit] = [chars[c] in states for c in code[lit].tolist()]
+    return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -247,11 +261,20 @@ class Loop:
         self.signals = None  # the SignalLayout, once SUMO runs
         self._minor_links: dict[tuple[str, str], bool] = {}  # (lane, next edge) -> minor link, unsignalised lanes
         self._crossings: Crossings | None = None  # the junction topology of the crossing rule (`_drive`)
-        # the crossing rule's crossings: each one's foe lanes as rows of the actuator's lane columns, and all of
-        # them one after the other (None: made again at the next query)
+        # the crossing rule's crossings: each one's foe lanes as rows of the actuator's lane columns, its lanes into
+        # its junction (`_feeders`, made once per junction), and all foe lanes one after the other with where each
+        # crossing's begin, how many, and each one's `_link_states` code: its vehicle gives way there
         self._crossing_of: dict[tuple[int, str], int] = {}
         self._crossing_foes: list[np.ndarray] = []
-        self._crossing_index: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._crossing_feeders: list[np.ndarray] = []
+        self._junction_feeders: dict[str, np.ndarray] = {}
+        self._crossing_index = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64))
+        # the arrivals the crossing rule yields to, per (lane row, next edge) of a located vehicle: its way's
+        # junction lanes as lane rows, the foes of the first, and its link's `_link_states` code for a major link
+        self._approach_of: dict[tuple[int, str], int] = {}
+        self._approach_path: list[np.ndarray] = []
+        self._approach_foes: list[frozenset[int]] = []  # the foe lanes (rows) of the junction lane it enters
+        self._approach_major: list[int] = []
         self.interrupted = False
         self.exit_code = 0
 
@@ -504,7 +527,7 @@ class Loop:
                     free_ahead=self._free_ahead(act, frame, rows, loc, on, errors),
                     commanded=act.commanded_at(loc.row[on]), dawdle=table.sigma[slot] * table.accel[slot] * self.dt,
                     minor_at_end=lambda r: self._minor_at_end(act, api, loc, on[r]),
-                    crossing_wait=lambda r: self._crossing_wait(act, api, loc, on[r], everyone), dt=self.dt,
+                    crossing_wait=lambda r: self._crossing_wait(act, api, loc, on[r], everyone, frame, rows), dt=self.dt,
                 )  # fmt: skip
                 env.leader_gap[on], env.leader_speed[on] = got.leader_gap, got.leader_speed
                 env.stop_dist[on], env.sumo_speed[on], env.held[on] = got.stop_dist, got.sumo_speed, got.held
@@ -825,50 +848,142 @@ class Loop:
             out[at] = [not self._crossings.after_wait(lane) for lane in act.lane_ids(loc.lane_row[sel[at]])]
         return out
 
-    def _crossing_wait(self, act: Actuator, api, loc, sel: np.ndarray, everyone: bool) -> np.ndarray:
+    def _crossing_wait(self, act: Actuator, api, loc, sel: np.ndarray, everyone: bool, frame, rows: np.ndarray) -> np.ndarray:
         """`safety.read_surroundings`' crossing_wait [k] m for the located vehicles at `sel` [k]: from a
         normal lane, its end where the junction lane the vehicle enters towards its route's next edge has
         a foe with a vehicle on it; on a junction lane that ends at an inner waiting point, that point where
-        the lane after it has one (`bridge.crossing`); inf elsewhere. `everyone`: `loc` holds every vehicle
-        in the simulation, whose lanes then tell which lanes are taken (no calls); else SUMO is asked
-        how many vehicles are on each foe lane, once a step."""
+        the lane after it has one (`bridge.crossing`); inf elsewhere. Where the vehicle's link there gives
+        way, also while a located vehicle arrives on a major link whose way crosses one of those foes
+        (`_arriving`), unless that one can still stop comfortably and its own junction lane has the
+        vehicle's lane as a foe: it waits for the vehicle by this same rule, and waiting for it too would
+        lock both. `loc` locates the vehicles at `rows` [m] of `frame`.
+        `everyone`: `loc` holds every vehicle in the simulation, whose lanes then tell which lanes are taken
+        (no calls; a vehicle whose back is still on the junction lane it drove off takes that lane too);
+        else SUMO is asked how many vehicles are on each foe lane, once a step."""
         cx = self._crossings
         known = self._crossing_of  # (lane row, next edge) -> crossing (-1: none)
         keys = list(zip(loc.lane_row[sel].tolist(), act.next_edges_at(loc.row[sel])))
         ids = np.fromiter(map(known.get, keys, itertools.repeat(-2)), np.int64, len(keys))  # [k]
-        for j in np.flatnonzero(ids == -2).tolist():  # met for the first time
+        new, gives_new = [], []  # the foe rows and `_link_states` codes of the crossings met for the first time
+        for j in np.flatnonzero(ids == -2).tolist():
             lane, nxt = act.lane_ids(np.array([keys[j][0]]))[0], keys[j][1]
             ahead = (cx.after_wait(lane) if lane.startswith(":") else cx.entered(lane, nxt) if nxt else "") if lane else ""
             if ahead:  # (its own lane is never its foe: a car queued at an inner waiting point waits for others)
-                self._crossing_foes.append(act.lane_rows([f for f in cx.foes(ahead) if f != lane]))
-                self._crossing_index = None  # (made again below)
+                new.append(act.lane_rows([f for f in cx.foes(ahead) if f != lane]))
+                gives_new.append(self._gives_way(lane, nxt, ahead))
+                self._crossing_foes.append(new[-1])
+                self._crossing_feeders.append(self._feeders(act, api, ahead))
             ids[j] = known[keys[j]] = len(self._crossing_foes) - 1 if ahead else -1
+        if new:  # (appended: the crossings met so far stay where they are)
+            flat, first, sizes, gives = self._crossing_index
+            added = np.fromiter(map(len, new), np.int64, len(new))
+            self._crossing_index = (np.concatenate([flat, *new]), np.concatenate([first, len(flat) + np.cumsum(added) - added]),
+                                    np.concatenate([sizes, added]), np.concatenate([gives, gives_new]))  # fmt: skip
         out = np.full(len(sel), np.inf)
         at = np.flatnonzero(ids >= 0)
         if not len(at):
             return out
-        if self._crossing_index is None:  # every crossing's foe rows, one after the other
-            sizes = np.fromiter(map(len, self._crossing_foes), np.int64, len(self._crossing_foes))
-            self._crossing_index = (np.concatenate(self._crossing_foes), np.cumsum(sizes) - sizes, sizes)
-        flat, first, sizes = self._crossing_index
+        flat, first, sizes, gives = self._crossing_index
         if everyone:
-            taken = np.zeros(max(int(loc.lane_row.max(initial=0)), int(flat.max(initial=0))) + 1, dtype=bool)
+            size = max(int(loc.lane_row.max(initial=0)), int(loc.left_row.max(initial=0)), int(flat.max(initial=0)))
+            taken = np.zeros(size + 1, dtype=bool)
             taken[loc.lane_row] = True
+            taken[loc.left_row[loc.pos < self.table.length[frame.slot[rows]]]] = True  # (measured: a car turned into a truck's back)
             taken[0] = False  # (row 0: off any lane)
         else:  # the foe lanes of the crossings asked about now
-            rows = np.unique(np.concatenate([self._crossing_foes[c] for c in np.unique(ids[at]).tolist()]))
+            foes = np.unique(np.concatenate([self._crossing_foes[c] for c in np.unique(ids[at]).tolist()]))
             taken = np.zeros(int(flat.max(initial=0)) + 1, dtype=bool)
-            taken[rows] = [api.lane.getLastStepVehicleNumber(x) > 0 for x in act.lane_ids(rows)]
-        # (a crossing without foes reads its neighbour's first one, masked: reduceat takes no empty segment)
-        busy = np.logical_or.reduceat(taken[flat], np.minimum(first, len(flat) - 1)) & (sizes > 0) if len(flat) \
-            else np.zeros(len(sizes), dtype=bool)  # fmt: skip
-        hit = at[busy[ids[at]]]  # [h] positions in sel
+            taken[foes] = [api.lane.getLastStepVehicleNumber(x) > 0 for x in act.lane_ids(foes)]
+
+        def any_foe(lanes: np.ndarray) -> np.ndarray:  # [crossings] a foe lane of each is one of `lanes` [rows] bool
+            # (a crossing without foes reads its neighbour's first one, masked: reduceat takes no empty segment)
+            if not len(flat):
+                return np.zeros(len(sizes), dtype=bool)
+            return np.logical_or.reduceat(lanes[flat], np.minimum(first, len(flat) - 1)) & (sizes > 0)
+
+        busy = any_foe(taken)[ids[at]]  # [k'] for the vehicles at `at`
+        minor = _link_states(gives[ids[at]], frame.signal_chars, crossing.MINOR) & ~busy  # [k'] their link gives way
+        if minor.any():  # the arrivals on the lanes into their junctions
+            feeders = np.unique(np.concatenate([self._crossing_feeders[c] for c in np.unique(ids[at[minor]]).tolist()]))
+            arriving = self._arriving(act, loc, frame, rows, feeders)
+            if arriving:
+                ways = np.concatenate([self._approach_path[a] for a, _calm in arriving])
+                coming = np.zeros(max(int(ways.max(initial=0)), int(flat.max(initial=0))) + 1, dtype=bool)
+                coming[ways] = True
+                for q in np.flatnonzero(minor & any_foe(coming)[ids[at]]).tolist():  # (a few vehicles a step)
+                    lane = int(loc.lane_row[sel[at[q]]])
+                    kept = [self._approach_path[a] for a, calm in arriving if not (calm and lane in self._approach_foes[a])]
+                    busy[q] = len(kept) == len(arriving) or (
+                        bool(kept) and bool(np.isin(self._crossing_foes[ids[at[q]]], np.concatenate(kept)).any()))
+        hit = at[busy]  # [h] positions in sel
         if len(hit):
             sel_hit = sel[hit]
             length = np.array([loc.lanes[i].length if loc.internal[i] else 0.0 for i in sel_hit.tolist()])
             dist = np.where(loc.internal[sel_hit], length - loc.pos[sel_hit], loc.to_end[sel_hit])
             out[hit] = dist - safety.STOP_MARGIN_M
         return out
+
+    def _gives_way(self, lane: str, next_edge: str, ahead: str) -> int:
+        """Whether a vehicle at the end of `lane` (towards `next_edge`), about to enter junction lane `ahead`,
+        gives way to arrivals on major links (`_link_states`' code: the state of its link there). On a
+        normal lane whose way has an inner waiting point it does so at that point instead (never here)."""
+        cx = self._crossings
+        if lane.startswith(":"):
+            return _STATE_ALWAYS if cx.wait_state(lane) in crossing.MINOR else _STATE_NEVER
+        if cx.after_wait(ahead):
+            return _STATE_NEVER
+        return self._link_code(lane, next_edge, cx.entry_state(lane, next_edge), crossing.MINOR)
+
+    def _link_code(self, lane: str, next_edge: str, static: str, states: frozenset[str]) -> int:
+        """`_link_states`' code of the link from `lane` towards `next_edge` for the states `states`: its
+        signal's character, or (no signal) whether its state `static` is one of them."""
+        c = self.signals.link_char.get((lane, next_edge), -1) if lane in self.signals.signalled_lanes else -1
+        return c if c >= 0 else _STATE_ALWAYS if static in states else _STATE_NEVER
+
+    def _feeders(self, act: Actuator, api, internal: str) -> np.ndarray:
+        """The lanes into the junction of the junction lane `internal`, as lane rows (none where SUMO does not
+        say: the arrivals are then not looked for)."""
+        junction = internal[1:].rpartition("_")[0].rpartition("_")[0]  # (":<junction>_<link>_<lane>")
+        got = self._junction_feeders.get(junction)
+        if got is None:
+            try:
+                edges = api.junction.getIncomingEdges(junction)
+                lanes = [f"{e}_{i}" for e in edges for i in range(int(api.edge.getLaneNumber(e)))]
+            except self._traci_errors():
+                lanes = []
+            got = self._junction_feeders[junction] = act.lane_rows(lanes)
+        return got
+
+    def _arriving(self, act: Actuator, loc, frame, rows: np.ndarray, lanes: np.ndarray) -> list[tuple[int, bool]]:
+        """The approaches (`_approach_path`, `_approach_foes`) of the vehicles located by `loc` (at `rows` [m] of
+        `frame`) on `lanes` (lane rows) that arrive on a major link within `safety.YIELD_HORIZON_S`, faster
+        than `safety.FOE_MOVING_MPS`, each with whether the vehicle can still stop comfortably before its
+        lane's end (a vehicle that can waits by the crossing rule where its junction lane has a foe taken)."""
+        t, slot, speed = self.table, frame.slot[rows], frame.speed[rows]
+        on = np.zeros(max(int(loc.lane_row.max(initial=0)), int(lanes.max(initial=0))) + 1, dtype=bool)
+        on[lanes] = True
+        on[0] = False
+        cand = np.flatnonzero(on[loc.lane_row] & loc.present & (speed > safety.FOE_MOVING_MPS)
+                              & (loc.to_end < speed * safety.YIELD_HORIZON_S))  # fmt: skip
+        if not len(cand):
+            return []
+        known, cx = self._approach_of, self._crossings
+        keys = list(zip(loc.lane_row[cand].tolist(), act.next_edges_at(loc.row[cand])))
+        ids = np.fromiter(map(known.get, keys, itertools.repeat(-1)), np.int64, len(keys))  # [c]
+        for j in np.flatnonzero(ids < 0).tolist():  # met for the first time
+            lane, nxt = act.lane_ids(np.array([keys[j][0]]))[0], keys[j][1]
+            path = cx.path(lane, nxt) if nxt else ()
+            self._approach_path.append(act.lane_rows(list(path)))
+            self._approach_foes.append(frozenset(act.lane_rows(list(cx.foes(path[0]))).tolist()) if path else frozenset())
+            self._approach_major.append(self._link_code(lane, nxt, cx.entry_state(lane, nxt), crossing.MAJOR) if path
+                                        else _STATE_NEVER)  # fmt: skip
+            ids[j] = known[keys[j]] = len(self._approach_path) - 1
+        major = _link_states(np.asarray(self._approach_major, dtype=np.int64)[ids], frame.signal_chars, crossing.MAJOR)
+        cand, ids = cand[major], ids[major]
+        s, d = slot[cand], t.decel[slot[cand]]
+        calm = safety.safe_speed(loc.to_end[cand] - safety.STOP_MARGIN_M, np.zeros(len(cand)), d, t.tau[s]) \
+            >= speed[cand] - d * self.dt  # fmt: skip
+        return list(dict.fromkeys(zip(ids.tolist(), calm.tolist())))
 
     def _own_signals(self, act: Actuator, frame, survey: _Survey) -> np.ndarray:
         """`SceneTensors.agent_signal` [A] of the frame's vehicles: each surveyed one's own stop line,

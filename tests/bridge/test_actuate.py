@@ -161,3 +161,34 @@ def test_a_truck_not_yet_wholly_on_its_lane_is_moved_along_it_since_a_move_to_xy
         sim.step()
         turned = v.getAngle(vid)
         assert _turn(turned, lane_dir) < 2.0 and _turn(turned, heading) > 18.0
+
+
+def test_a_located_vehicle_knows_the_junction_lane_it_drove_off_last(grid_cfg):
+    """Over 600 steps of the grid (SUMO's drivers), each located vehicle's `left_row` is the junction lane it
+    was on when last located on another lane, or none where it came from a normal lane or was first
+    located where it is: the crossing rule takes a junction lane as taken while a vehicle's back is still
+    on it."""
+    scenario = load_scenario(grid_cfg)
+    with SumoSession(SessionOptions(config=scenario.config, out_dir=None)) as sim:
+        api = sim.api
+        act = Actuator(api)
+        errors, known = Loop._traci_errors(), set()
+        expect: dict[str, str] = {}  # vehicle -> the junction lane it drove off last ("": none)
+        last: dict[str, str] = {}  # vehicle -> its lane when last located
+        left_junction = 0
+        for _ in range(600):
+            sim.step()
+            ids = list(api.vehicle.getIDList())
+            for vid in known - set(ids):
+                act.forget(vid)
+                expect.pop(vid, None)
+                last.pop(vid, None)
+            known = set(ids)
+            loc = act.locate(ids, errors)
+            for vid, lane in zip(ids, act.lane_ids(loc.lane_row)):
+                if vid in last and last[vid] != lane:
+                    expect[vid] = last[vid] if last[vid].startswith(":") else ""
+                    left_junction += bool(expect[vid]) and not lane.startswith(":")
+                last[vid] = lane
+            assert act.lane_ids(loc.left_row) == [expect.get(v, "") for v in ids]
+        assert left_junction > 30  # (vehicles driving off a junction onto a normal lane)

@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import libsumo
 import pytest
 
@@ -48,11 +50,20 @@ def test_no_learned_car_drives_onto_a_junction_lane_it_could_still_wait_for_whil
         must_wait: dict[str, str] = {}  # vehicle -> the junction lane it had to wait for, a step ago
         bad = 0
 
+        left: dict[str, str] = {}  # vehicle -> the junction lane it drove off last
+        last: dict[str, str] = {}  # vehicle -> its lane a step ago
+
         def on_step(k, st):
-            nonlocal bad, must_wait
+            nonlocal bad, must_wait, last
             lanes = {v: libsumo.vehicle.getLaneID(v) for v in libsumo.vehicle.getIDList()}
             bad += sum(lanes.get(vid) == lane for vid, lane in must_wait.items())
+            for vid, lane in lanes.items():
+                if last.get(vid, lane) != lane:
+                    left[vid] = last[vid] if last[vid].startswith(":") else ""
+            last = lanes
             taken, must_wait = set(lanes.values()), {}
+            # (a junction lane a vehicle's back is still on is taken too)
+            taken.update(left[v] for v in lanes if left.get(v) and libsumo.vehicle.getLanePosition(v) < libsumo.vehicle.getLength(v))
             for vid, lane in lanes.items():
                 to_end = libsumo.lane.getLength(lane) - libsumo.vehicle.getLanePosition(vid)
                 if lane.startswith(":"):
@@ -71,13 +82,70 @@ def test_no_learned_car_drives_onto_a_junction_lane_it_could_still_wait_for_whil
                         progress=False).validate()  # fmt: skip
         loop = Loop(cfg, policy=straight(lambda v: v, lambda v: np.full(len(v), 1.5)), on_step=on_step)
         if not rule:
-            loop._crossing_wait = lambda act, api, loc, sel, everyone: np.full(len(sel), np.inf)
+            loop._crossing_wait = lambda act, api, loc, sel, everyone, *rest: np.full(len(sel), np.inf)
         if ask_sumo:
             located = loop._crossing_wait
-            loop._crossing_wait = lambda act, api, loc, sel, everyone: located(act, api, loc, sel, False)
+            loop._crossing_wait = lambda act, api, loc, sel, everyone, *rest: located(act, api, loc, sel, False, *rest)
         loop.run()
         return bad
 
     assert entries_it_had_to_wait_for("without", rule=False) > 0
     assert entries_it_had_to_wait_for("with", rule=True) == 0
     assert entries_it_had_to_wait_for("asked", rule=True, ask_sumo=True) == 0
+
+
+ROUTES = """<routes>
+    <vType id="car" length="5.00" minGap="2.50" maxSpeed="50.00" accel="2.6" decel="4.5" sigma="0"/>
+    <vehicle id="left" type="car" depart="0.00" departLane="1" departPos="225" departSpeed="2">
+        <route edges="J2_J3 J3_N3"/>
+    </vehicle>
+    <vehicle id="oncoming" type="car" depart="0.00" departLane="1" departPos="{pos}" departSpeed="11.5">
+        <route edges="J4_J3 J3_J2"/>
+    </vehicle>
+</routes>
+"""
+
+
+@pytest.mark.parametrize("oncoming_pos", [135.0, 149.6])
+def test_a_learned_car_waiting_inside_a_junction_lets_an_arriving_learned_car_on_the_major_road_pass_first(
+        tmp_path, straight, oncoming_pos):  # fmt: skip
+    """Two learned cars at the arterial's priority junction J3: one creeping (2 m/s) into a left turn, whose
+    inner waiting point it reaches about when the other, oncoming at 11.5 m/s on the major road, reaches
+    the junction. SUMO lets the turner drive on to just short of the conflict point, past its waiting point,
+    while the oncoming car is too close to stop; with the crossing rule's arrivals left out both stood on the
+    junction for good (measured: locked at both departures). With them the turner waits at its waiting point,
+    the oncoming car passes without slowing, and then the turner turns."""
+    import numpy as np
+
+    arterial = Path(__file__).resolve().parents[2] / "networks" / "arterial" / "arterial.net.xml"
+    (tmp_path / "r.rou.xml").write_text(ROUTES.format(pos=oncoming_pos))
+    cfg_path = tmp_path / "lt.sumocfg"
+    cfg_path.write_text(f'<configuration><input><net-file value="{arterial}"/><route-files value="r.rou.xml"/></input>'
+                        '<time><begin value="0"/><step-length value="0.1"/></time></configuration>')  # fmt: skip
+
+    def run(arrivals: bool) -> list[dict[str, tuple[str, float]]]:
+        trace = []
+
+        def on_step(k, st):
+            trace.append({v: (libsumo.vehicle.getLaneID(v), libsumo.vehicle.getSpeed(v)) for v in libsumo.vehicle.getIDList()})
+
+        cfg = RunConfig(scenario=str(cfg_path), policy="cv", steps=400, fcd=False, out=str(tmp_path / str(arrivals)),
+                        progress=False).validate()  # fmt: skip
+        # the turner (slower than 6 m/s) plans towards 2 m/s, the oncoming car keeps its speed
+        creep = straight(lambda v: v, lambda v: np.where(v > 6.0, 0.0, np.clip(2.0 - v, -3.0, 1.5)))
+        loop = Loop(cfg, policy=creep, on_step=on_step)
+        if not arrivals:
+            loop._arriving = lambda *args: []
+        summary = loop.run()
+        assert summary["events"]["collisions"] == 0
+        return trace
+
+    locked = run(arrivals=False)[300]  # 30 s in: both still on the junction, standing
+    assert {v: lane.startswith(":") and speed < 0.1 for v, (lane, speed) in locked.items()} == {"left": True, "oncoming": True}
+    trace = run(arrivals=True)
+    oncoming = [step["oncoming"] for step in trace if "oncoming" in step]
+    through = next(k for k, (lane, _) in enumerate(oncoming) if lane.startswith("J3_J2"))  # off the junction
+    assert min(speed for _, speed in oncoming[: through + 1]) > 11.0  # never slowed for the turner
+    waited = [step["left"] for step in trace[:through]]
+    assert all(lane in ("J2_J3_1", ":J3_13_0") for lane, _ in waited)  # not past its waiting point before
+    assert any(step.get("left", ("",))[0] == "J3_N3_0" for step in trace)  # and then turned
