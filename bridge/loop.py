@@ -97,7 +97,9 @@ def _link_states(code: np.ndarray, chars: str, states: frozenset[str]) -> np.nda
     out = code == _STATE_ALWAYS
     lit = np.flatnonzero(code >= 0)
     if len(lit):
-        out[lit] = [chars[c] in states for c in code[lit].tolist()]
+        table = np.zeros(256, dtype=bool)  # state character -> one of `states`
+        table[[ord(c) for c in states]] = True
+        out[lit] = table[np.frombuffer(chars.encode("ascii"), np.uint8)[code[lit]]]
     return out
 
 
@@ -261,13 +263,14 @@ class Loop:
         self.signals = None  # the SignalLayout, once SUMO runs
         self._minor_links: dict[tuple[str, str], bool] = {}  # (lane, next edge) -> minor link, unsignalised lanes
         self._crossings: Crossings | None = None  # the junction topology of the crossing rule (`_drive`)
-        # the crossing rule's crossings: each one's foe lanes as rows of the actuator's lane columns, its lanes into
-        # its junction (`_feeders`, made once per junction), and all foe lanes one after the other with where each
+        # the crossing rule's crossings: each one's foe lanes as rows of the actuator's lane columns, its junction
+        # (whose lanes into it are read once, `_junction_of`), and all foe lanes one after the other with where each
         # crossing's begin, how many, and each one's `_link_states` code: its vehicle gives way there
         self._crossing_of: dict[tuple[int, str], int] = {}
         self._crossing_foes: list[np.ndarray] = []
-        self._crossing_feeders: list[np.ndarray] = []
-        self._junction_feeders: dict[str, np.ndarray] = {}
+        self._crossing_junction: list[int] = []  # (an index into `_junction_feeders`)
+        self._junction_index: dict[str, int] = {}
+        self._junction_feeders: list[np.ndarray] = []
         self._crossing_index = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64))
         # the arrivals the crossing rule yields to, per (lane row, next edge) of a located vehicle: its way's
         # junction lanes as lane rows, the foes of the first, and its link's `_link_states` code for a major link
@@ -872,7 +875,7 @@ class Loop:
                 new.append(act.lane_rows([f for f in cx.foes(ahead) if f != lane]))
                 gives_new.append(self._gives_way(lane, nxt, ahead))
                 self._crossing_foes.append(new[-1])
-                self._crossing_feeders.append(self._feeders(act, api, ahead))
+                self._crossing_junction.append(self._junction_of(act, api, ahead))
             ids[j] = known[keys[j]] = len(self._crossing_foes) - 1 if ahead else -1
         if new:  # (appended: the crossings met so far stay where they are)
             flat, first, sizes, gives = self._crossing_index
@@ -904,8 +907,8 @@ class Loop:
         busy = any_foe(taken)[ids[at]]  # [k'] for the vehicles at `at`
         minor = _link_states(gives[ids[at]], frame.signal_chars, crossing.MINOR) & ~busy  # [k'] their link gives way
         if minor.any():  # the arrivals on the lanes into their junctions
-            feeders = np.unique(np.concatenate([self._crossing_feeders[c] for c in np.unique(ids[at[minor]]).tolist()]))
-            arriving = self._arriving(act, loc, frame, rows, feeders)
+            junctions = set(map(self._crossing_junction.__getitem__, ids[at[minor]].tolist()))
+            arriving = self._arriving(act, loc, frame, rows, [self._junction_feeders[j] for j in junctions])
             if arriving:
                 ways = np.concatenate([self._approach_path[a] for a, _calm in arriving])
                 coming = np.zeros(max(int(ways.max(initial=0)), int(flat.max(initial=0))) + 1, dtype=bool)
@@ -940,28 +943,31 @@ class Loop:
         c = self.signals.link_char.get((lane, next_edge), -1) if lane in self.signals.signalled_lanes else -1
         return c if c >= 0 else _STATE_ALWAYS if static in states else _STATE_NEVER
 
-    def _feeders(self, act: Actuator, api, internal: str) -> np.ndarray:
-        """The lanes into the junction of the junction lane `internal`, as lane rows (none where SUMO does not
-        say: the arrivals are then not looked for)."""
+    def _junction_of(self, act: Actuator, api, internal: str) -> int:
+        """The junction of the junction lane `internal`, as an index into `_junction_feeders`: its lanes into the
+        junction as lane rows, read once per junction (none where SUMO does not say: no arrivals are looked for)."""
         junction = internal[1:].rpartition("_")[0].rpartition("_")[0]  # (":<junction>_<link>_<lane>")
-        got = self._junction_feeders.get(junction)
+        got = self._junction_index.get(junction)
         if got is None:
             try:
                 edges = api.junction.getIncomingEdges(junction)
                 lanes = [f"{e}_{i}" for e in edges for i in range(int(api.edge.getLaneNumber(e)))]
             except self._traci_errors():
                 lanes = []
-            got = self._junction_feeders[junction] = act.lane_rows(lanes)
+            got = self._junction_index[junction] = len(self._junction_feeders)
+            self._junction_feeders.append(act.lane_rows(lanes))
         return got
 
-    def _arriving(self, act: Actuator, loc, frame, rows: np.ndarray, lanes: np.ndarray) -> list[tuple[int, bool]]:
+    def _arriving(self, act: Actuator, loc, frame, rows: np.ndarray, lanes: list[np.ndarray]) -> list[tuple[int, bool]]:
         """The approaches (`_approach_path`, `_approach_foes`) of the vehicles located by `loc` (at `rows` [m] of
-        `frame`) on `lanes` (lane rows) that arrive on a major link within `safety.YIELD_HORIZON_S`, faster
-        than `safety.FOE_MOVING_MPS`, each with whether the vehicle can still stop comfortably before its
-        lane's end (a vehicle that can waits by the crossing rule where its junction lane has a foe taken)."""
+        `frame`) on `lanes` (lane rows, a few arrays) that arrive on a major link within
+        `safety.YIELD_HORIZON_S`, faster than `safety.FOE_MOVING_MPS`, each with whether the vehicle can still
+        stop comfortably before its lane's end (a vehicle that can waits by the crossing rule where its
+        junction lane has a foe taken)."""
         t, slot, speed = self.table, frame.slot[rows], frame.speed[rows]
-        on = np.zeros(max(int(loc.lane_row.max(initial=0)), int(lanes.max(initial=0))) + 1, dtype=bool)
-        on[lanes] = True
+        on = np.zeros(max(int(loc.lane_row.max(initial=0)), *(int(x.max(initial=0)) for x in lanes)) + 1, dtype=bool)
+        for x in lanes:
+            on[x] = True
         on[0] = False
         cand = np.flatnonzero(on[loc.lane_row] & loc.present & (speed > safety.FOE_MOVING_MPS)
                               & (loc.to_end < speed * safety.YIELD_HORIZON_S))  # fmt: skip
