@@ -861,8 +861,8 @@ class Loop:
         vehicle's lane as a foe: it waits for the vehicle by this same rule, and waiting for it too would
         lock both. `loc` locates the vehicles at `rows` [m] of `frame`.
         `everyone`: `loc` holds every vehicle in the simulation, whose lanes then tell which lanes are taken
-        (no calls; a vehicle whose back is still on the junction lane it drove off takes that lane too);
-        else SUMO is asked how many vehicles are on each foe lane, once a step."""
+        (no calls); else SUMO is asked how many vehicles are on each foe lane, once a step. Either way a
+        located vehicle whose back is still on the junction lane it drove off takes that lane too."""
         cx = self._crossings
         known = self._crossing_of  # (lane row, next edge) -> crossing (-1: none)
         keys = list(zip(loc.lane_row[sel].tolist(), act.next_edges_at(loc.row[sel])))
@@ -887,16 +887,19 @@ class Loop:
         if not len(at):
             return out
         flat, first, sizes, gives = self._crossing_index
+        # the junction lanes the located vehicles' backs are still on (measured: a car turned into a truck's back)
+        backs = loc.left_row[loc.pos < self.table.length[frame.slot[rows]]]
         if everyone:
             size = max(int(loc.lane_row.max(initial=0)), int(loc.left_row.max(initial=0)), int(flat.max(initial=0)))
             taken = np.zeros(size + 1, dtype=bool)
             taken[loc.lane_row] = True
-            taken[loc.left_row[loc.pos < self.table.length[frame.slot[rows]]]] = True  # (measured: a car turned into a truck's back)
-            taken[0] = False  # (row 0: off any lane)
-        else:  # the foe lanes of the crossings asked about now
+            taken[backs] = True
+        else:  # the foe lanes of the crossings asked about now (SUMO counts a vehicle on its front's lane only)
             foes = np.unique(np.concatenate([self._crossing_foes[c] for c in np.unique(ids[at]).tolist()]))
-            taken = np.zeros(int(flat.max(initial=0)) + 1, dtype=bool)
+            taken = np.zeros(max(int(flat.max(initial=0)), int(backs.max(initial=0))) + 1, dtype=bool)
             taken[foes] = [api.lane.getLastStepVehicleNumber(x) > 0 for x in act.lane_ids(foes)]
+            taken[backs] = True
+        taken[0] = False  # (row 0: off any lane)
 
         def any_foe(lanes: np.ndarray) -> np.ndarray:  # [crossings] a foe lane of each is one of `lanes` [rows] bool
             # (a crossing without foes reads its neighbour's first one, masked: reduceat takes no empty segment)
