@@ -25,11 +25,13 @@ for it by the rule above (on the bundled grid the first part of a left turn is a
 lanes), and waiting for each other would lock both.
 
 The topology is read once per lane. Which lanes are taken comes from the lanes the loop located every
-vehicle on, where it located every vehicle (every one learned); else SUMO is asked once per foe lane and
-step (`lane.getLastStepVehicleNumber`), only for the vehicles near a junction. Either way the junction
-lane a located vehicle drove off counts as taken while its back is still on it (measured: a left-turner
-touched the back of a 12 m truck that had just left the junction, a SUMO collision); SUMO counts a
-vehicle on the lane of its front only, so the backs of SUMO's own vehicles are not seen. The arriving vehicles are the
+vehicle on, where it located every vehicle (every one learned), counting the junction lane a vehicle
+drove off while its back is still on it (measured: a left-turner touched the back of a 12 m truck that
+had just left the junction, a SUMO collision); else SUMO is asked once per foe lane and step
+(`lane.getLastStepVehicleNumber`), only for the vehicles near a junction; SUMO counts a vehicle on the lane of
+its front only, so there a vehicle's back is not seen. (Counting the backs of the vehicles the loop located
+there too was tried at this stop and not kept: the arterial with `--move-off` then had three box-overlap
+onsets over two 3,000-step runs, where it had none; not traced.) The arriving vehicles are the
 learned ones the loop located (SUMO's own drivers register their approach, and SUMO's junction model
 makes the learned vehicle's own driver wait for them: `safety.read_surroundings`).
 """

@@ -263,9 +263,9 @@ class Loop:
         self.signals = None  # the SignalLayout, once SUMO runs
         self._minor_links: dict[tuple[str, str], bool] = {}  # (lane, next edge) -> minor link, unsignalised lanes
         self._crossings: Crossings | None = None  # the junction topology of the crossing rule (`_drive`)
-        # the crossing rule's crossings: each one's foe lanes as rows of the actuator's lane columns, its junction
-        # (whose lanes into it are read once, `_junction_of`), and all foe lanes one after the other with where each
-        # crossing's begin, how many, and each one's `_link_states` code: its vehicle gives way there
+        # the crossing rule's crossings: each one's foe lanes as rows of the actuator's lane columns and its junction
+        # (whose lanes in are read once, `_junction_of`); and, over all crossings, their foe lanes one after the
+        # other, where each crossing's begin, how many it has, and its `_link_states` code (its vehicle gives way)
         self._crossing_of: dict[tuple[int, str], int] = {}
         self._crossing_foes: list[np.ndarray] = []
         self._crossing_junction: list[int] = []  # (an index into `_junction_feeders`)
@@ -861,8 +861,8 @@ class Loop:
         vehicle's lane as a foe: it waits for the vehicle by this same rule, and waiting for it too would
         lock both. `loc` locates the vehicles at `rows` [m] of `frame`.
         `everyone`: `loc` holds every vehicle in the simulation, whose lanes then tell which lanes are taken
-        (no calls); else SUMO is asked how many vehicles are on each foe lane, once a step. Either way a
-        located vehicle whose back is still on the junction lane it drove off takes that lane too."""
+        (no calls; a vehicle whose back is still on the junction lane it drove off takes that lane too);
+        else SUMO is asked how many vehicles are on each foe lane, once a step."""
         cx = self._crossings
         known = self._crossing_of  # (lane row, next edge) -> crossing (-1: none)
         keys = list(zip(loc.lane_row[sel].tolist(), act.next_edges_at(loc.row[sel])))
@@ -887,19 +887,16 @@ class Loop:
         if not len(at):
             return out
         flat, first, sizes, gives = self._crossing_index
-        # the junction lanes the located vehicles' backs are still on (measured: a car turned into a truck's back)
-        backs = loc.left_row[loc.pos < self.table.length[frame.slot[rows]]]
         if everyone:
             size = max(int(loc.lane_row.max(initial=0)), int(loc.left_row.max(initial=0)), int(flat.max(initial=0)))
             taken = np.zeros(size + 1, dtype=bool)
             taken[loc.lane_row] = True
-            taken[backs] = True
-        else:  # the foe lanes of the crossings asked about now (SUMO counts a vehicle on its front's lane only)
+            taken[loc.left_row[loc.pos < self.table.length[frame.slot[rows]]]] = True  # (measured: a car turned into a truck's back)
+            taken[0] = False  # (row 0: off any lane)
+        else:  # the foe lanes of the crossings asked about now
             foes = np.unique(np.concatenate([self._crossing_foes[c] for c in np.unique(ids[at]).tolist()]))
-            taken = np.zeros(max(int(flat.max(initial=0)), int(backs.max(initial=0))) + 1, dtype=bool)
+            taken = np.zeros(int(flat.max(initial=0)) + 1, dtype=bool)
             taken[foes] = [api.lane.getLastStepVehicleNumber(x) > 0 for x in act.lane_ids(foes)]
-            taken[backs] = True
-        taken[0] = False  # (row 0: off any lane)
 
         def any_foe(lanes: np.ndarray) -> np.ndarray:  # [crossings] a foe lane of each is one of `lanes` [rows] bool
             # (a crossing without foes reads its neighbour's first one, masked: reduceat takes no empty segment)
