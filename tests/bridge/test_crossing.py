@@ -50,20 +50,11 @@ def test_no_learned_car_drives_onto_a_junction_lane_it_could_still_wait_for_whil
         must_wait: dict[str, str] = {}  # vehicle -> the junction lane it had to wait for, a step ago
         bad = 0
 
-        left: dict[str, str] = {}  # vehicle -> the junction lane it drove off last
-        last: dict[str, str] = {}  # vehicle -> its lane a step ago
-
         def on_step(k, st):
-            nonlocal bad, must_wait, last
+            nonlocal bad, must_wait
             lanes = {v: libsumo.vehicle.getLaneID(v) for v in libsumo.vehicle.getIDList()}
             bad += sum(lanes.get(vid) == lane for vid, lane in must_wait.items())
-            for vid, lane in lanes.items():
-                if last.get(vid, lane) != lane:
-                    left[vid] = last[vid] if last[vid].startswith(":") else ""
-            last = lanes
             taken, must_wait = set(lanes.values()), {}
-            # (a junction lane a vehicle's back is still on is taken too)
-            taken.update(left[v] for v in lanes if left.get(v) and libsumo.vehicle.getLanePosition(v) < libsumo.vehicle.getLength(v))
             for vid, lane in lanes.items():
                 to_end = libsumo.lane.getLength(lane) - libsumo.vehicle.getLanePosition(vid)
                 if lane.startswith(":"):
@@ -94,16 +85,45 @@ def test_no_learned_car_drives_onto_a_junction_lane_it_could_still_wait_for_whil
     assert entries_it_had_to_wait_for("asked", rule=True, ask_sumo=True) == 0
 
 
-ROUTES = """<routes>
+ARTERIAL_NET = Path(__file__).resolve().parents[2] / "networks" / "arterial" / "arterial.net.xml"
+TURNER = """<routes>
     <vType id="car" length="5.00" minGap="2.50" maxSpeed="50.00" accel="2.6" decel="4.5" sigma="0"/>
+    <vType id="truck" length="12.00" minGap="2.50" maxSpeed="30.00" accel="1.3" decel="4.0" sigma="0" vClass="truck"/>
     <vehicle id="left" type="car" depart="0.00" departLane="1" departPos="225" departSpeed="2">
         <route edges="J2_J3 J3_N3"/>
     </vehicle>
-    <vehicle id="oncoming" type="car" depart="0.00" departLane="1" departPos="{pos}" departSpeed="11.5">
+    <vehicle id="{other}" type="{other_type}" depart="0.00" departLane="{lane}" departPos="{pos}" departSpeed="{speed}">
         <route edges="J4_J3 J3_J2"/>
     </vehicle>
 </routes>
 """
+
+
+def _j3_trace(tmp_path, straight, name: str, patch=None, **vehicle) -> list[dict[str, tuple[str, float, float]]]:
+    """Every step's (lane, position, speed) of a learned left-turner creeping (2 m/s) into the arterial's
+    priority junction J3 and of one other learned vehicle (`vehicle`: `TURNER`'s fields) coming the other
+    way straight on; no collision. `patch(loop)` may switch a part of the loop off."""
+    import numpy as np
+
+    (tmp_path / f"{name}.rou.xml").write_text(TURNER.format(**vehicle))
+    cfg_path = tmp_path / f"{name}.sumocfg"
+    cfg_path.write_text(f'<configuration><input><net-file value="{ARTERIAL_NET}"/><route-files value="{name}.rou.xml"/>'
+                        '</input><time><begin value="0"/><step-length value="0.1"/></time></configuration>')  # fmt: skip
+    trace = []
+
+    def on_step(k, st):
+        v = libsumo.vehicle
+        trace.append({x: (v.getLaneID(x), v.getLanePosition(x), v.getSpeed(x)) for x in v.getIDList()})
+
+    cfg = RunConfig(scenario=str(cfg_path), policy="cv", steps=400, fcd=False, out=str(tmp_path / name),
+                    progress=False).validate()  # fmt: skip
+    # a vehicle slower than 6 m/s plans towards 2 m/s, a faster one keeps its speed
+    creep = straight(lambda v: v, lambda v: np.where(v > 6.0, 0.0, np.clip(2.0 - v, -3.0, 1.5)))
+    loop = Loop(cfg, policy=creep, on_step=on_step)
+    if patch is not None:
+        patch(loop)
+    assert loop.run()["events"]["collisions"] == 0
+    return trace
 
 
 @pytest.mark.parametrize("oncoming_pos", [135.0, 149.6])
@@ -115,37 +135,43 @@ def test_a_learned_car_waiting_inside_a_junction_lets_an_arriving_learned_car_on
     while the oncoming car is too close to stop; with the crossing rule's arrivals left out both stood on the
     junction for good (measured: locked at both departures). With them the turner waits at its waiting point,
     the oncoming car passes without slowing, and then the turner turns."""
+    oncoming = dict(other="oncoming", other_type="car", lane=1, pos=oncoming_pos, speed=11.5)
+
+    def no_arrivals(loop):
+        loop._arriving = lambda *args: []
+
+    locked = _j3_trace(tmp_path, straight, "without", no_arrivals, **oncoming)[300]  # 30 s in: both still on the junction
+    assert {v: lane.startswith(":") and speed < 0.1 for v, (lane, _, speed) in locked.items()} == {"left": True, "oncoming": True}
+    trace = _j3_trace(tmp_path, straight, "with", **oncoming)
+    car = [step["oncoming"] for step in trace if "oncoming" in step]
+    through = next(k for k, (lane, _, _) in enumerate(car) if lane.startswith("J3_J2"))  # off the junction
+    assert min(speed for _, _, speed in car[: through + 1]) > 11.0  # never slowed for the turner
+    waited = [step["left"] for step in trace[:through]]
+    assert all(lane in ("J2_J3_1", ":J3_13_0") for lane, _, _ in waited)  # not past its waiting point before
+    assert any(step.get("left", ("",))[0] == "J3_N3_0" for step in trace)  # and then turned
+
+
+def test_a_learned_car_waits_at_its_waiting_point_while_a_trucks_back_is_still_on_a_junction_lane_it_crosses(
+        tmp_path, straight, monkeypatch):  # fmt: skip
+    """At the arterial's J3 a learned 12 m truck goes straight through at 2 m/s on the outer lane, while a learned
+    left-turner waits at its inner waiting point for it. Once the truck's front is off the junction its last
+    metres are still on the junction lane the turner crosses: with vehicles' backs left out the turner drove on
+    into its second part beside them (measured: 46 steps), with them it waits until the truck's back is off
+    too, and then turns."""
     import numpy as np
 
-    arterial = Path(__file__).resolve().parents[2] / "networks" / "arterial" / "arterial.net.xml"
-    (tmp_path / "r.rou.xml").write_text(ROUTES.format(pos=oncoming_pos))
-    cfg_path = tmp_path / "lt.sumocfg"
-    cfg_path.write_text(f'<configuration><input><net-file value="{arterial}"/><route-files value="r.rou.xml"/></input>'
-                        '<time><begin value="0"/><step-length value="0.1"/></time></configuration>')  # fmt: skip
+    from bridge.actuate import Actuator
 
-    def run(arrivals: bool) -> list[dict[str, tuple[str, float]]]:
-        trace = []
+    truck = dict(other="truck", other_type="truck", lane=0, pos=225, speed=2.0)
 
-        def on_step(k, st):
-            trace.append({v: (libsumo.vehicle.getLaneID(v), libsumo.vehicle.getSpeed(v)) for v in libsumo.vehicle.getIDList()})
+    def beside(trace) -> int:  # steps with the turner past its waiting point while the truck's back is on the junction
+        return sum(1 for st in trace if "truck" in st and "left" in st and st["left"][0] == ":J3_15_0"
+                   and st["truck"][0].startswith("J3_J2") and st["truck"][1] < 12.0)  # fmt: skip
 
-        cfg = RunConfig(scenario=str(cfg_path), policy="cv", steps=400, fcd=False, out=str(tmp_path / str(arrivals)),
-                        progress=False).validate()  # fmt: skip
-        # the turner (slower than 6 m/s) plans towards 2 m/s, the oncoming car keeps its speed
-        creep = straight(lambda v: v, lambda v: np.where(v > 6.0, 0.0, np.clip(2.0 - v, -3.0, 1.5)))
-        loop = Loop(cfg, policy=creep, on_step=on_step)
-        if not arrivals:
-            loop._arriving = lambda *args: []
-        summary = loop.run()
-        assert summary["events"]["collisions"] == 0
-        return trace
-
-    locked = run(arrivals=False)[300]  # 30 s in: both still on the junction, standing
-    assert {v: lane.startswith(":") and speed < 0.1 for v, (lane, speed) in locked.items()} == {"left": True, "oncoming": True}
-    trace = run(arrivals=True)
-    oncoming = [step["oncoming"] for step in trace if "oncoming" in step]
-    through = next(k for k, (lane, _) in enumerate(oncoming) if lane.startswith("J3_J2"))  # off the junction
-    assert min(speed for _, speed in oncoming[: through + 1]) > 11.0  # never slowed for the turner
-    waited = [step["left"] for step in trace[:through]]
-    assert all(lane in ("J2_J3_1", ":J3_13_0") for lane, _ in waited)  # not past its waiting point before
+    # (the loop makes its actuator inside the run: its class is told no vehicle drove off a junction lane)
+    monkeypatch.setattr(Actuator, "_left_lanes", lambda self, vr, rows, present, internal: np.zeros(len(vr), np.int64))
+    assert beside(_j3_trace(tmp_path, straight, "without", **truck)) > 0
+    monkeypatch.undo()
+    trace = _j3_trace(tmp_path, straight, "with", **truck)
+    assert beside(trace) == 0
     assert any(step.get("left", ("",))[0] == "J3_N3_0" for step in trace)  # and then turned
