@@ -984,7 +984,8 @@ class Loop:
             self._approach_major.append(self._link_code(lane, nxt, cx.entry_state(lane, nxt), crossing.MAJOR) if path
                                         else _STATE_NEVER)  # fmt: skip
             ids[j] = known[keys[j]] = len(self._approach_path) - 1
-        major = _link_states(np.asarray(self._approach_major, dtype=np.int64)[ids], frame.signal_chars, crossing.MAJOR)
+        codes = np.fromiter(map(self._approach_major.__getitem__, ids.tolist()), np.int64, len(ids))  # (not the whole list)
+        major = _link_states(codes, frame.signal_chars, crossing.MAJOR)
         cand, ids = cand[major], ids[major]
         s, d = slot[cand], t.decel[slot[cand]]
         calm = safety.safe_speed(loc.to_end[cand] - safety.STOP_MARGIN_M, np.zeros(len(cand)), d, t.tau[s]) \
