@@ -34,11 +34,11 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable, Sequence
 
+import numba
 import numpy as np
-from scipy.spatial import cKDTree
 
 from bridge.convert import unit_heading
-from model.metrics import centres_overlap, centres_separation, pair_axes, pair_extents, pair_turns
+from model.metrics import OVERLAP_EPS_M
 
 # cause codes of a guarded step
 OK, LEADER, SIGNAL, ACCEL, DECEL, SPEED, JUNCTION = 0, 1, 2, 3, 4, 5, 6
@@ -526,6 +526,170 @@ def keep_clear_placed(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, s
     return cleared, held, off
 
 
+# ---- the box check's compiled loops ----------------------------------------------------------
+# Over a few hundred boxes and a few dozen pairs numpy's cost is its calls, not its arithmetic (measured
+# at 500 vehicles, the bench's grid: `BoxPairs.find` 300 us, most of it the k-d tree, and `keep_clear`
+# 88 us). These loops do the same arithmetic in the same order, so they give the same bits.
+_PARTS = np.array([1.0, *HOLD_FRACTIONS])  # [F] the part of its move each vehicle may make, in turn
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _close_pairs(xy: np.ndarray, radius: np.ndarray, reach: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The pairs (i [N], j [N]) of the boxes at `xy` [n + m, 2] whose centres lie within `reach` and within
+    `radius` [n + m] of each other (the sum of the two, + 1e-6 m), each with i a moved box (i < n) and i < j
+    where both are, sorted by (i, j): a grid of `reach`-sized cells, swept in cell order (the pairs the
+    k-d tree found before, 42 us against 160 at 500 boxes)."""
+    count = xy.shape[0]
+    out_i, out_j = np.empty(256, np.int64), np.empty(256, np.int64)
+    found = 0
+    if count == 0:
+        return out_i[:0], out_j[:0]
+    x0, y0 = xy[0, 0], xy[0, 1]
+    for a in range(count):
+        x0, y0 = min(x0, xy[a, 0]), min(y0, xy[a, 1])
+    inv = 1.0 / reach
+    cx, cy = np.empty(count, np.int64), np.empty(count, np.int64)
+    rows = 0
+    for a in range(count):
+        cx[a], cy[a] = np.int64((xy[a, 0] - x0) * inv), np.int64((xy[a, 1] - y0) * inv)
+        rows = max(rows, cy[a])
+    rows += 3  # (a cell's key leaves room for the rows above and below it)
+    key = cx * rows + cy + 1  # [n + m] cell of each box; the cells (x, y - 1 .. y + 1) are consecutive keys
+    order = np.argsort(key)
+    sorted_key = key[order]
+    r2 = reach * reach
+    start = np.zeros(3, np.int64)  # where each of the three columns' cells begin in sorted_key (only grows)
+    for t in range(count):
+        a = order[t]
+        if a >= n:  # (a standing box's pairs are found from the moved box's side)
+            continue
+        ax, ay, ra = xy[a, 0], xy[a, 1], radius[a]
+        for c in range(3):
+            first = key[a] + (c - 1) * rows - 1
+            q = start[c]
+            while q < count and sorted_key[q] < first:
+                q += 1
+            start[c] = q
+            while q < count and sorted_key[q] <= first + 2:
+                b = order[q]
+                q += 1
+                if b == a or (b < n and b < a):
+                    continue
+                dx, dy = ax - xy[b, 0], ay - xy[b, 1]
+                d2 = dx * dx + dy * dy
+                if d2 <= r2 and np.sqrt(d2) <= ra + radius[b] + 1e-6:
+                    if found == len(out_i):
+                        out_i = np.concatenate((out_i, np.empty(found, np.int64)))
+                        out_j = np.concatenate((out_j, np.empty(found, np.int64)))
+                    out_i[found], out_j[found] = a, b
+                    found += 1
+    o = np.argsort(out_i[:found] * count + out_j[:found])
+    return out_i[:found][o], out_j[:found][o]
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _pair_geometry(i: np.ndarray, j: np.ndarray, xy: np.ndarray, cos_yaw: np.ndarray, sin_yaw: np.ndarray,
+                   size: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Each pair's separating axes [N, 4, 2] (`pair_axes`) and the extents [N, 4] m `keep_clear` tests
+    (`BoxPairs.extents`), for the boxes at `xy` [n + m, 2] with headings (`cos_yaw`, `sin_yaw`) [n + m]
+    and `size` [n + m, 2] (length, width) m: `pair_extents` of the boxes grown by BOX_MARGIN_M, or, for a
+    pair that close already (`centres_overlap`), of the exact boxes plus the gap they keep."""
+    pairs = len(i)
+    axes, extents = np.empty((pairs, 4, 2)), np.empty((pairs, 4))
+    grown, exact = np.empty(4), np.empty(4)
+    for p in range(pairs):
+        a, b = i[p], j[p]
+        ci, si, cj, sj = cos_yaw[a], sin_yaw[a], cos_yaw[b], sin_yaw[b]
+        axes[p, 0, 0], axes[p, 0, 1], axes[p, 1, 0], axes[p, 1, 1] = ci, si, -si, ci
+        axes[p, 2, 0], axes[p, 2, 1], axes[p, 3, 0], axes[p, 3, 1] = cj, sj, -sj, cj
+        cos_d, sin_d = abs(ci * cj + si * sj), abs(-si * cj + ci * sj)  # `pair_turns`
+        for out, add in ((grown, 2.0 * BOX_MARGIN_M), (exact, 0.0)):
+            hi0, hi1 = 0.5 * (size[a, 0] + add), 0.5 * (size[a, 1] + add)
+            hj0, hj1 = 0.5 * (size[b, 0] + add), 0.5 * (size[b, 1] + add)
+            out[0] = hi0 + hj0 * cos_d + hj1 * sin_d  # along i's heading
+            out[1] = hi1 + hj0 * sin_d + hj1 * cos_d  # along i's left
+            out[2] = hj0 + hi0 * cos_d + hi1 * sin_d  # along j's heading
+            out[3] = hj1 + hi0 * sin_d + hi1 * cos_d  # along j's left
+        dx, dy = xy[b, 0] - xy[a, 0], xy[b, 1] - xy[a, 1]
+        apart_grown, apart = -np.inf, -np.inf  # `centres_separation` of the grown and the exact boxes
+        for k in range(4):
+            gap = abs(axes[p, k, 0] * dx + axes[p, k, 1] * dy)
+            apart_grown, apart = max(apart_grown, gap - grown[k]), max(apart, gap - exact[k])
+        # a close pair is checked without the margin, but the two must part by CLOSE_PART_M a step until they
+        # are CLOSE_KEEP_M apart: checked exactly, two cars creeping past each other on a junction touched by
+        # up to 4 mm where SUMO placed them on their curved lanes (the bundled grid and highway, 3,000 steps:
+        # 5 and 1 such onsets), and kept only at their gap, a pair at the highway's merge still touched (1 mm)
+        if apart_grown < -OVERLAP_EPS_M:
+            keep_apart = min(max(apart + CLOSE_PART_M, 0.0), CLOSE_KEEP_M)
+            for k in range(4):
+                extents[p, k] = exact[k] + keep_apart
+        else:
+            for k in range(4):
+                extents[p, k] = grown[k]
+    return axes, extents
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _keep_clear_tries(xy_now: np.ndarray, target: np.ndarray, xy_rest: np.ndarray, i: np.ndarray, j: np.ndarray,
+                      axes: np.ndarray, extents: np.ndarray, moved: int) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """`keep_clear`'s tries over the pairs (i, j) of `BoxPairs` (see there): where the moved boxes end up
+    [n, 2] and the index into _PARTS [n] of the part of its move each makes."""
+    n, pairs, last = len(xy_now), len(i), len(_PARTS) - 1
+    xy_all = np.empty((n + len(xy_rest), 2))  # where each box ends up
+    for a in range(n):
+        for d in range(2):
+            xy_all[a, d] = xy_now[a, d] + _PARTS[0] * (target[a, d] - xy_now[a, d])
+    xy_all[n:] = xy_rest
+    level = np.zeros(n, np.int64)
+    bad = np.zeros(pairs, np.bool_)
+    dirty = np.ones(pairs, np.bool_)  # pairs to test again: a box of theirs moved since
+    hit = np.zeros(n, np.bool_)  # the moved boxes that wait a little more at this try
+    # every try that holds someone takes one vehicle a part further, so this many tries settle every
+    # conflict (a queue's holds travel back one car a try; a fixed six left longer ones unresolved)
+    for _ in range(moved * last + 1):
+        for p in range(pairs):
+            if dirty[p]:
+                a, b = i[p], j[p]
+                dx, dy = xy_all[b, 0] - xy_all[a, 0], xy_all[b, 1] - xy_all[a, 1]
+                apart = -np.inf
+                for k in range(4):
+                    apart = max(apart, abs(axes[p, k, 0] * dx + axes[p, k, 1] * dy) - extents[p, k])
+                bad[p] = apart < -OVERLAP_EPS_M  # `centres_overlap`
+        hit[:] = False
+        for p in range(pairs):
+            if not bad[p]:
+                continue
+            a, b = i[p], j[p]
+            if b >= n:  # a moved vehicle against one that is not moved: the moved one waits
+                hit[a] = True
+                continue
+            ahead_of_a = (xy_all[b, 0] - xy_all[a, 0]) * axes[p, 0, 0] + (xy_all[b, 1] - xy_all[a, 1]) * axes[p, 0, 1]
+            ahead_of_b = (xy_all[a, 0] - xy_all[b, 0]) * axes[p, 2, 0] + (xy_all[a, 1] - xy_all[b, 1]) * axes[p, 2, 1]
+            a_gives, b_gives = ahead_of_a >= ahead_of_b, ahead_of_b >= ahead_of_a
+            # one held in full already cannot give way: then the other does (measured: a standing car, a
+            # centimetre behind a car changing into its lane, was the one to wait, and the change went
+            # through into it)
+            a_stuck, b_stuck = level[a] == last, level[b] == last
+            if (a_gives and not a_stuck) or (b_gives and b_stuck):
+                hit[a] = True
+            if (b_gives and not b_stuck) or (a_gives and a_stuck):
+                hit[b] = True
+        waits = False
+        for a in range(n):
+            hit[a] = hit[a] and level[a] < last
+            waits = waits or hit[a]
+        if not waits:
+            break
+        for a in range(n):
+            if hit[a]:
+                level[a] += 1
+                for d in range(2):
+                    xy_all[a, d] = xy_now[a, d] + _PARTS[level[a]] * (target[a, d] - xy_now[a, d])
+        for p in range(pairs):
+            dirty[p] = hit[i[p]] or (j[p] < n and hit[j[p]])
+    return xy_all[:n].copy(), level
+
+
 @dataclasses.dataclass(frozen=True)
 class BoxPairs:
     """The pairs of boxes `keep_clear` tests: n moved boxes (rows 0..n-1) and m standing ones (rows n..),
@@ -545,7 +709,7 @@ class BoxPairs:
     def find(xy_now: np.ndarray, move: np.ndarray, yaw: np.ndarray, size: np.ndarray, xy_rest: np.ndarray,
              yaw_rest: np.ndarray, size_rest: np.ndarray) -> BoxPairs:  # fmt: skip
         """The pairs for boxes at `xy_now` [n, 2] (heading `yaw` [n], size [n, 2] (length, width) m) that move
-        at most `move` [n] m, among the rest [m] that stand."""
+        at most `move` [n] m, among the rest [m] that stand, in (i, j) order."""
         n = len(xy_now)
         xy0 = np.concatenate([xy_now, xy_rest])  # [n + m, 2]
         yaw_all, size_all = np.concatenate([yaw, yaw_rest]), np.concatenate([size, size_rest])
@@ -553,33 +717,14 @@ class BoxPairs:
         reach_of = np.zeros(len(xy0))  # [n + m] m, how far each box may move (the rest stand)
         reach_of[:n] = move
         half_diag = 0.5 * np.hypot(grown_all[:, 0], grown_all[:, 1])  # [n + m] m, radius of the grown box
-        reach = 2.0 * float(half_diag.max() + reach_of.max())
-        # (an unbalanced, uncompacted tree: built faster, the same pairs; measured on the 500-vehicle
-        # bench grid, build and query 0.8x the default's)
-        tree = cKDTree(xy0, balanced_tree=False, compact_nodes=False)
-        pairs = tree.query_pairs(reach, output_type="ndarray").reshape(-1, 2)
-        i, j = pairs[:, 0], pairs[:, 1]  # i < j: i is a moved vehicle whenever j is
-        keep = (i < n) & (
-            row_norms(xy0[i] - xy0[j]) <= half_diag[i] + half_diag[j] + reach_of[i] + reach_of[j] + 1e-6
-        )
-        i, j = i[keep], j[keep]
-        # the boxes only move, never turn: each pair's axes and extents hold for every try
-        axes = pair_axes(yaw_all[i], yaw_all[j])  # [N, 4, 2]
-        turns = pair_turns(axes)  # (the same for both extents)
-        grown = pair_extents(axes, grown_all[i], grown_all[j], turns)  # [N, 4] m
-        close = centres_overlap(xy0[j] - xy0[i], axes, grown)  # [N] too close already where they stand
-        # a close pair is checked without the margin, but the two must part by CLOSE_PART_M a step until they
-        # are CLOSE_KEEP_M apart: checked exactly, two cars creeping past each other on a junction touched by
-        # up to 4 mm where SUMO placed them on their curved lanes (the bundled grid and highway, 3,000 steps:
-        # 5 and 1 such onsets), and kept only at their gap, a pair at the highway's merge still touched (1 mm)
-        exact = pair_extents(axes, size_all[i], size_all[j], turns)  # [N, 4] m
-        apart = centres_separation(xy0[j] - xy0[i], axes, exact)  # [N] m, how far apart they are now
-        keep_apart = np.minimum(np.maximum(apart + CLOSE_PART_M, 0.0), CLOSE_KEEP_M)[:, None]  # (np.clip's values)
-        extents = np.where(close[:, None], exact + keep_apart, grown)
+        reach = 2.0 * float(half_diag.max() + reach_of.max()) if len(xy0) else 1.0
+        i, j = _close_pairs(xy0, half_diag + reach_of, reach, n)
+        # the boxes only move, never turn: each pair's axes and extents hold for every try (numpy's cos and
+        # sin, as `pair_axes` takes them)
+        axes, extents = _pair_geometry(i, j, xy0, np.cos(yaw_all), np.sin(yaw_all), size_all)
         in_pair = np.zeros(n, dtype=bool)
         in_pair[i], in_pair[j[j < n]] = True, True
-        moved = int(in_pair.sum())
-        return BoxPairs(n, i, j, axes, extents, moved)
+        return BoxPairs(n, i, j, axes, extents, int(np.count_nonzero(in_pair)))
 
 
 def keep_clear(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, size: np.ndarray, xy_rest: np.ndarray,
@@ -599,49 +744,13 @@ def keep_clear(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, size: np
     last (the others' results cannot change). `pairs`: found for these boxes and moves at least as long
     (None: found here). Returns the targets [n, 2] and which moves were shortened [n]."""
     n = len(xy_now)
-    parts = np.array([1.0, *HOLD_FRACTIONS])  # [F] the part of its move each vehicle may make, in turn
-    first = xy_now + parts[0] * (target - xy_now)  # [n, 2] where the moved boxes end up at the first try
-    if n == 0:
-        return first, np.zeros(0, dtype=bool)
     if pairs is None:
-        move = np.linalg.norm(target - xy_now, axis=1)  # [n] m
+        move = row_norms(target - xy_now)  # [n] m
         pairs = BoxPairs.find(xy_now, move, yaw, size, xy_rest, yaw_rest, size_rest)
     elif pairs.n != n:
         raise ValueError(f"keep_clear: pairs found for {pairs.n} moved boxes, given {n}")
-    i, j, axes, extents = pairs.i, pairs.j, pairs.axes, pairs.extents
-    if len(i) == 0:
-        return first, np.zeros(n, dtype=bool)
-    heading_i, heading_j = axes[:, 0], axes[:, 2]  # [N, 2]
-    both = j < n  # both vehicles of the pair are moved
-    level = np.zeros(n, dtype=np.int64)  # [n] index into parts
-    xy_all = np.concatenate([first, xy_rest])  # [n + m, 2] where each box ends up
-    bad = np.zeros(len(i), dtype=bool)  # [N]
-    dirty = np.ones(len(i), dtype=bool)  # [N] pairs to test again: a box of theirs moved since
-    hit = np.zeros(len(xy_all), dtype=bool)  # [n + m] the moved boxes that wait a little more at this try
-    # every try that holds someone takes one vehicle a part further, so this many tries settle every
-    # conflict (a queue's holds travel back one car a try; a fixed six left longer ones unresolved)
-    for _ in range(pairs.moved * (len(parts) - 1) + 1):
-        k = np.flatnonzero(dirty)
-        bad[k] = centres_overlap(xy_all[j[k]] - xy_all[i[k]], axes[k], extents[k])
-        hit[:] = False
-        hit[i[bad & ~both]] = True  # a moved vehicle against one that is not moved: the moved one waits
-        pb = np.flatnonzero(bad & both)
-        ab, bb = i[pb], j[pb]
-        ahead_of_a = ((xy_all[bb] - xy_all[ab]) * heading_i[pb]).sum(1)  # [N'] m, b in front of a
-        ahead_of_b = ((xy_all[ab] - xy_all[bb]) * heading_j[pb]).sum(1)
-        a_gives, b_gives = ahead_of_a >= ahead_of_b, ahead_of_b >= ahead_of_a
-        # one held in full already cannot give way: then the other does (measured: a standing car, a
-        # centimetre behind a car changing into its lane, was the one to wait, and the change went
-        # through into it)
-        a_stuck, b_stuck = level[ab] == len(parts) - 1, level[bb] == len(parts) - 1
-        hit[ab[(a_gives & ~a_stuck) | (b_gives & b_stuck)]] = True
-        hit[bb[(b_gives & ~b_stuck) | (a_gives & a_stuck)]] = True
-        hit[n:] = False
-        hit[:n] &= level < len(parts) - 1
-        if not hit.any():
-            break
-        rows = np.flatnonzero(hit)  # rows of xy_now that wait a little more
-        level[rows] += 1
-        xy_all[rows] = xy_now[rows] + parts[level[rows]][:, None] * (target[rows] - xy_now[rows])
-        dirty = hit[i] | hit[j]
-    return xy_all[:n].copy(), level > 0
+    if len(pairs.i) == 0:
+        return xy_now + _PARTS[0] * (target - xy_now), np.zeros(n, dtype=bool)
+    ends, level = _keep_clear_tries(xy_now, target, np.ascontiguousarray(xy_rest, dtype=np.float64), pairs.i,
+                                    pairs.j, pairs.axes, pairs.extents, pairs.moved)  # fmt: skip
+    return ends, level > 0

@@ -2,7 +2,14 @@ import numpy as np
 import pytest
 
 from bridge import safety
-from model.metrics import box_overlaps
+from model.metrics import (
+    box_overlaps,
+    centres_overlap,
+    centres_separation,
+    pair_axes,
+    pair_extents,
+    pair_turns,
+)
 
 
 def _limits(n):
@@ -637,6 +644,37 @@ def test_box_pairs_found_for_longer_moves_give_every_move_the_same_answer():
     shared, shared_held = safety.keep_clear(xy[:n], target, pairs=pairs, **kw)
     np.testing.assert_array_equal(shared, own)
     np.testing.assert_array_equal(shared_held, own_held)
+
+
+@pytest.mark.parametrize("n, m, spread", [(60, 40, 60.0), (300, 0, 2000.0), (0, 5, 30.0), (7, 0, 0.0), (1, 1, 5.0)])
+def test_box_pairs_are_every_pair_whose_circles_can_meet_with_the_numpy_geometry(n, m, spread):
+    # the compiled pair search against all pairs by brute force, and its axes and extents against
+    # model.metrics' numpy functions: dense and sparse scenes, no standing boxes, no moved ones, and
+    # every box at one point (spread 0), about the origin so that cells cross it
+    rng = np.random.default_rng(n + m)
+    xy = rng.uniform(-0.5 * spread, 0.5 * spread, (n + m, 2))
+    yaw = rng.uniform(-np.pi, np.pi, n + m)
+    size = np.column_stack([rng.uniform(4.0, 12.0, n + m), rng.uniform(1.7, 2.6, n + m)])
+    move = rng.uniform(0.0, 2.0, n)
+    pairs = safety.BoxPairs.find(xy[:n], move, yaw[:n], size[:n], xy[n:], yaw[n:], size[n:])
+    grown = size + 2.0 * safety.BOX_MARGIN_M
+    radius = 0.5 * np.hypot(grown[:, 0], grown[:, 1]) + np.concatenate([move, np.zeros(m)])
+    want = [(a, b) for a in range(n) for b in range(a + 1, n + m)
+            if np.hypot(*(xy[a] - xy[b])) <= radius[a] + radius[b] + 1e-6]  # fmt: skip
+    assert list(zip(pairs.i.tolist(), pairs.j.tolist())) == want
+    if spread == 0.0:
+        assert len(want) == n * (n - 1) // 2
+    i, j = pairs.i, pairs.j
+    axes = pair_axes(yaw[i], yaw[j])
+    np.testing.assert_allclose(pairs.axes, axes, rtol=0, atol=1e-12)
+    turns = pair_turns(axes)
+    loose, exact = pair_extents(axes, grown[i], grown[j], turns), pair_extents(axes, size[i], size[j], turns)
+    close = centres_overlap(xy[j] - xy[i], axes, loose)
+    keep = np.clip(centres_separation(xy[j] - xy[i], axes, exact) + safety.CLOSE_PART_M, 0.0, safety.CLOSE_KEEP_M)
+    np.testing.assert_allclose(pairs.extents, np.where(close[:, None], exact + keep[:, None], loose), rtol=0, atol=1e-12)
+    in_pair = np.zeros(n, dtype=bool)
+    in_pair[i], in_pair[j[j < n]] = True, True
+    assert pairs.moved == in_pair.sum()
 
 
 def test_pick_gives_the_items_at_the_rows_asked_for_whatever_their_order():
