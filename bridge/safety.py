@@ -533,6 +533,12 @@ def keep_clear_placed(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, s
 _PARTS = np.array([1.0, *HOLD_FRACTIONS])  # [F] the part of its move each vehicle may make, in turn
 
 
+def _f64(a: np.ndarray) -> np.ndarray:
+    """`a` as a C-ordered float64 array (no copy where it is one): each compiled loop is compiled once, for
+    that layout."""
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
 @numba.njit(cache=True, error_model="numpy")
 def _close_pairs(xy: np.ndarray, radius: np.ndarray, reach: float, n: int) -> tuple[np.ndarray, np.ndarray]:
     """The pairs (i [N], j [N]) of the boxes at `xy` [n + m, 2] whose centres lie within `reach` and within
@@ -718,10 +724,10 @@ class BoxPairs:
         reach_of[:n] = move
         half_diag = 0.5 * np.hypot(grown_all[:, 0], grown_all[:, 1])  # [n + m] m, radius of the grown box
         reach = 2.0 * float(half_diag.max() + reach_of.max()) if len(xy0) else 1.0
-        i, j = _close_pairs(xy0, half_diag + reach_of, reach, n)
+        i, j = _close_pairs(_f64(xy0), half_diag + reach_of, reach, n)
         # the boxes only move, never turn: each pair's axes and extents hold for every try (numpy's cos and
         # sin, as `pair_axes` takes them)
-        axes, extents = _pair_geometry(i, j, xy0, np.cos(yaw_all), np.sin(yaw_all), size_all)
+        axes, extents = _pair_geometry(i, j, xy0, np.cos(yaw_all), np.sin(yaw_all), _f64(size_all))
         in_pair = np.zeros(n, dtype=bool)
         in_pair[i], in_pair[j[j < n]] = True, True
         return BoxPairs(n, i, j, axes, extents, int(np.count_nonzero(in_pair)))
@@ -751,6 +757,6 @@ def keep_clear(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, size: np
         raise ValueError(f"keep_clear: pairs found for {pairs.n} moved boxes, given {n}")
     if len(pairs.i) == 0:
         return xy_now + _PARTS[0] * (target - xy_now), np.zeros(n, dtype=bool)
-    ends, level = _keep_clear_tries(xy_now, target, np.ascontiguousarray(xy_rest, dtype=np.float64), pairs.i,
-                                    pairs.j, pairs.axes, pairs.extents, pairs.moved)  # fmt: skip
+    ends, level = _keep_clear_tries(_f64(xy_now), _f64(target), _f64(xy_rest), pairs.i, pairs.j, pairs.axes,
+                                    pairs.extents, pairs.moved)  # fmt: skip
     return ends, level > 0
