@@ -529,7 +529,8 @@ def keep_clear_placed(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, s
 # ---- the box check's compiled loops ----------------------------------------------------------
 # Over a few hundred boxes and a few dozen pairs numpy's cost is its calls, not its arithmetic (measured
 # at 500 vehicles, the bench's grid: `BoxPairs.find` 300 us, most of it the k-d tree, and `keep_clear`
-# 88 us). These loops do the same arithmetic in the same order, so they give the same bits.
+# 88 us). These loops do the same arithmetic in the same order, so they give the same bits. numba caches
+# them beside this file and compiles them again when it changes; a constant of another module is passed in.
 _PARTS = np.array([1.0, *HOLD_FRACTIONS])  # [F] the part of its move each vehicle may make, in turn
 
 
@@ -595,11 +596,12 @@ def _close_pairs(xy: np.ndarray, radius: np.ndarray, reach: float, n: int) -> tu
 
 @numba.njit(cache=True, error_model="numpy")
 def _pair_geometry(i: np.ndarray, j: np.ndarray, xy: np.ndarray, cos_yaw: np.ndarray, sin_yaw: np.ndarray,
-                   size: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+                   size: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """Each pair's separating axes [N, 4, 2] (`pair_axes`) and the extents [N, 4] m `keep_clear` tests
     (`BoxPairs.extents`), for the boxes at `xy` [n + m, 2] with headings (`cos_yaw`, `sin_yaw`) [n + m]
     and `size` [n + m, 2] (length, width) m: `pair_extents` of the boxes grown by BOX_MARGIN_M, or, for a
-    pair that close already (`centres_overlap`), of the exact boxes plus the gap they keep."""
+    pair that close already (`centres_overlap`, with `eps` its OVERLAP_EPS_M), of the exact boxes plus the gap
+    they keep."""
     pairs = len(i)
     axes, extents = np.empty((pairs, 4, 2)), np.empty((pairs, 4))
     grown, exact = np.empty(4), np.empty(4)
@@ -625,7 +627,7 @@ def _pair_geometry(i: np.ndarray, j: np.ndarray, xy: np.ndarray, cos_yaw: np.nda
         # are CLOSE_KEEP_M apart: checked exactly, two cars creeping past each other on a junction touched by
         # up to 4 mm where SUMO placed them on their curved lanes (the bundled grid and highway, 3,000 steps:
         # 5 and 1 such onsets), and kept only at their gap, a pair at the highway's merge still touched (1 mm)
-        if apart_grown < -OVERLAP_EPS_M:
+        if apart_grown < -eps:
             keep_apart = min(max(apart + CLOSE_PART_M, 0.0), CLOSE_KEEP_M)
             for k in range(4):
                 extents[p, k] = exact[k] + keep_apart
@@ -637,9 +639,9 @@ def _pair_geometry(i: np.ndarray, j: np.ndarray, xy: np.ndarray, cos_yaw: np.nda
 
 @numba.njit(cache=True, error_model="numpy")
 def _keep_clear_tries(xy_now: np.ndarray, target: np.ndarray, xy_rest: np.ndarray, i: np.ndarray, j: np.ndarray,
-                      axes: np.ndarray, extents: np.ndarray, moved: int) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+                      axes: np.ndarray, extents: np.ndarray, moved: int, eps: float) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """`keep_clear`'s tries over the pairs (i, j) of `BoxPairs` (see there): where the moved boxes end up
-    [n, 2] and the index into _PARTS [n] of the part of its move each makes."""
+    [n, 2] and the index into _PARTS [n] of the part of its move each makes (`eps`: OVERLAP_EPS_M)."""
     n, pairs, last = len(xy_now), len(i), len(_PARTS) - 1
     xy_all = np.empty((n + len(xy_rest), 2))  # where each box ends up
     for a in range(n):
@@ -660,7 +662,7 @@ def _keep_clear_tries(xy_now: np.ndarray, target: np.ndarray, xy_rest: np.ndarra
                 apart = -np.inf
                 for k in range(4):
                     apart = max(apart, abs(axes[p, k, 0] * dx + axes[p, k, 1] * dy) - extents[p, k])
-                bad[p] = apart < -OVERLAP_EPS_M  # `centres_overlap`
+                bad[p] = apart < -eps  # `centres_overlap`
         hit[:] = False
         for p in range(pairs):
             if not bad[p]:
@@ -717,17 +719,17 @@ class BoxPairs:
         """The pairs for boxes at `xy_now` [n, 2] (heading `yaw` [n], size [n, 2] (length, width) m) that move
         at most `move` [n] m, among the rest [m] that stand, in (i, j) order."""
         n = len(xy_now)
-        xy0 = np.concatenate([xy_now, xy_rest])  # [n + m, 2]
+        xy0 = _f64(np.concatenate([xy_now, xy_rest]))  # [n + m, 2]
         yaw_all, size_all = np.concatenate([yaw, yaw_rest]), np.concatenate([size, size_rest])
         grown_all = size_all + 2.0 * BOX_MARGIN_M
         reach_of = np.zeros(len(xy0))  # [n + m] m, how far each box may move (the rest stand)
         reach_of[:n] = move
         half_diag = 0.5 * np.hypot(grown_all[:, 0], grown_all[:, 1])  # [n + m] m, radius of the grown box
         reach = 2.0 * float(half_diag.max() + reach_of.max()) if len(xy0) else 1.0
-        i, j = _close_pairs(_f64(xy0), half_diag + reach_of, reach, n)
+        i, j = _close_pairs(xy0, half_diag + reach_of, reach, n)
         # the boxes only move, never turn: each pair's axes and extents hold for every try (numpy's cos and
         # sin, as `pair_axes` takes them)
-        axes, extents = _pair_geometry(i, j, xy0, np.cos(yaw_all), np.sin(yaw_all), _f64(size_all))
+        axes, extents = _pair_geometry(i, j, xy0, np.cos(yaw_all), np.sin(yaw_all), _f64(size_all), OVERLAP_EPS_M)
         in_pair = np.zeros(n, dtype=bool)
         in_pair[i], in_pair[j[j < n]] = True, True
         return BoxPairs(n, i, j, axes, extents, int(np.count_nonzero(in_pair)))
@@ -758,5 +760,5 @@ def keep_clear(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, size: np
     if len(pairs.i) == 0:
         return xy_now + _PARTS[0] * (target - xy_now), np.zeros(n, dtype=bool)
     ends, level = _keep_clear_tries(_f64(xy_now), _f64(target), _f64(xy_rest), pairs.i, pairs.j, pairs.axes,
-                                    pairs.extents, pairs.moved)  # fmt: skip
+                                    pairs.extents, pairs.moved, OVERLAP_EPS_M)  # fmt: skip
     return ends, level > 0
