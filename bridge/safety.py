@@ -545,7 +545,7 @@ def _close_pairs(xy: np.ndarray, radius: np.ndarray, reach: float, n: int) -> tu
     """The pairs (i [N], j [N]) of the boxes at `xy` [n + m, 2] whose centres lie within `reach` and within
     `radius` [n + m] of each other (the sum of the two, + 1e-6 m), each with i a moved box (i < n) and i < j
     where both are, sorted by (i, j): a grid of `reach`-sized cells, swept in cell order (the pairs the
-    k-d tree found before, 42 us against 160 at 500 boxes)."""
+    k-d tree found before, 40-70 us against about 160 at 500 boxes)."""
     count = xy.shape[0]
     out_i, out_j = np.empty(256, np.int64), np.empty(256, np.int64)
     found = 0
