@@ -288,30 +288,60 @@ def free_ahead(lane: np.ndarray, pos: np.ndarray, length: np.ndarray) -> np.ndar
     """For vehicles on lanes `lane` [N] (ids, 0: on none) at `pos` [N] (m, front bumper on the lane), with
     lengths `length` [N] (m): the distance [N] (m) from each front to the nearest back of any other
     vehicle on its lane at the same position or ahead (inf: none; -inf for vehicles level with another,
-    whose order on the lane is SUMO's to decide, and off lanes). Vectorised: one sort by lane and
-    position and a running minimum from each lane's far end."""
+    whose order on the lane is SUMO's to decide, and off lanes). One sort by lane and position, then
+    one walk from each lane's far end (a compiled loop: 10 us at 500 vehicles against 106 for the
+    numpy calls it replaced)."""
+    return _free_ahead(np.ascontiguousarray(lane, dtype=np.int64), _f64(pos), _f64(length))
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _by_lane_and_position(lane: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    """The order [N] of the vehicles by lane (ids >= 0), then by position (`np.lexsort((pos, lane))`, ties in
+    index order): a counting sort by lane, then each lane's few vehicles sorted by insertion (a stable
+    merge sort where a lane holds many)."""
+    n = len(lane)
+    start = np.zeros(lane.max() + 2 if n else 1, np.int64)  # [lanes + 1] where each lane's vehicles begin
+    for a in range(n):
+        start[lane[a] + 1] += 1
+    for k in range(1, len(start)):
+        start[k] += start[k - 1]
+    order, fill = np.empty(n, np.int64), start.copy()
+    for a in range(n):
+        order[fill[lane[a]]] = a
+        fill[lane[a]] += 1
+    for k in range(len(start) - 1):
+        lo, hi = start[k], start[k + 1]
+        if hi - lo > 32:
+            group = order[lo:hi].copy()
+            order[lo:hi] = group[np.argsort(pos[group], kind="mergesort")]
+            continue
+        for m in range(lo + 1, hi):
+            a, q = order[m], m
+            while q > lo and pos[order[q - 1]] > pos[a]:
+                order[q] = order[q - 1]
+                q -= 1
+            order[q] = a
+    return order
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _free_ahead(lane: np.ndarray, pos: np.ndarray, length: np.ndarray) -> np.ndarray:
+    """`free_ahead`'s loop (see there)."""
     n = len(lane)
     out = np.full(n, -np.inf)
-    if n == 0:
-        return out
-    order = np.lexsort((pos, lane))  # [N] by lane, then position
-    ln, ps = lane[order], pos[order]
-    back = ps - length[order]
-    # running minimum of the backs from each lane's far end: offsetting each lane's backs by its id times
-    # a span wider than all of them keeps one lane's minimum from reaching into the next
-    span = 2.0 * float(np.abs(back).max()) + 1.0
-    key = back + ln * span
-    suffix = np.minimum.accumulate(key[::-1])[::-1] - ln * span  # [N] the nearest back from here on
-    nearest = np.full(n, np.inf)
-    same_next = ln[1:] == ln[:-1]
-    nearest[:-1] = np.where(same_next, suffix[1:], np.inf)
-    gap = nearest - ps
-    level = np.zeros(n, dtype=bool)
-    tie = same_next & (ps[1:] == ps[:-1])
-    level[1:] |= tie
-    level[:-1] |= tie
-    gap[level | (ln == 0)] = -np.inf
-    out[order] = gap
+    order = _by_lane_and_position(lane, pos)
+    nearest = np.inf  # the nearest back ahead on the lane walked, from its far end
+    for k in range(n - 1, -1, -1):
+        a = order[k]
+        after = k + 1 < n and lane[order[k + 1]] == lane[a]  # the next in the order is on the same lane
+        before = k > 0 and lane[order[k - 1]] == lane[a]
+        if not after:
+            nearest = np.inf
+        level = (after and pos[order[k + 1]] == pos[a]) or (before and pos[order[k - 1]] == pos[a])
+        out[a] = -np.inf if level or lane[a] == 0 else nearest - pos[a]
+        back = pos[a] - length[a]
+        if back < nearest or back != back:  # (np.minimum's NaN)
+            nearest = back
     return out
 
 
@@ -357,36 +387,75 @@ def guard_speed(
     speed_now: np.ndarray, speed_plan: np.ndarray, env: Surroundings, dt: float, *, accel: np.ndarray,
     decel: np.ndarray, emergency_decel: np.ndarray, max_speed: np.ndarray, tau: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-    """The speed [n] each vehicle may drive this step, and the cause code [n] of any correction."""
-    v = np.asarray(speed_plan, dtype=np.float64).copy()
-    cause = np.zeros(len(v), dtype=np.int64)
+    """The speed [n] each vehicle may drive this step, and the cause code [n] of any correction. The limits,
+    in this order (the first that corrects a plan names the cause):
+    - SPEED: the type's and the rules' `max_speed`; ACCEL: `accel` over the step;
+    - LEADER: the Krauss safe speed behind the leader; SIGNAL: before a red stop line; JUNCTION: before a
+      point to yield at (`yield_dist`);
+    - JUNCTION: near a junction, never faster than SUMO's driver by more than JUNCTION_MARGIN_MPS, and not
+      at all where that driver brakes or waits (a foe with priority, a blocked exit): with the margin
+      there, learned vehicles crept into junctions at 1 m/s. Measured over 1,500 steps of the four bundled
+      networks: SUMO collisions 17 -> 3, mean speeds lower (vehicles wait where SUMO's would);
+    - DECEL: the physical floor, never braking harder than the type's `emergency_decel`.
+    A plan beyond a limit by more than TOLERANCE_MPS is corrected and counted. The leader, the stop line
+    and the junction hold a plan within the tolerance to the limit too, uncounted (at a stop line, a creep
+    of a few mm a step adds up: measured, red-light crossings by 5 mm steps of standing cars). A compiled
+    loop over the vehicles (12 us at 500 vehicles against 160 for the numpy calls it replaced, the same
+    bits)."""
+    n = len(speed_plan)
+    unused = np.zeros(n)
+    yield_dist, sumo_speed = env.yield_dist, env.sumo_speed
+    return _guard(
+        _f64(speed_now), _f64(speed_plan), _f64(env.leader_gap), _f64(env.leader_speed), _f64(env.stop_dist),
+        unused if yield_dist is None else _f64(yield_dist), yield_dist is not None,
+        unused if sumo_speed is None else _f64(sumo_speed), sumo_speed is not None, float(dt),
+        _f64(accel), _f64(decel), _f64(emergency_decel), _f64(max_speed), _f64(tau),
+    )  # fmt: skip
 
-    def clamp(limit: np.ndarray, code: int, below: bool = True, strict: bool = False) -> None:
-        """A plan beyond `limit` by more than the tolerance is corrected and counted; `strict`: one
-        within the tolerance is held to the limit too, uncounted (at a stop line, a creep of a few
-        mm a step adds up: measured, red-light crossings by 5 mm steps of standing cars)."""
-        hit = (v > limit + TOLERANCE_MPS) if below else (v < limit - TOLERANCE_MPS)
-        fix = (v > limit) if strict else hit
-        v[fix] = limit[fix]
-        cause[hit & (cause == OK)] = code
 
-    clamp(max_speed, SPEED)
-    clamp(speed_now + accel * dt, ACCEL)
-    # the leader and the stop line: both may only slow the vehicle
-    clamp(safe_speed(env.leader_gap, env.leader_speed, decel, tau), LEADER, strict=True)
-    clamp(safe_speed(env.stop_dist, np.zeros_like(v), decel, tau), SIGNAL, strict=True)
-    if env.yield_dist is not None:  # right of way: a conflict point or a closed minor link, a standing obstacle
-        clamp(safe_speed(env.yield_dist, np.zeros_like(v), decel, tau), JUNCTION, strict=True)
-    if env.sumo_speed is not None:
-        # Near a junction, never faster than SUMO's driver by more than the margin, and not at all where
-        # that driver brakes or waits (a foe with priority, a blocked exit): with the margin there,
-        # learned vehicles crept into junctions at 1 m/s. Measured over 1,500 steps of the four bundled
-        # networks: SUMO collisions 17 -> 3, mean speeds lower (vehicles wait where SUMO's would).
-        goes = env.sumo_speed >= np.maximum(speed_now - TOLERANCE_MPS, MOVING_MPS)
-        clamp(np.where(goes, env.sumo_speed + JUNCTION_MARGIN_MPS, env.sumo_speed), JUNCTION, strict=True)
-    # the physical floor: never brake harder than the type's emergency deceleration
-    clamp(np.maximum(speed_now - emergency_decel * dt, 0.0), DECEL, below=False)
-    return np.maximum(v, 0.0), cause
+@numba.njit(cache=True, error_model="numpy")
+def _maximum(a: float, b: float) -> float:
+    """`np.maximum` of two floats (NaN if either is)."""
+    return a if a >= b or a != a else b
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _safe_speed(gap: float, leader_speed: float, decel: float, tau: float) -> float:
+    """`safe_speed` of one vehicle (the same operations in the same order)."""
+    bt = decel * tau
+    return -bt + np.sqrt(bt * bt + leader_speed * leader_speed + 2.0 * decel * _maximum(gap, 0.0))
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _clamp(v: float, cause: int, limit: float, code: int, below: bool, strict: bool) -> tuple[float, int]:
+    """One of `guard_speed`'s limits for one vehicle: the speed `v` and `cause` after `limit` (`below`: an
+    upper limit, else a lower one; `strict`: held to the limit within the tolerance too, uncounted)."""
+    hit = v > limit + TOLERANCE_MPS if below else v < limit - TOLERANCE_MPS
+    fix = v > limit if strict else hit
+    return (limit if fix else v), (code if hit and cause == OK else cause)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _guard(speed_now, speed_plan, leader_gap, leader_speed, stop_dist, yield_dist, has_yield, sumo_speed, has_sumo,
+           dt, accel, decel, emergency_decel, max_speed, tau) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """`guard_speed`'s loop (see there; `has_yield`, `has_sumo`: whether `yield_dist` and `sumo_speed` are known)."""
+    n = len(speed_plan)
+    out, causes = np.empty(n), np.zeros(n, np.int64)
+    for i in range(n):
+        v, c, d, t = speed_plan[i], OK, decel[i], tau[i]
+        v, c = _clamp(v, c, max_speed[i], SPEED, True, False)
+        v, c = _clamp(v, c, speed_now[i] + accel[i] * dt, ACCEL, True, False)
+        v, c = _clamp(v, c, _safe_speed(leader_gap[i], leader_speed[i], d, t), LEADER, True, True)
+        v, c = _clamp(v, c, _safe_speed(stop_dist[i], 0.0, d, t), SIGNAL, True, True)
+        if has_yield:
+            v, c = _clamp(v, c, _safe_speed(yield_dist[i], 0.0, d, t), JUNCTION, True, True)
+        if has_sumo:
+            s = sumo_speed[i]
+            goes = s >= _maximum(speed_now[i] - TOLERANCE_MPS, MOVING_MPS)
+            v, c = _clamp(v, c, s + JUNCTION_MARGIN_MPS if goes else s, JUNCTION, True, True)
+        v, c = _clamp(v, c, _maximum(speed_now[i] - emergency_decel[i] * dt, 0.0), DECEL, False, False)
+        out[i], causes[i] = _maximum(v, 0.0), c
+    return out, causes
 
 
 def move_off(speed_now: np.ndarray, speed: np.ndarray, start: np.ndarray, env: Surroundings, below: np.ndarray, *,
@@ -442,16 +511,29 @@ def clamp_advance(
     drop any backward component along the current heading yaw_now [n] (road vehicles do not reverse;
     SUMO would place a target behind the vehicle behind it on its route). Returns the targets [n, 2]
     and whether a backward component beyond REVERSE_TOLERANCE_M was dropped [n]. `heading` [n, 2]:
-    the unit vectors of `yaw_now`, where the caller has them (`unit_heading`)."""
-    d = xy_plan - xy_now  # [n, 2]
+    the unit vectors of `yaw_now`, where the caller has them (`unit_heading`). A compiled loop (the
+    same bits as the numpy calls it replaced: 4 us at 500 vehicles against 83)."""
     heading = unit_heading(yaw_now) if heading is None else heading  # [n, 2]
-    along = (d * heading).sum(1)  # [n] m
-    back = along < 0.0
-    d[back] -= along[back, None] * heading[back]
-    reversed_ = along < -REVERSE_TOLERANCE_M
-    dist = row_norms(d)  # [n]
-    scale = np.where(dist > speed * dt, speed * dt / np.maximum(dist, 1e-9), 1.0)
-    return xy_now + d * scale[:, None], reversed_
+    return _clamp_advance(_f64(xy_now), _f64(xy_plan), _f64(speed), float(dt), _f64(heading))
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _clamp_advance(xy_now: np.ndarray, xy_plan: np.ndarray, speed: np.ndarray, dt: float,
+                   heading: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """`clamp_advance`'s loop (see there)."""
+    n = len(xy_now)
+    out, reversed_ = np.empty((n, 2)), np.zeros(n, np.bool_)
+    for i in range(n):
+        hx, hy = heading[i, 0], heading[i, 1]
+        dx, dy = xy_plan[i, 0] - xy_now[i, 0], xy_plan[i, 1] - xy_now[i, 1]
+        along = dx * hx + dy * hy  # m
+        if along < 0.0:  # (the backward part dropped)
+            dx, dy = dx - along * hx, dy - along * hy
+        reversed_[i] = along < -REVERSE_TOLERANCE_M
+        dist, reach = np.sqrt(dx * dx + dy * dy), speed[i] * dt
+        scale = reach / _maximum(dist, 1e-9) if dist > reach else 1.0
+        out[i, 0], out[i, 1] = xy_now[i, 0] + dx * scale, xy_now[i, 1] + dy * scale
+    return out, reversed_
 
 
 def sumo_lane_shift(along: np.ndarray, hint_lane: np.ndarray, lane: np.ndarray, width: np.ndarray,
@@ -486,9 +568,22 @@ def placed_by_sumo(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, lane
     changing vehicle a lane width over, into its new neighbour (the three SUMO collisions of the
     one-hour grid soak). `heading` [n, 2]: `unit_heading(yaw)`, where the caller has it."""
     heading = unit_heading(yaw) if heading is None else heading  # [n, 2]
-    left = np.stack([-heading[:, 1], heading[:, 0]], -1)  # [n, 2]
-    lon = ((target - xy_now) * heading).sum(1)  # [n] m
-    return xy_now + lon[:, None] * heading + lane_shift[:, None] * left
+    return _landed(_f64(xy_now), _f64(target), _f64(heading), np.ones(len(xy_now), dtype=bool), _f64(lane_shift))
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _landed(xy_now: np.ndarray, target: np.ndarray, heading: np.ndarray, placed: np.ndarray,
+            lane_shift: np.ndarray) -> np.ndarray:  # fmt: skip
+    """Where each box lands [n, 2]: `placed_by_sumo` where `placed` [n], else at its `target` (a compiled loop,
+    5 us at 500 vehicles against 38 for the numpy calls it replaced, the same bits)."""
+    out = target.copy()
+    for i in range(len(xy_now)):
+        if placed[i]:
+            hx, hy = heading[i, 0], heading[i, 1]
+            lon = (target[i, 0] - xy_now[i, 0]) * hx + (target[i, 1] - xy_now[i, 1]) * hy  # m
+            out[i, 0] = xy_now[i, 0] + lon * hx + lane_shift[i] * -hy
+            out[i, 1] = xy_now[i, 1] + lon * hy + lane_shift[i] * hx
+    return out
 
 
 def keep_clear_placed(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, size: np.ndarray,
@@ -509,8 +604,10 @@ def keep_clear_placed(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, s
 
     heading = unit_heading(yaw) if heading is None else heading
 
+    xy_now, target, heading, placed = _f64(xy_now), _f64(target), _f64(heading), np.asarray(placed, dtype=bool)
+
     def at(shift: np.ndarray) -> np.ndarray:  # [n, 2] where each box lands
-        return np.where(placed[:, None], placed_by_sumo(xy_now, target, yaw, shift, heading), target)
+        return _landed(xy_now, target, heading, placed, _f64(shift))
 
     first = at(lane_shift)
     move = row_norms(first - xy_now)  # [n] m
