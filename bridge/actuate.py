@@ -27,6 +27,7 @@ import itertools
 import logging
 import math
 
+import numba
 import numpy as np
 import traci.constants as tc
 
@@ -421,37 +422,10 @@ class Actuator:
         grid: a 12 m truck just out of a right turn, moved by `moveToXY` because its turned body put the
         plan's point beside the lane, went 35 -> 90 -> 37 degrees in two steps, and its box swung 5 m
         into a car crossing behind it."""
-        n = len(loc.present)
-        internal, on_lane, to_end = loc.internal, loc.on_lane, loc.to_end
-        lane = loc.lane_index
-        width, count = loc.width, loc.lane_count
-        offset = loc.lat + lateral  # [n] m, the target's offset from the current lane's centre line
-        normal = on_lane & ~internal
-        nearest = lane + np.round(offset / width).astype(np.int64)  # [n] the lane nearest the target
-        entering = normal & (loc.pos < length)  # [n] its back still on the lanes behind
-        # (np.minimum / np.maximum: the same as np.clip, 2.8 us against 5.9 at 500 vehicles)
-        want = np.where(normal, np.where(entering, lane, np.minimum(np.maximum(nearest, 0), count - 1)), -1)
-        near_end = normal & (to_end < DECISION_MIN_M + DECISION_TIME_S * speed)
-        release = near_end & (loc.route_index == loc.route_len - 1) & (loc.route_len > 0)
-        required = np.zeros(n, dtype=bool)
-        # a decision to make: near a lane's end, or leaving the lane (staying far from its end needs none),
-        # where some lane of this edge continues the route
-        ok = loc.next_lanes  # [n] bit masks
-        rows = np.flatnonzero(normal & (loc.route_index + 1 < loc.route_len) & (near_end | (want != lane)) & (ok != 0))
-        ok, w = ok[rows], want[rows]
-        required[rows] = (ok >> lane[rows]) & 1 == 0
-        # near the end, a target lane that does not continue the route becomes the nearest that does
-        fix = near_end[rows] & ((ok >> w) & 1 == 0)
-        if fix.any():
-            bit = np.arange(64)
-            allowed = (ok[fix, None] >> bit) & 1 == 1  # [f, 64]
-            want[rows[fix]] = np.where(allowed, np.abs(bit - w[fix, None]), 64).argmin(axis=1)  # (ties: the lower)
-        # the plan a second ahead shows a lane change in progress, as long as that second is spent on
-        # this lane (further on, the lateral offset is the turn at the junction, which SUMO's internal
-        # lane already drives)
-        stays = to_end > speed * AHEAD_S + AHEAD_MARGIN_M
-        drift = np.maximum(np.abs(offset), np.where(stays, np.abs(loc.lat + lateral_ahead), 0.0))  # [n] m
-        along = on_lane & (internal | ((want == lane) & ((drift < ALONG_LAT_M) | entering))) & self.euler
+        want, required, release, along, normal = _plan_lanes(
+            loc.internal, loc.on_lane, loc.to_end, loc.lane_index, loc.width, loc.lane_count, loc.lat, loc.pos,
+            loc.route_index, loc.route_len, loc.next_lanes, lateral, lateral_ahead, speed, length, self.euler,
+        )  # fmt: skip
         return LanePlan(want, required, release, along, normal, loc.lanes)
 
     def commanded(self, vids: list[str]) -> np.ndarray:
@@ -503,3 +477,42 @@ class Actuator:
                     commanded[r] = np.nan
                     failed.append(j)
             return failed
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _plan_lanes(internal, on_lane, to_end, lane, width, count, lat, pos, route_index, route_len, next_lanes,
+                lateral, lateral_ahead, speed, length, euler) -> tuple[np.ndarray, ...]:  # fmt: skip
+    """`Actuator.plan_lanes`' loop over the vehicles (the `Located` columns, then its arguments; see there):
+    the hint lane, required, release, along and normal of each (`LanePlan`). 6 us at 500 vehicles against
+    the 190 us a step of the numpy calls it replaced, the same bits."""
+    n = len(on_lane)
+    want, along = np.full(n, -1, np.int64), np.zeros(n, np.bool_)
+    required, release, normal = np.zeros(n, np.bool_), np.zeros(n, np.bool_), np.zeros(n, np.bool_)
+    for i in range(n):
+        offset = lat[i] + lateral[i]  # m, the target's offset from the current lane's centre line
+        normal[i] = on_lane[i] and not internal[i]
+        entering = normal[i] and pos[i] < length[i]  # its back still on the lanes behind
+        if normal[i]:
+            nearest = lane[i] + np.int64(np.rint(offset / width[i]))  # the lane nearest the target
+            want[i] = lane[i] if entering else min(max(nearest, 0), count[i] - 1)
+        near_end = normal[i] and to_end[i] < DECISION_MIN_M + DECISION_TIME_S * speed[i]
+        release[i] = near_end and route_index[i] == route_len[i] - 1 and route_len[i] > 0
+        # a decision to make: near a lane's end, or leaving the lane (staying far from its end needs none),
+        # where some lane of this edge continues the route
+        ok = next_lanes[i]  # bit mask
+        if normal[i] and route_index[i] + 1 < route_len[i] and (near_end or want[i] != lane[i]) and ok != 0:
+            required[i] = (ok >> lane[i]) & 1 == 0
+            # near the end, a target lane that does not continue the route becomes the nearest that does
+            if near_end and (ok >> want[i]) & 1 == 0:
+                best, w = 64, want[i]
+                for bit in range(64):  # (ties: the lower)
+                    if (ok >> bit) & 1 == 1 and abs(bit - w) < best:
+                        best, want[i] = abs(bit - w), bit
+        # the plan a second ahead shows a lane change in progress, as long as that second is spent on
+        # this lane (further on, the lateral offset is the turn at the junction, which SUMO's internal
+        # lane already drives)
+        stays = to_end[i] > speed[i] * AHEAD_S + AHEAD_MARGIN_M
+        own, ahead = abs(offset), abs(lat[i] + lateral_ahead[i]) if stays else 0.0
+        drift = own if own >= ahead or own != own else ahead  # m (np.maximum's NaN)
+        along[i] = on_lane[i] and (internal[i] or (want[i] == lane[i] and (drift < ALONG_LAT_M or entering))) and euler
+    return want, required, release, along, normal
