@@ -12,6 +12,7 @@ import functools
 import itertools
 from collections.abc import Sequence
 
+import numba
 import numpy as np
 import torch
 
@@ -267,14 +268,8 @@ class VehicleTable:
 
     def push(self, slot: np.ndarray, xy: np.ndarray, yaw: np.ndarray, speed: np.ndarray) -> None:
         """Write the current step for the vehicles in `slot` [A]; everyone else is missing at this step."""
-        self.head = h = (self.head + 1) % self.t_history
-        self.hist_valid[:, h] = False
-        self.hist[slot, h, :2] = to_scene(xy, self.origin)
-        self.hist[slot, h, 2] = yaw
-        self.hist[slot, h, 3] = speed
-        self.hist_valid[slot, h] = True
-        self.hist[:, h + self.t_history] = self.hist[:, h]  # (the step's second copy)
-        self.hist_valid[:, h + self.t_history] = self.hist_valid[:, h]
+        self.head = (self.head + 1) % self.t_history
+        _push(self.hist, self.hist_valid, self.head, self.t_history, slot, xy, self.origin, yaw, speed)
 
     def rows_now(self, frame_slot: np.ndarray, slots: np.ndarray, admitted: np.ndarray) -> np.ndarray:
         """Each vehicle's row [n] in the current frame (whose vehicles sit in rows `frame_slot` [A] of this
@@ -294,6 +289,24 @@ class VehicleTable:
         k = (self.head + 1) % self.t_history  # the column of the oldest step: the window k .. k + T_h - 1
         window = slice(k, k + self.t_history)
         return self.hist[slot, window], self.hist_valid[slot, window]
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _push(hist: np.ndarray, hist_valid: np.ndarray, h: int, t_history: int, slot: np.ndarray, xy: np.ndarray,
+          origin: np.ndarray, yaw: np.ndarray, speed: np.ndarray) -> None:  # fmt: skip
+    """`VehicleTable.push` into ring column `h` (and its second copy, h + T_h) of `hist` and `hist_valid`: the
+    same values as `to_scene` and numpy's casts to f32, in one loop (measured in the loop at 500 vehicles: the
+    eight numpy calls it replaced took about 0.1 ms a step)."""
+    for c in range(hist.shape[0]):
+        hist_valid[c, h] = False
+    for k in range(len(slot)):
+        s = slot[k]
+        hist[s, h, 0], hist[s, h, 1] = xy[k, 0] - origin[0], xy[k, 1] - origin[1]  # (the scene frame)
+        hist[s, h, 2], hist[s, h, 3] = yaw[k], speed[k]
+        hist_valid[s, h] = True
+    for c in range(hist.shape[0]):  # (the step's second copy)
+        hist[c, h + t_history] = hist[c, h]
+        hist_valid[c, h + t_history] = hist_valid[c, h]
 
 
 class Observer:

@@ -390,6 +390,26 @@ def test_free_ahead_is_the_gap_to_the_nearest_back_ahead_on_the_same_lane_only()
     assert free[6:].tolist() == [-np.inf, -np.inf]  # level with each other: SUMO's order decides
 
 
+@pytest.mark.parametrize("lanes, vehicles", [(1, 120), (6, 40), (40, 300), (3, 0)])
+def test_free_ahead_equals_a_search_over_every_pair_on_the_same_lane(lanes, vehicles):
+    """Random scenes, with level vehicles and (one lane, 120 vehicles) a lane whose vehicles are sorted by
+    the merge sort rather than by insertion: each gap is the brute force's to the bit."""
+    g = np.random.default_rng(lanes * 1000 + vehicles)
+    lane = g.integers(0, lanes + 1, vehicles)
+    pos = np.round(g.uniform(0.0, 200.0, vehicles), 1)  # (one decimal: some vehicles level)
+    length = g.choice([4.5, 12.0], vehicles)
+    want = np.full(vehicles, np.inf)
+    for a in range(vehicles):
+        mates = [b for b in range(vehicles) if b != a and lane[b] == lane[a] and pos[b] >= pos[a]]
+        if lane[a] == 0 or any(pos[b] == pos[a] for b in mates):
+            want[a] = -np.inf
+        elif mates:
+            want[a] = min(pos[b] - length[b] for b in mates) - pos[a]
+    got = safety.free_ahead(lane, pos, length)
+    assert got.tobytes() == want.tobytes()
+    assert vehicles == 0 or np.isfinite(got).any()
+
+
 def test_a_leader_search_left_out_for_lane_mates_out_of_reach_never_misses_a_leader_that_binds(tmp_path):
     """`read_surroundings` does not ask SUMO for the leader of a vehicle whose lane-mates ahead are all
     too far to bind, or that has none and is far from its lane's end. Over 200 steps of a busy grid
