@@ -172,20 +172,12 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
     stop = np.full(n, np.inf)
     yld = np.full(n, np.inf)
     sumo_speed = np.full(n, np.inf)
-    reach = np.maximum(30.0, LOOKAHEAD_S * np.asarray(speed, dtype=np.float64))  # [n] m
-    # SUMO's leader search costs more the further it looks (across junctions, into the next lanes): it
-    # looks only as far as a leader could still slow the vehicle below `top_speed` (every leader
-    # nearer than that is found; the search may report one further, which cannot bind)
-    look = stopping_gap(top_speed + TOLERANCE_MPS, decel, tau) + min_gap + LEADER_SLACK_M  # [n] m
-    # a leader whose front has left the lane while its back is still on it is found only by a search
-    # past the lane's end (measured: missed otherwise); on a junction (to_lane_end 0) as far as before
-    past_end = to_lane_end - longest < look
-    if free_ahead is None:
-        ask = np.arange(n)  # [k] the vehicles whose leader SUMO is asked for
-    else:  # (a lane-mate's gap is at least `free_ahead` - min_gap; binding ones are below look - min_gap)
-        clear = np.where(np.isinf(free_ahead), ~past_end, free_ahead > look)
-        ask = np.flatnonzero(~((to_lane_end > 0.0) & clear))
-    look = np.where(to_lane_end > 0.0, np.where(past_end, np.maximum(look, to_lane_end + LEADER_SLACK_M), look), reach)
+    # whose leader SUMO is asked for and how far each search looks, which vehicles are near a junction, and
+    # how far ahead a stop line (or conflict point) can still slow each (`_reach`)
+    free = np.zeros(n) if free_ahead is None else _f64(free_ahead)
+    ask, look, near, binds = _reach(_f64(speed), _f64(top_speed), _f64(decel), _f64(tau), _f64(min_gap),
+                                    _f64(to_lane_end), float(longest), free, free_ahead is not None)  # fmt: skip
+    ask = np.flatnonzero(ask)  # [k]
     found = list(map(v.getLeader, pick(ids, ask), look[ask].tolist()))  # (leader id, gap), or ("", -1) / None
     if len(found):
         if None in found:  # libsumo's wrapper and TraCI say None where the compiled call says ("", -1)
@@ -194,7 +186,6 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
         hit = np.fromiter(map(bool, leader), bool, len(found))  # [k] a leader in range
         gap[ask[hit]] = np.asarray(leader_gap, dtype=np.float64)[hit]
         lspeed[ask[hit]] = speed_of(pick(leader, np.flatnonzero(hit)))
-    near = to_lane_end <= np.maximum(reach, JUNCTION_LOOKAHEAD_M)  # [n] near a junction
     # near a junction, also SUMO's own driver's speed for this vehicle (right of way, foes, links)
     sumo_speed[near] = np.fromiter(map(v.getSpeedWithoutTraCI, pick(ids, np.flatnonzero(near))), np.float64,
                                    int(near.sum()))  # fmt: skip
@@ -206,7 +197,6 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
     else:
         held = np.zeros(n, dtype=bool)
     # a stop line (or conflict point) further ahead than `binds` [n] m plus the stop margin cannot slow it
-    binds = stopping_gap(top_speed + TOLERANCE_MPS, decel, tau) + 1.0
     binding = near & (to_lane_end - STOP_MARGIN_M <= binds)
     rows = np.flatnonzero(binding)  # [k]
     known = signal_at_end(rows, binds[rows] + STOP_MARGIN_M) if signal_at_end is not None else [""] * len(rows)
@@ -258,6 +248,43 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
             calm = safe_speed(wait[at], np.zeros(len(at)), decel[r], tau[r]) >= sp - decel[r] * dt
             yld[r[calm]] = np.minimum(yld[r[calm]], wait[at[calm]])
     return Surroundings(gap, lspeed, stop, sumo_speed, held, yld)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _stopping_gap(v: float, decel: float, tau: float) -> float:
+    """`stopping_gap` of one vehicle (the same operations in the same order)."""
+    return v * (v + 2.0 * decel * tau) / (2.0 * decel)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _reach(speed, top_speed, decel, tau, min_gap, to_lane_end, longest, free_ahead, has_free) -> tuple[np.ndarray, ...]:  # fmt: skip
+    """`read_surroundings`' reach of each vehicle [n] (see there; `has_free`: `free_ahead` is known): whether
+    SUMO is asked for its leader, how far that search looks (m), whether it is near a junction, and
+    `binds` (m). One loop, the same bits as the numpy calls it replaced."""
+    n = len(speed)
+    ask, look, near, binds = np.ones(n, np.bool_), np.empty(n), np.zeros(n, np.bool_), np.empty(n)
+    for i in range(n):
+        reach = _maximum(30.0, LOOKAHEAD_S * speed[i])  # m
+        # SUMO's leader search costs more the further it looks (across junctions, into the next lanes): it
+        # looks only as far as a leader could still slow the vehicle below `top_speed` (every leader
+        # nearer than that is found; the search may report one further, which cannot bind)
+        gap = _stopping_gap(top_speed[i] + TOLERANCE_MPS, decel[i], tau[i])
+        far = gap + min_gap[i] + LEADER_SLACK_M
+        # a leader whose front has left the lane while its back is still on it is found only by a search
+        # past the lane's end (measured: missed otherwise); on a junction (to_lane_end 0) as far as before
+        end = to_lane_end[i]
+        past_end = end - longest < far
+        if has_free:  # (a lane-mate's gap is at least `free_ahead` - min_gap; binding ones are below look - min_gap)
+            f = free_ahead[i]
+            clear = (not past_end) if np.isinf(f) else f > far
+            ask[i] = not (end > 0.0 and clear)
+        if end > 0.0:
+            look[i] = _maximum(far, end + LEADER_SLACK_M) if past_end else far
+        else:
+            look[i] = reach
+        near[i] = end <= _maximum(reach, JUNCTION_LOOKAHEAD_M)
+        binds[i] = gap + 1.0
+    return ask, look, near, binds
 
 
 def let_go(v, ids: list[str], env: Surroundings, speed_plan: np.ndarray,
