@@ -96,6 +96,19 @@ class Crossings:
             internal = self.after_wait(internal)
         return tuple(out)
 
+    def read_lane(self, lane: str) -> None:
+        """Read what `entered`, `entry_state`, `after_wait`, `wait_state` and `foes` would of `lane` (a normal
+        lane: its links onto each next edge; a junction's internal lane: the link at its end, and its foes)
+        now, with one `getLinks`: the same answers as when first asked later."""
+        links = self.lane.getLinks(lane)
+        if lane.startswith(":"):
+            inner = [link for link in links if str(link[4]).startswith(":")]
+            self._after_wait.setdefault(lane, (str(inner[0][4]), str(inner[0][5])) if inner else ("", ""))
+            self.foes(lane)
+            return
+        for link in links:  # (the first link onto each edge, as `_entry` takes it)
+            self._entered.setdefault((lane, str(link[0]).rpartition("_")[0]), (str(link[4]), str(link[5])))
+
     def foes(self, internal: str) -> tuple[str, ...]:
         got = self._foes.get(internal)
         if got is None:

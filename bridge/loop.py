@@ -338,6 +338,7 @@ class Loop:
         option = api.simulation.getOption
         act = Actuator(api, euler=str(option("step-method.ballistic")).lower() != "true",
                        lateral=float(option("lateral-resolution")) > 0 or float(option("lanechange.duration")) > 0)
+        self._read_topology(act, api)
         active_collisions: set[tuple[str, str]] = set()  # pairs in contact at the last step
         # per vehicle table row: the selector's choice for the row's vehicle, the admission number of the
         # vehicle it was made for (a row whose vehicle was admitted since holds a new one, not yet chosen), and
@@ -497,6 +498,22 @@ class Loop:
                 self.interrupted, self.exit_code = True, 128 + stop.signum
                 break
         bar.close()
+
+    def _read_topology(self, act: Actuator, api) -> None:
+        """Read every drivable lane of the network and, for the safety layer's crossing rule, every junction's
+        lanes, links and foes once, before the first step. Read as vehicles first met them instead, they cost
+        about 0.3 ms a step over the bench's first 13 s at 500 vehicles (`Loop._crossing_wait`, replanning every
+        5 steps), where reading them all takes ~30 ms once on the bench's 10x10 grid (2,336 lanes) and ~0.4 s on
+        its 32x32 grid (27,152). Lanes that are not in the map (no road traffic) are still read when met."""
+        lanes = self.map.lane_ids.tolist()
+        act.lane_rows(lanes)  # (in the map's order)
+        act.lane_columns()
+        if not self.cfg.safety:
+            return
+        for lane in lanes:
+            self._crossings.read_lane(lane)
+            if lane.startswith(":"):
+                self._junction_of(act, api, lane)
 
     def _survey(self, act: Actuator, api, frame, rows: np.ndarray, taken: set) -> _Survey:
         """Take the vehicles at frame `rows` [m], locate them and, with the safety layer, read what lies

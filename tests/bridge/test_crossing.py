@@ -31,6 +31,26 @@ def test_a_left_turn_crosses_the_junction_in_two_parts_with_a_waiting_point_betw
     assert cx.entered("right1C1_1", "nowhere") == ""
 
 
+def test_reading_every_lane_up_front_gives_the_answers_of_reading_each_when_first_asked(grid_lane):
+    """`Crossings.read_lane` (the loop calls it for every lane before the first step) stores what the lazy
+    reads would find: for every lane of the bundled grid, every edge its links lead to and one they do not."""
+    ahead, lazy = Crossings(grid_lane), Crossings(grid_lane)
+    lanes = [x for x in grid_lane.getIDList() if not x.startswith(":") or grid_lane.getLinks(x)]
+    for lane in lanes:
+        ahead.read_lane(lane)
+    asked = 0
+    for lane in lanes:
+        if lane.startswith(":"):
+            assert (ahead.after_wait(lane), ahead.wait_state(lane), ahead.foes(lane)) == \
+                (lazy.after_wait(lane), lazy.wait_state(lane), lazy.foes(lane))  # fmt: skip
+            continue
+        for edge in {str(link[0]).rpartition("_")[0] for link in grid_lane.getLinks(lane)} | {"nowhere"}:
+            assert (ahead.entered(lane, edge), ahead.entry_state(lane, edge)) == \
+                (lazy.entered(lane, edge), lazy.entry_state(lane, edge))  # fmt: skip
+            asked += 1
+    assert asked > 100 and any(ahead.after_wait(x) for x in lanes if x.startswith(":"))
+
+
 def test_no_learned_car_drives_onto_a_junction_lane_it_could_still_wait_for_while_a_foe_of_it_is_taken(grid_cfg, tmp_path,
                                                                                                        straight):
     """Every vehicle learned, each planning to gain 1.5 m/s^2 whatever lies ahead, over 1,500 steps of the
