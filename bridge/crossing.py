@@ -96,18 +96,21 @@ class Crossings:
             internal = self.after_wait(internal)
         return tuple(out)
 
-    def read_lane(self, lane: str) -> None:
+    def read_lane(self, lane: str) -> tuple[str, ...]:
         """Read what `entered`, `entry_state`, `after_wait`, `wait_state` and `foes` would of `lane` (a normal
         lane: its links onto each next edge; a junction's internal lane: the link at its end, and its foes)
-        now, with one `getLinks`: the same answers as when first asked later."""
+        now, with one `getLinks`: the same answers as when first asked later. Returns the edges its links
+        lead to, in SUMO's order."""
         links = self.lane.getLinks(lane)
+        edges = tuple(dict.fromkeys(str(link[0]).rpartition("_")[0] for link in links))
         if lane.startswith(":"):
             inner = [link for link in links if str(link[4]).startswith(":")]
             self._after_wait.setdefault(lane, (str(inner[0][4]), str(inner[0][5])) if inner else ("", ""))
             self.foes(lane)
-            return
+            return edges
         for link in links:  # (the first link onto each edge, as `_entry` takes it)
             self._entered.setdefault((lane, str(link[0]).rpartition("_")[0]), (str(link[4]), str(link[5])))
+        return edges
 
     def foes(self, internal: str) -> tuple[str, ...]:
         got = self._foes.get(internal)

@@ -500,20 +500,22 @@ class Loop:
         bar.close()
 
     def _read_topology(self, act: Actuator, api) -> None:
-        """Read every drivable lane of the network and, for the safety layer's crossing rule, every junction's
-        lanes, links and foes once, before the first step. Read as vehicles first met them instead, they cost
-        about 0.3 ms a step over the bench's first 13 s at 500 vehicles (`Loop._crossing_wait`, replanning every
-        5 steps), where reading them all takes ~30 ms once on the bench's 10x10 grid (2,336 lanes) and ~0.4 s on
-        its 32x32 grid (27,152). Lanes that are not in the map (no road traffic) are still read when met."""
+        """Read every drivable lane of the network and, for the safety layer's crossing rule, every junction
+        lane a vehicle can enter from each of them, with its links, foes and junction, once before the first
+        step. Read as vehicles first met them instead, they cost about 0.3 ms a step over the bench's first 13 s
+        at 500 vehicles (`Loop._crossing_wait`, replanning every 5 steps); reading them all takes 46 ms once on
+        the bench's 10x10 grid (2,336 lanes) and 0.6 s on its 32x32 grid (27,152). Lanes that are not in the
+        map (no road traffic) are read when met, as are the keys of a vehicle whose route leaves a lane by
+        no link of it."""
         lanes = self.map.lane_ids.tolist()
         act.lane_rows(lanes)  # (in the map's order)
         act.lane_columns()
         if not self.cfg.safety:
             return
-        for lane in lanes:
-            self._crossings.read_lane(lane)
-            if lane.startswith(":"):
-                self._junction_of(act, api, lane)
+        keys = []  # (lane row, next edge) of a vehicle on each lane towards each edge its links lead to
+        for lane, row in zip(lanes, act.lane_rows(lanes).tolist()):
+            keys += [(row, edge) for edge in self._crossings.read_lane(lane)]
+        self._add_crossings(act, api, keys)
 
     def _survey(self, act: Actuator, api, frame, rows: np.ndarray, taken: set) -> _Survey:
         """Take the vehicles at frame `rows` [m], locate them and, with the safety layer, read what lies
@@ -884,21 +886,9 @@ class Loop:
         known = self._crossing_of  # (lane row, next edge) -> crossing (-1: none)
         keys = list(zip(loc.lane_row[sel].tolist(), act.next_edges_at(loc.row[sel])))
         ids = np.fromiter(map(known.get, keys, itertools.repeat(-2)), np.int64, len(keys))  # [k]
-        new, gives_new = [], []  # the foe rows and `_link_states` codes of the crossings met for the first time
-        for j in np.flatnonzero(ids == -2).tolist():
-            lane, nxt = act.lane_ids(np.array([keys[j][0]]))[0], keys[j][1]
-            ahead = (cx.after_wait(lane) if lane.startswith(":") else cx.entered(lane, nxt) if nxt else "") if lane else ""
-            if ahead:  # (its own lane is never its foe: a car queued at an inner waiting point waits for others)
-                new.append(act.lane_rows([f for f in cx.foes(ahead) if f != lane]))
-                gives_new.append(self._gives_way(lane, nxt, ahead))
-                self._crossing_foes.append(new[-1])
-                self._crossing_junction.append(self._junction_of(act, api, ahead))
-            ids[j] = known[keys[j]] = len(self._crossing_foes) - 1 if ahead else -1
-        if new:  # (appended: the crossings met so far stay where they are)
-            flat, first, sizes, gives = self._crossing_index
-            added = np.fromiter(map(len, new), np.int64, len(new))
-            self._crossing_index = (np.concatenate([flat, *new]), np.concatenate([first, len(flat) + np.cumsum(added) - added]),
-                                    np.concatenate([sizes, added]), np.concatenate([gives, gives_new]))  # fmt: skip
+        miss = np.flatnonzero(ids == -2)  # (met for the first time: not read before the first step)
+        if len(miss):
+            ids[miss] = self._add_crossings(act, api, [keys[j] for j in miss.tolist()])
         out = np.full(len(sel), np.inf)
         at = np.flatnonzero(ids >= 0)
         if not len(at):
@@ -942,6 +932,30 @@ class Loop:
             dist = np.where(loc.internal[sel_hit], length - loc.pos[sel_hit], loc.to_end[sel_hit])
             out[hit] = dist - safety.STOP_MARGIN_M
         return out
+
+    def _add_crossings(self, act: Actuator, api, keys: list[tuple[int, str]]) -> list[int]:
+        """The crossings (`_crossing_of`) of the keys (lane row, next edge) not known yet [k], read and kept:
+        the junction lane a vehicle on that lane enters towards that edge or, on a junction lane, the one
+        after its inner waiting point (-1: none), with its foe lanes, its `_link_states` code and its junction."""
+        cx, known, got = self._crossings, self._crossing_of, []
+        new, gives_new = [], []  # the foe rows and `_link_states` codes of the crossings read now
+        lanes = act.lane_ids(np.fromiter((key[0] for key in keys), np.int64, len(keys)))
+        for key, lane in zip(keys, lanes):
+            nxt = key[1]
+            ahead = (cx.after_wait(lane) if lane.startswith(":") else cx.entered(lane, nxt) if nxt else "") if lane else ""
+            if ahead:  # (its own lane is never its foe: a car queued at an inner waiting point waits for others)
+                new.append(act.lane_rows([f for f in cx.foes(ahead) if f != lane]))
+                gives_new.append(self._gives_way(lane, nxt, ahead))
+                self._crossing_foes.append(new[-1])
+                self._crossing_junction.append(self._junction_of(act, api, ahead))
+            known[key] = len(self._crossing_foes) - 1 if ahead else -1
+            got.append(known[key])
+        if new:  # (appended: the crossings read before stay where they are)
+            flat, first, sizes, gives = self._crossing_index
+            added = np.fromiter(map(len, new), np.int64, len(new))
+            self._crossing_index = (np.concatenate([flat, *new]), np.concatenate([first, len(flat) + np.cumsum(added) - added]),
+                                    np.concatenate([sizes, added]), np.concatenate([gives, gives_new]))  # fmt: skip
+        return got
 
     def _gives_way(self, lane: str, next_edge: str, ahead: str) -> int:
         """Whether a vehicle at the end of `lane` (towards `next_edge`), about to enter junction lane `ahead`,
