@@ -38,6 +38,9 @@ makes the learned vehicle's own driver wait for them: `safety.read_surroundings`
 
 from __future__ import annotations
 
+import numba
+import numpy as np
+
 MINOR = frozenset("gms")  # link states that give way to arrivals on major links (SUMO's LinkState)
 MAJOR = frozenset("GM")  # link states with the right of way
 
@@ -117,3 +120,19 @@ class Crossings:
         if got is None:
             got = self._foes[internal] = tuple(self.lane.getInternalFoes(internal))
         return got
+
+
+@numba.njit(cache=True)
+def any_taken(taken: np.ndarray, flat: np.ndarray, first: np.ndarray, sizes: np.ndarray,
+              crossings: np.ndarray) -> np.ndarray:  # fmt: skip
+    """[k] bool: whether one of the foe lanes of each of the `crossings` [k] is `taken` [lane rows] (bool; the
+    crossings' foe lanes are `flat`, crossing c's the `sizes[c]` from `first[c]`). A loop over the asked
+    crossings only: a `reduceat` over every crossing of the network took ~50 us a call at 500 vehicles."""
+    out = np.zeros(len(crossings), np.bool_)
+    for q in range(len(crossings)):
+        c = crossings[q]
+        for k in range(first[c], first[c] + sizes[c]):
+            if taken[flat[k]]:
+                out[q] = True
+                break
+    return out

@@ -272,6 +272,7 @@ class Loop:
         self._junction_index: dict[str, int] = {}
         self._junction_feeders: list[np.ndarray] = []
         self._crossing_index = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64))
+        self._crossing_top = 0  # the highest lane row in `_crossing_index`'s foe lanes
         # the arrivals the crossing rule yields to, per (lane row, next edge) of a located vehicle: its way's
         # junction lanes as lane rows, the foes of the first, and its link's `_link_states` code for a major link
         self._approach_of: dict[tuple[int, str], int] = {}
@@ -895,32 +896,27 @@ class Loop:
             return out
         flat, first, sizes, gives = self._crossing_index
         if everyone:
-            size = max(int(loc.lane_row.max(initial=0)), int(loc.left_row.max(initial=0)), int(flat.max(initial=0)))
+            size = max(int(loc.lane_row.max(initial=0)), int(loc.left_row.max(initial=0)), self._crossing_top)
             taken = np.zeros(size + 1, dtype=bool)
             taken[loc.lane_row] = True
             taken[loc.left_row[loc.pos < self.table.length[frame.slot[rows]]]] = True  # (measured: a car turned into a truck's back)
             taken[0] = False  # (row 0: off any lane)
         else:  # the foe lanes of the crossings asked about now
             foes = np.unique(np.concatenate([self._crossing_foes[c] for c in np.unique(ids[at]).tolist()]))
-            taken = np.zeros(int(flat.max(initial=0)) + 1, dtype=bool)
+            taken = np.zeros(self._crossing_top + 1, dtype=bool)
             taken[foes] = [api.lane.getLastStepVehicleNumber(x) > 0 for x in act.lane_ids(foes)]
 
-        def any_foe(lanes: np.ndarray) -> np.ndarray:  # [crossings] a foe lane of each is one of `lanes` [rows] bool
-            # (a crossing without foes reads its neighbour's first one, masked: reduceat takes no empty segment)
-            if not len(flat):
-                return np.zeros(len(sizes), dtype=bool)
-            return np.logical_or.reduceat(lanes[flat], np.minimum(first, len(flat) - 1)) & (sizes > 0)
-
-        busy = any_foe(taken)[ids[at]]  # [k'] for the vehicles at `at`
-        minor = _link_states(gives[ids[at]], frame.signal_chars, crossing.MINOR) & ~busy  # [k'] their link gives way
+        asked = ids[at]  # [k'] the crossings of the vehicles at `at`
+        busy = crossing.any_taken(taken, flat, first, sizes, asked)  # [k']
+        minor = _link_states(gives[asked], frame.signal_chars, crossing.MINOR) & ~busy  # [k'] their link gives way
         if minor.any():  # the arrivals on the lanes into their junctions
             junctions = set(map(self._crossing_junction.__getitem__, ids[at[minor]].tolist()))
             arriving = self._arriving(act, loc, frame, rows, [self._junction_feeders[j] for j in junctions])
             if arriving:
                 ways = np.concatenate([self._approach_path[a] for a, _calm in arriving])
-                coming = np.zeros(max(int(ways.max(initial=0)), int(flat.max(initial=0))) + 1, dtype=bool)
+                coming = np.zeros(max(int(ways.max(initial=0)), self._crossing_top) + 1, dtype=bool)
                 coming[ways] = True
-                for q in np.flatnonzero(minor & any_foe(coming)[ids[at]]).tolist():  # (a few vehicles a step)
+                for q in np.flatnonzero(minor & crossing.any_taken(coming, flat, first, sizes, asked)).tolist():  # (a few a step)
                     lane = int(loc.lane_row[sel[at[q]]])
                     kept = [self._approach_path[a] for a, calm in arriving if not (calm and lane in self._approach_foes[a])]
                     busy[q] = len(kept) == len(arriving) or (
@@ -955,6 +951,7 @@ class Loop:
             added = np.fromiter(map(len, new), np.int64, len(new))
             self._crossing_index = (np.concatenate([flat, *new]), np.concatenate([first, len(flat) + np.cumsum(added) - added]),
                                     np.concatenate([sizes, added]), np.concatenate([gives, gives_new]))  # fmt: skip
+            self._crossing_top = int(self._crossing_index[0].max(initial=0))
         return got
 
     def _gives_way(self, lane: str, next_edge: str, ahead: str) -> int:
