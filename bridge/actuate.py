@@ -483,8 +483,9 @@ class Actuator:
 def _plan_lanes(internal, on_lane, to_end, lane, width, count, lat, pos, route_index, route_len, next_lanes,
                 lateral, lateral_ahead, speed, length, euler) -> tuple[np.ndarray, ...]:  # fmt: skip
     """`Actuator.plan_lanes`' loop over the vehicles (the `Located` columns, then its arguments; see there):
-    the hint lane, required, release, along and normal of each (`LanePlan`). 6 us at 500 vehicles against
-    the 190 us a step of the numpy calls it replaced, the same bits."""
+    the hint lane, required, release, along and normal of each (`LanePlan`), with the same bits as the numpy
+    calls it replaced: `plan_lanes` takes 25-28 us on 100 recorded steps of the bench's 500-vehicle grid,
+    where those took 190-230 us a step in the loop."""
     n = len(on_lane)
     want, along = np.full(n, -1, np.int64), np.zeros(n, np.bool_)
     required, release, normal = np.zeros(n, np.bool_), np.zeros(n, np.bool_), np.zeros(n, np.bool_)

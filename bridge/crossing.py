@@ -127,7 +127,8 @@ def any_taken(taken: np.ndarray, flat: np.ndarray, first: np.ndarray, sizes: np.
               crossings: np.ndarray) -> np.ndarray:  # fmt: skip
     """[k] bool: whether one of the foe lanes of each of the `crossings` [k] is `taken` [lane rows] (bool; the
     crossings' foe lanes are `flat`, crossing c's the `sizes[c]` from `first[c]`). A loop over the asked
-    crossings only: a `reduceat` over every crossing of the network took ~50 us a call at 500 vehicles."""
+    crossings only (3-4 us for the crossings asked at one step of the bench's 500-vehicle grid, against 82-97 us
+    for a `reduceat` over all of its 1,616 crossings, 13,760 foe lanes)."""
     out = np.zeros(len(crossings), np.bool_)
     for q in range(len(crossings)):
         c = crossings[q]

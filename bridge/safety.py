@@ -316,8 +316,9 @@ def free_ahead(lane: np.ndarray, pos: np.ndarray, length: np.ndarray) -> np.ndar
     lengths `length` [N] (m): the distance [N] (m) from each front to the nearest back of any other
     vehicle on its lane at the same position or ahead (inf: none; -inf for vehicles level with another,
     whose order on the lane is SUMO's to decide, and off lanes). One sort by lane and position, then
-    one walk from each lane's far end (a compiled loop: 10 us at 500 vehicles against 106 for the
-    numpy calls it replaced)."""
+    one walk from each lane's far end (a compiled loop: 9-19 us on 100 recorded steps of the bench's
+    500-vehicle grid, against 106 for the numpy calls it replaced, which offset each lane's backs by a
+    multiple of its id and so could miss the exact gap by ~1e-11 m)."""
     return _free_ahead(np.ascontiguousarray(lane, dtype=np.int64), _f64(pos), _f64(length))
 
 
@@ -427,8 +428,8 @@ def guard_speed(
     A plan beyond a limit by more than TOLERANCE_MPS is corrected and counted. The leader, the stop line
     and the junction hold a plan within the tolerance to the limit too, uncounted (at a stop line, a creep
     of a few mm a step adds up: measured, red-light crossings by 5 mm steps of standing cars). A compiled
-    loop over the vehicles (12 us at 500 vehicles against 160 for the numpy calls it replaced, the same
-    bits)."""
+    loop over the vehicles: 20-24 us on 100 recorded steps of the bench's 500-vehicle grid, against 160 for
+    the numpy calls it replaced, with the same bits."""
     n = len(speed_plan)
     unused = np.zeros(n)
     yield_dist, sumo_speed = env.yield_dist, env.sumo_speed
@@ -539,7 +540,8 @@ def clamp_advance(
     SUMO would place a target behind the vehicle behind it on its route). Returns the targets [n, 2]
     and whether a backward component beyond REVERSE_TOLERANCE_M was dropped [n]. `heading` [n, 2]:
     the unit vectors of `yaw_now`, where the caller has them (`unit_heading`). A compiled loop (the
-    same bits as the numpy calls it replaced: 4 us at 500 vehicles against 83)."""
+    same bits as the numpy calls it replaced: 12 us on 100 recorded steps of the bench's 500-vehicle grid,
+    against 83)."""
     heading = unit_heading(yaw_now) if heading is None else heading  # [n, 2]
     return _clamp_advance(_f64(xy_now), _f64(xy_plan), _f64(speed), float(dt), _f64(heading))
 
@@ -602,7 +604,7 @@ def placed_by_sumo(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, lane
 def _landed(xy_now: np.ndarray, target: np.ndarray, heading: np.ndarray, placed: np.ndarray,
             lane_shift: np.ndarray) -> np.ndarray:  # fmt: skip
     """Where each box lands [n, 2]: `placed_by_sumo` where `placed` [n], else at its `target` (a compiled loop,
-    5 us at 500 vehicles against 38 for the numpy calls it replaced, the same bits)."""
+    6-12 us at 500 vehicles against 38-78 for the numpy calls it replaced, the same bits)."""
     out = target.copy()
     for i in range(len(xy_now)):
         if placed[i]:
