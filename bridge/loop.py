@@ -507,7 +507,10 @@ class Loop:
         at 500 vehicles (`Loop._crossing_wait`, replanning every 5 steps); reading them all takes 46 ms once on
         the bench's 10x10 grid (2,336 lanes) and 0.6 s on its 32x32 grid (27,152). Lanes that are not in the
         map (no road traffic) are read when met, as are the keys of a vehicle whose route leaves a lane by
-        no link of it."""
+        no link of it. Over TraCI (`--gui`, `--port`), where each call is a round trip to SUMO's process
+        (~0.3 ms), all of it is read when met, as before."""
+        if getattr(api, "_libsumo", None) is None:  # (a traci.Connection)
+            return
         lanes = self.map.lane_ids.tolist()
         act.lane_rows(lanes)  # (in the map's order)
         act.lane_columns()
