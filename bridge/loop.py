@@ -509,7 +509,7 @@ class Loop:
         map (no road traffic) are read when met, as are the keys of a vehicle whose route leaves a lane by
         no link of it. Over TraCI (`--gui`, `--port`), where each call is a round trip to SUMO's process
         (~0.3 ms), all of it is read when met, as before."""
-        if getattr(api, "_libsumo", None) is None:  # (a traci.Connection)
+        if getattr(api, "_libsumo", None) is None or not self.policy.drives:  # (a traci.Connection; SUMO drives all)
             return
         lanes = self.map.lane_ids.tolist()
         act.lane_rows(lanes)  # (in the map's order)
@@ -886,7 +886,6 @@ class Loop:
         `everyone`: `loc` holds every vehicle in the simulation, whose lanes then tell which lanes are taken
         (no calls; a vehicle whose back is still on the junction lane it drove off takes that lane too);
         else SUMO is asked how many vehicles are on each foe lane, once a step."""
-        cx = self._crossings
         known = self._crossing_of  # (lane row, next edge) -> crossing (-1: none)
         keys = list(zip(loc.lane_row[sel].tolist(), act.next_edges_at(loc.row[sel])))
         ids = np.fromiter(map(known.get, keys, itertools.repeat(-2)), np.int64, len(keys))  # [k]
