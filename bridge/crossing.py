@@ -59,18 +59,15 @@ class Crossings:
 
     def _entry(self, lane: str, next_edge: str) -> tuple[str, str]:
         key = (lane, next_edge)
-        got = self._entered.get(key)
-        if got is None:
-            links = [link for link in self.lane.getLinks(lane) if str(link[0]).rpartition("_")[0] == next_edge]
-            got = self._entered[key] = (str(links[0][4]), str(links[0][5])) if links else ("", "")
-        return got
+        if key not in self._entered:
+            self.read_lane(lane)
+            self._entered.setdefault(key, ("", ""))  # (no link onto that edge)
+        return self._entered[key]
 
     def _wait(self, internal: str) -> tuple[str, str]:
-        got = self._after_wait.get(internal)
-        if got is None:
-            links = [link for link in self.lane.getLinks(internal) if str(link[4]).startswith(":")]
-            got = self._after_wait[internal] = (str(links[0][4]), str(links[0][5])) if links else ("", "")
-        return got
+        if internal not in self._after_wait:
+            self.read_lane(internal)
+        return self._after_wait[internal]
 
     def entered(self, lane: str, next_edge: str) -> str:
         """The internal lane a vehicle enters from the end of normal `lane` towards `next_edge` ("": none known)."""
@@ -100,20 +97,16 @@ class Crossings:
         return tuple(out)
 
     def read_lane(self, lane: str) -> tuple[str, ...]:
-        """Read what `entered`, `entry_state`, `after_wait`, `wait_state` and `foes` would of `lane` (a normal
-        lane: its links onto each next edge; a junction's internal lane: the link at its end, and its foes)
-        now, with one `getLinks`: the same answers as when first asked later. Returns the edges its links
-        lead to, in SUMO's order."""
+        """Read `lane`'s links with one `getLinks` and keep what `entered` and `entry_state` (the first link
+        onto each edge) and `after_wait` and `wait_state` (the first link through an inner waiting point)
+        answer of it: the loop reads every lane so before the first step, and the answers are the same
+        whenever a lane is read. Returns the edges its links lead to, in SUMO's order."""
         links = self.lane.getLinks(lane)
-        edges = tuple(dict.fromkeys(str(link[0]).rpartition("_")[0] for link in links))
-        if lane.startswith(":"):
-            inner = [link for link in links if str(link[4]).startswith(":")]
-            self._after_wait.setdefault(lane, (str(inner[0][4]), str(inner[0][5])) if inner else ("", ""))
-            self.foes(lane)
-            return edges
-        for link in links:  # (the first link onto each edge, as `_entry` takes it)
+        for link in links:
             self._entered.setdefault((lane, str(link[0]).rpartition("_")[0]), (str(link[4]), str(link[5])))
-        return edges
+        inner = [link for link in links if str(link[4]).startswith(":")]
+        self._after_wait.setdefault(lane, (str(inner[0][4]), str(inner[0][5])) if inner else ("", ""))
+        return tuple(dict.fromkeys(str(link[0]).rpartition("_")[0] for link in links))
 
     def foes(self, internal: str) -> tuple[str, ...]:
         got = self._foes.get(internal)

@@ -512,12 +512,12 @@ class Loop:
         if getattr(api, "_libsumo", None) is None or not self.policy.drives:  # (a traci.Connection; SUMO drives all)
             return
         lanes = self.map.lane_ids.tolist()
-        act.lane_rows(lanes)  # (in the map's order)
+        rows = act.lane_rows(lanes).tolist()  # (in the map's order)
         act.lane_columns()
         if not self.cfg.safety:
             return
         keys = []  # (lane row, next edge) of a vehicle on each lane towards each edge its links lead to
-        for lane, row in zip(lanes, act.lane_rows(lanes).tolist()):
+        for lane, row in zip(lanes, rows):
             keys += [(row, edge) for edge in self._crossings.read_lane(lane)]
         self._add_crossings(act, api, keys)
 

@@ -269,7 +269,7 @@ class VehicleTable:
     def push(self, slot: np.ndarray, xy: np.ndarray, yaw: np.ndarray, speed: np.ndarray) -> None:
         """Write the current step for the vehicles in `slot` [A]; everyone else is missing at this step."""
         self.head = (self.head + 1) % self.t_history
-        _push(self.hist, self.hist_valid, self.head, self.t_history, slot, xy, self.origin, yaw, speed)
+        _push(self.hist, self.hist_valid, self.head, self.t_history, slot, to_scene(xy, self.origin), yaw, speed)
 
     def rows_now(self, frame_slot: np.ndarray, slots: np.ndarray, admitted: np.ndarray) -> np.ndarray:
         """Each vehicle's row [n] in the current frame (whose vehicles sit in rows `frame_slot` [A] of this
@@ -293,15 +293,15 @@ class VehicleTable:
 
 @numba.njit(cache=True, error_model="numpy")
 def _push(hist: np.ndarray, hist_valid: np.ndarray, h: int, t_history: int, slot: np.ndarray, xy: np.ndarray,
-          origin: np.ndarray, yaw: np.ndarray, speed: np.ndarray) -> None:  # fmt: skip
-    """`VehicleTable.push` into ring column `h` (and its second copy, h + T_h) of `hist` and `hist_valid`: the
-    same values as `to_scene` and numpy's casts to f32, in one loop (measured in the loop at 500 vehicles: the
-    eight numpy calls it replaced took about 0.1 ms a step)."""
+          yaw: np.ndarray, speed: np.ndarray) -> None:  # fmt: skip
+    """`VehicleTable.push` of the scene-frame positions `xy` [A, 2] f32 into ring column `h` (and its second copy,
+    h + T_h) of `hist` and `hist_valid`, in one loop (measured in the loop at 500 vehicles: the eight numpy calls
+    it replaced took about 0.1 ms a step)."""
     for c in range(hist.shape[0]):
         hist_valid[c, h] = False
     for k in range(len(slot)):
         s = slot[k]
-        hist[s, h, 0], hist[s, h, 1] = xy[k, 0] - origin[0], xy[k, 1] - origin[1]  # (the scene frame)
+        hist[s, h, 0], hist[s, h, 1] = xy[k, 0], xy[k, 1]
         hist[s, h, 2], hist[s, h, 3] = yaw[k], speed[k]
         hist_valid[s, h] = True
     for c in range(hist.shape[0]):  # (the step's second copy)

@@ -68,6 +68,15 @@ MOVE_OFF_FREE_MPS = 3.0  # ... and is free to go where nothing ahead would keep 
 JUNCTION_CLEAR_MPS = 3.0  # `move_off`: on a junction's internal lane a vehicle slower than this is started
 
 
+# The module's compiled loops (numba) do the arithmetic of the numpy calls they replaced in the same order,
+# so they give the same bits. numba caches them beside this file and compiles them again when it changes;
+# a constant of another module is passed in.
+def _f64(a: np.ndarray) -> np.ndarray:
+    """`a` as a C-ordered float64 array (no copy where it is one): each compiled loop is compiled once, for
+    that layout."""
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
 @dataclasses.dataclass(frozen=True)
 class Surroundings:
     """What the guard needs to know ahead of each vehicle (arrays [n]).
@@ -631,9 +640,8 @@ def keep_clear_placed(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, s
     at 500 vehicles replanning every 5 steps: the re-check ran on 65 % of the steps, and searched the
     same boxes again)."""
 
-    heading = unit_heading(yaw) if heading is None else heading
-
-    xy_now, target, heading, placed = _f64(xy_now), _f64(target), _f64(heading), np.asarray(placed, dtype=bool)
+    heading = _f64(unit_heading(yaw) if heading is None else heading)
+    xy_now, target, placed = _f64(xy_now), _f64(target), np.asarray(placed, dtype=bool)
 
     def at(shift: np.ndarray) -> np.ndarray:  # [n, 2] where each box lands
         return _landed(xy_now, target, heading, placed, _f64(shift))
@@ -655,15 +663,8 @@ def keep_clear_placed(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, s
 # ---- the box check's compiled loops ----------------------------------------------------------
 # Over a few hundred boxes and a few dozen pairs numpy's cost is its calls, not its arithmetic (measured
 # at 500 vehicles, the bench's grid: `BoxPairs.find` 300 us, most of it the k-d tree, and `keep_clear`
-# 88 us). These loops do the same arithmetic in the same order, so they give the same bits. numba caches
-# them beside this file and compiles them again when it changes; a constant of another module is passed in.
+# 88 us). These loops do the same arithmetic in the same order, so they give the same bits.
 _PARTS = np.array([1.0, *HOLD_FRACTIONS])  # [F] the part of its move each vehicle may make, in turn
-
-
-def _f64(a: np.ndarray) -> np.ndarray:
-    """`a` as a C-ordered float64 array (no copy where it is one): each compiled loop is compiled once, for
-    that layout."""
-    return np.ascontiguousarray(a, dtype=np.float64)
 
 
 @numba.njit(cache=True, error_model="numpy")

@@ -32,20 +32,25 @@ def test_a_left_turn_crosses_the_junction_in_two_parts_with_a_waiting_point_betw
 
 
 def test_reading_every_lane_up_front_gives_the_answers_of_reading_each_when_first_asked(grid_lane):
-    """`Crossings.read_lane` (the loop calls it for every lane before the first step) stores what the lazy
-    reads would find: for every lane of the bundled grid, every edge its links lead to and one they do not."""
+    """`Crossings.read_lane` (the loop calls it for every lane before the first step) keeps what a read of
+    each lane when first asked finds, in SUMO's own links: for every lane of the bundled grid, every edge its
+    links lead to and one they do not."""
     ahead, lazy = Crossings(grid_lane), Crossings(grid_lane)
     lanes = [x for x in grid_lane.getIDList() if not x.startswith(":") or grid_lane.getLinks(x)]
     for lane in lanes:
         ahead.read_lane(lane)
     asked = 0
     for lane in lanes:
+        links = grid_lane.getLinks(lane)
         if lane.startswith(":"):
-            assert (ahead.after_wait(lane), ahead.wait_state(lane), ahead.foes(lane)) == \
-                (lazy.after_wait(lane), lazy.wait_state(lane), lazy.foes(lane))  # fmt: skip
+            inner = [k for k in links if str(k[4]).startswith(":")]
+            want = (str(inner[0][4]), str(inner[0][5])) if inner else ("", "")
+            assert (ahead.after_wait(lane), ahead.wait_state(lane)) == want == (lazy.after_wait(lane), lazy.wait_state(lane))
             continue
-        for edge in {str(link[0]).rpartition("_")[0] for link in grid_lane.getLinks(lane)} | {"nowhere"}:
-            assert (ahead.entered(lane, edge), ahead.entry_state(lane, edge)) == \
+        for edge in {str(link[0]).rpartition("_")[0] for link in links} | {"nowhere"}:
+            onto = [k for k in links if str(k[0]).rpartition("_")[0] == edge]
+            want = (str(onto[0][4]), str(onto[0][5])) if onto else ("", "")
+            assert (ahead.entered(lane, edge), ahead.entry_state(lane, edge)) == want == \
                 (lazy.entered(lane, edge), lazy.entry_state(lane, edge))  # fmt: skip
             asked += 1
     assert asked > 100 and any(ahead.after_wait(x) for x in lanes if x.startswith(":"))
