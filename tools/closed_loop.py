@@ -1,13 +1,13 @@
 #!/usr/bin/env python3
 """Closed-loop table for the README: every bundled network x {sumo, cv, tsdit, tsdit --no-safety}.
 
-Each run is `tsdit-sumo run` (through bridge.loop) with `--learned all`, in its own process
+Each run is `tsdit-sumo run` (through bridge.loop) with `--learned all` (or `--learned SPEC`), in its own process
 (libsumo: one simulation per process), two at a time with one torch thread each. Writes
 closed_loop.json and closed_loop.md into --out:
 
     python tools/closed_loop.py [--steps 3000] [--checkpoint PATH] [--sampling-steps N] [--noise-scale S]
-                                [--track-s S] [--replan-every K] [--candidates K] [--move-off] [--out runs/closed-loop] [-j 2] [--networks grid ...]
-                                [--policies tsdit ...]
+                                [--track-s S] [--replan-every K] [--candidates K] [--move-off] [--learned SPEC]
+                                [--out runs/closed-loop] [-j 2] [--networks grid ...] [--policies tsdit ...]
 
 `--policies` picks rows from sumo, cv, tsdit and tsdit-nosafety; the native `sumo` run of each network,
 which every row is compared with, always runs.
@@ -33,7 +33,7 @@ ROWS = {"sumo": ("sumo", True), "cv": ("cv", True), "tsdit": ("tsdit", True), "t
 
 # the flags passed on to every run's RunConfig, as they are
 PASSED = ("steps", "checkpoint", "seed", "sampling_steps", "noise_scale", "track_s", "replan_every", "candidates",
-          "move_off")  # fmt: skip
+          "move_off", "learned")  # fmt: skip
 
 
 def _one(args: tuple) -> dict:
@@ -41,7 +41,7 @@ def _one(args: tuple) -> dict:
     from bridge.loop import Loop
 
     name = f"{network}-{policy}{'' if safety else '-nosafety'}"
-    cfg = RunConfig(scenario=str(ROOT / "networks" / network / f"{network}.sumocfg"), policy=policy, learned="all",
+    cfg = RunConfig(scenario=str(ROOT / "networks" / network / f"{network}.sumocfg"), policy=policy,
                     out=str(Path(out) / name), fcd=False, progress=False, threads=1, safety=safety, **passed)  # fmt: skip
     s = Loop(cfg).run()
     mon = json.loads((Path(cfg.out) / "monitor.json").read_text())
@@ -56,6 +56,9 @@ def _row(r: dict, native: dict) -> dict:
     tr, nt = s["traffic"], native["summary"]["traffic"]
     rel = lambda a, b: None if a is None or not b else round(100.0 * (a - b) / b, 1)  # noqa: E731
     per = m["learned"]["per_1000_vkm"] if r["policy"] != "sumo" else m["all"]["per_1000_vkm"]
+    dt = s["step_length_s"]
+    speed = lambda km, steps: round(1000.0 * km / (steps * dt), 3) if steps else None  # noqa: E731  (m/s)
+    learned = m["learned"] if r["policy"] != "sumo" else {"vehicle_km": 0.0, "vehicle_steps": 0}
     return {
         "network": r["network"], "policy": r["policy"] + ("" if r["safety"] else " (no safety)"),
         "vehicles": s["vehicles"]["seen"], "learned_vehicle_steps": s["learned_vehicle_steps"],
@@ -67,6 +70,10 @@ def _row(r: dict, native: dict) -> dict:
         "handbacks": ev["handbacks"], "interventions": ev["interventions"],
         "fixes_pct_of_learned_steps": round(100.0 * fixes / lvs, 3) if s["learned_vehicle_steps"] else None,
         "mean_speed_mps": tr["mean_speed_mps"], "mean_speed_vs_native_pct": rel(tr["mean_speed_mps"], nt["mean_speed_mps"]),
+        # the monitor's vehicle-km over its vehicle-steps: the learned vehicles' own, and the rest's (SUMO's drivers)
+        "learned_mean_speed_mps": speed(learned["vehicle_km"], learned["vehicle_steps"]),
+        "sumo_driven_mean_speed_mps": speed(m["all"]["vehicle_km"] - learned["vehicle_km"],
+                                            m["all"]["vehicle_steps"] - learned["vehicle_steps"]),
         "throughput_veh_per_h": tr["throughput_veh_per_h"],
         "throughput_vs_native_pct": rel(tr["throughput_veh_per_h"], nt["throughput_veh_per_h"]),
         "ms_per_step": round(1000.0 * s["wall_s"] / max(s["steps"], 1), 2),
@@ -91,6 +98,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="the model's samples per learned vehicle at each replan (1: one sample)")
     ap.add_argument("--move-off", action=argparse.BooleanOptionalAction, default=RunConfig.move_off,
                     help="the safety layer starts standing learned vehicles that are free to go")
+    ap.add_argument("--learned", default="all", help="which vehicles the policy drives (`tsdit-sumo run --learned`)")
     args = ap.parse_args(argv)
     asked = {"sumo", *args.policies}  # the native run: every row is compared with it
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -107,8 +115,8 @@ def main(argv: list[str] | None = None) -> int:
     (out / "closed_loop.json").write_text(json.dumps({**settings, "rows": rows}, indent=2) + "\n")
     cols = ["network", "policy", "vehicles", "learned_vehicle_steps", "collisions_sumo", "collisions_box",
             "collisions_per_1000_vkm", "red_light_per_1000_vkm", "offroad_per_1000_vkm", "teleports",
-            "fixes_pct_of_learned_steps", "mean_speed_mps", "mean_speed_vs_native_pct", "throughput_veh_per_h",
-            "throughput_vs_native_pct"]  # fmt: skip
+            "fixes_pct_of_learned_steps", "mean_speed_mps", "mean_speed_vs_native_pct", "learned_mean_speed_mps",
+            "sumo_driven_mean_speed_mps", "throughput_veh_per_h", "throughput_vs_native_pct"]  # fmt: skip
     fmt = lambda v: "" if v is None else (f"{v:.3g}" if isinstance(v, float) else str(v))  # noqa: E731
     md = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     md += ["| " + " | ".join(fmt(r[c]) for c in cols) + " |" for r in rows]
