@@ -3,7 +3,7 @@
 
 Each run is `tsdit-sumo run` (through bridge.loop) with `--learned all` (or `--learned SPEC`), in its own process
 (libsumo: one simulation per process), two at a time with one torch thread each. Writes
-closed_loop.json and closed_loop.md into --out:
+closed_loop.json, closed_loop.md and closed_loop.png (mean speeds and corrections by network) into --out:
 
     python tools/closed_loop.py [--steps 3000] [--checkpoint PATH] [--sampling-steps N] [--noise-scale S]
                                 [--track-s S] [--replan-every K] [--candidates K] [--move-off] [--learned SPEC]
@@ -80,6 +80,44 @@ def _row(r: dict, native: dict) -> dict:
     }  # fmt: skip
 
 
+def plot(path: Path, rows: list[dict], learned: str) -> None:
+    """`path` (PNG): per network, each row's mean speed of all traffic (bars; the native run first), with the
+    learned vehicles' own mean speed as a dot where they are a subset, and the layer's corrections (% of
+    learned steps) written above each learned row's bar."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    networks = list(dict.fromkeys(r["network"] for r in rows))
+    policies = list(dict.fromkeys(r["policy"] for r in rows))
+    width = 0.8 / len(policies)
+    fig, ax = plt.subplots(figsize=(2.2 + 1.6 * len(networks), 4))
+    for j, policy in enumerate(policies):
+        at = {r["network"]: r for r in rows if r["policy"] == policy}
+        x = np.arange(len(networks)) + (j - (len(policies) - 1) / 2) * width
+        speed = [at[n]["mean_speed_mps"] if n in at else np.nan for n in networks]
+        ax.bar(x, speed, width, label=policy, color="black" if policy == "sumo" else None)
+        for xi, n in zip(x, networks):
+            r = at.get(n)
+            if r is None or r["policy"] == "sumo":
+                continue
+            if learned != "all" and r["learned_mean_speed_mps"] is not None:
+                ax.plot(xi, r["learned_mean_speed_mps"], "v", color="white", markeredgecolor="black", markersize=6)
+            fixes = r["fixes_pct_of_learned_steps"]
+            ax.text(xi, r["mean_speed_mps"], "" if fixes is None else f"{fixes:.1f}%", ha="center", va="bottom", fontsize=7)
+    ax.set_xticks(np.arange(len(networks)), networks)
+    ax.set_ylabel("mean speed of all traffic, m/s")
+    extra = "" if learned == "all" else "\ntriangles: the learned vehicles' own mean speed"
+    ax.set_title(f"closed loop, --learned {learned}\nlabels: the safety layer's corrections, % of learned steps{extra}",
+                 fontsize=8)  # fmt: skip
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=3000)
@@ -121,6 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     md = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     md += ["| " + " | ".join(fmt(r[c]) for c in cols) + " |" for r in rows]
     (out / "closed_loop.md").write_text("\n".join(md) + "\n")
+    plot(out / "closed_loop.png", rows, args.learned)
     sys.stdout.write("\n".join(md) + "\n")
     return 0
 
