@@ -35,11 +35,13 @@ class RunConfig:
             (1, the default: the model's one sample). Needs the safety layer; a policy with one plan per
             scene (sumo, cv) ignores it. See `Loop._choose` for why, and README "More samples" for why
             it is not the default yet.
-        move_off: the safety layer starts a learned vehicle that stands (on a junction's lane: that
-            creeps) where nothing ahead holds it and its plan gains less than half its type's
-            acceleration: it gets that acceleration for the step, counted as a `move_off`
-            intervention. Needs the safety layer. See `safety.move_off` for the rule and why, and
-            README "Starting standing cars" for why it is not the default.
+        move_off: the safety layer starts a learned vehicle that stands on a road where nothing ahead
+            holds it and its plan gains less than half its type's acceleration: it gets that
+            acceleration for the step, counted as a `move_off` intervention. Without it the layer does
+            so only for a vehicle that creeps on a junction's lane it could leave (always, with the
+            layer on: SUMO's drivers drive into a car that stands inside a junction). Needs the safety
+            layer. See `safety.move_off` for the rule and why, and README "Starting standing cars" for
+            why it is not the default.
         gui: run sumo-gui over TraCI.
         port: connect to SUMO over TraCI on this port instead of libsumo.
         out: output folder.

@@ -675,10 +675,21 @@ class Loop:
             env = survey.env.subset(pos[sel])
             within = np.full(len(ids), np.inf)  # (every light on the lane's end is wanted)
             max_speed = self._max_speed(loc, sel, slot)
+            # the vehicles the layer may start (`safety.move_off`), always: those that creep on a junction's lane
+            # that SUMO's drivers leave without stopping, and those that stand where a vehicle behind them may still
+            # be inside the junction they left (their back within the longest vehicle's length of their lane's
+            # start). With a part of the grid's traffic learned, 3,000-step runs had SUMO collisions where neither
+            # was: SUMO's drivers drove into a learned car that stood or crept inside a junction, or, stuck inside
+            # one behind a learned car that stood at its exit, were hit there. With --move-off: every standing one.
+            clears = self._clears(act, loc, sel)  # [n]
+            longest = float(table.length[frame.slot].max())
+            exit_zone = ~loc.internal[sel] & (loc.left_row[sel] > 0) & (loc.pos[sel] - table.length[slot] < longest)
+            kickable = self.cfg.move_off or bool(clears.any() or exit_zone.any())
             ask = speed
-            if self.cfg.move_off:  # a standing vehicle asks its link as if it planned to start: the layer may start it
+            if kickable:  # a standing vehicle asks its link as if it planned to start: the layer may start it
                 start = speed_now + table.accel[slot] * self.dt  # [n] m/s, a start at the type's acceleration
-                below = np.where(self._clears(act, loc, sel), safety.JUNCTION_CLEAR_MPS, safety.MOVE_OFF_BELOW_MPS)  # [n]
+                standing = np.where(exit_zone | self.cfg.move_off, safety.MOVE_OFF_BELOW_MPS, 0.0)  # [n]
+                below = np.where(clears, safety.JUNCTION_CLEAR_MPS, standing)  # [n]
                 ask = np.where(speed_now < below, np.maximum(speed, start), speed)
             safety.let_go(act.vehicle, ids, env, ask,
                           lambda r: self._signals_at_end(act, frame, loc, sel[r], within[r]))  # fmt: skip
@@ -700,7 +711,7 @@ class Loop:
                 )  # fmt: skip
 
             checked = None  # `boxes` of the final targets, where the start's check already is that
-            if self.cfg.move_off:
+            if kickable:
                 kick = safety.move_off(speed_now, speed, start, env, below, accel=table.accel[slot], decel=table.decel[slot],
                                        tau=table.tau[slot], max_speed=max_speed, dt=self.dt)  # fmt: skip
                 if kick.any():  # started only where the box check lets the start through

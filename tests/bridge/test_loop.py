@@ -113,7 +113,8 @@ def test_a_start_that_each_plan_puts_a_little_later_comes_only_when_the_loop_fol
 ):
     """A policy whose every plan keeps the current speed for 0.5 s and only then accelerates (as the model
     hedges a start): following each plan's next step, a car the safety layer has stopped never moves
-    again; following its mean acceleration over 1 s (the default), it does."""
+    again by its plan (the layer's own starts, inside junctions and at their exits, aside); following its
+    mean acceleration over 1 s (the default), it does."""
     import numpy as np
     import torch
 
@@ -139,7 +140,9 @@ def test_a_start_that_each_plan_puts_a_little_later_comes_only_when_the_loop_fol
         for step in ET.parse(out / "fcd.xml").getroot().iter("timestep"):
             for veh in step.iter("vehicle"):
                 vid, v = veh.get("id"), float(veh.get("speed"))
-                if v < 0.1:
+                # (a car standing where the layer starts cars itself is not counted: on a junction's lane, or at
+                # its exit, within 12 + 12 m of the lane's start for the grid's longest vehicle)
+                if v < 0.1 and not (veh.get("lane").startswith(":") or float(veh.get("pos")) < 24.0):
                     stood.add(vid)
                 elif v > 2.0 and vid in stood:
                     stood.discard(vid)
@@ -189,9 +192,11 @@ def test_each_learned_vehicle_follows_the_fastest_of_its_samples_that_the_safety
 
 def test_with_move_off_the_layer_starts_cars_whose_driver_never_moves_off_and_only_those(grid_cfg, tmp_path, straight):
     """A driver that gains 1 m/s^2 while it moves and never starts from standing (slower than 0.5 m/s). On
-    its own, every car the lights or the queues stop stays there. With `move_off` the layer starts such a
-    car where nothing ahead holds it, counted for each step it does; the traffic then keeps moving, with no
-    collision."""
+    its own, every car the lights or the queues stop on a road stays there; the layer starts only the cars
+    that stand or creep on a junction's lane they could leave, or stand at a junction's exit (their back
+    within the longest vehicle's length of their lane's start: the grid's trucks are 12 m). With
+    `move_off` it also starts a car anywhere on a road where nothing ahead holds it, counted for each step
+    it does; the traffic then keeps moving, with no collision."""
     import numpy as np
 
     def never_starts():
@@ -199,19 +204,32 @@ def test_with_move_off_the_layer_starts_cars_whose_driver_never_moves_off_and_on
         return straight(lambda v: np.where(standing(v), 0.0, v), lambda v: np.where(standing(v), 0.0, 1.0))
 
     def run(name, move_off):
-        cfg = RunConfig(scenario=str(grid_cfg), policy="cv", steps=900, move_off=move_off, fcd=False,
+        cfg = RunConfig(scenario=str(grid_cfg), policy="cv", steps=900, move_off=move_off,
                         out=str(tmp_path / name), progress=False).validate()  # fmt: skip
         return Loop(cfg, policy=never_starts()).run()
 
+    def kicked_at(name) -> list[tuple[str, float]]:  # the lane and position of each vehicle the layer started
+        rows = [r.split(",") for r in (tmp_path / name / "interventions.csv").read_text().splitlines()[1:]]
+        kicks = {(float(r[0]), r[1]) for r in rows if r[3] == "move_off"}
+        at = []
+        for step in ET.parse(tmp_path / name / "fcd.xml").getroot().iter("timestep"):
+            t = round(float(step.get("time")), 2)
+            at += [(v.get("lane"), float(v.get("pos"))) for v in step.iter("vehicle") if (t, v.get("id")) in kicks]
+        assert len(at) == len(kicks)
+        return at
+
+    near_junctions = lambda at: [lane.startswith(":") or pos < 12.0 + 12.0 for lane, pos in at]  # noqa: E731
     started, stuck = run("started", True), run("stuck", False)
     assert started["move_off"] and not stuck["move_off"]
-    assert "move_off" not in stuck["events"]["interventions"]
+    assert any(lane.startswith(":") for lane, _ in kicked_at("stuck")) and all(near_junctions(kicked_at("stuck")))
+    assert not all(near_junctions(kicked_at("started")))
     kicks = started["events"]["interventions"].get("move_off", 0)
-    assert 0 < kicks < 0.05 * started["learned_vehicle_steps"]
+    assert stuck["events"]["interventions"]["move_off"] < kicks < 0.05 * started["learned_vehicle_steps"]
     assert started["events"]["collisions"] == 0
     monitor = json.loads((tmp_path / "started" / "monitor.json").read_text())
     assert monitor["all"]["collisions"] == 0 and monitor["all"]["red_light_violations"] == 0
-    # (measured: 5.45 against 3.37 m/s, 440 against 160 veh/h; the rest wait at red lights and behind them)
+    # (measured: 5.45 against 3.50 m/s, 440 against 200 veh/h, 185 and 22 starts; the rest wait at red lights and
+    # behind them)
     assert started["traffic"]["mean_speed_mps"] > 1.2 * stuck["traffic"]["mean_speed_mps"]
     assert started["traffic"]["throughput_veh_per_h"] > 1.5 * stuck["traffic"]["throughput_veh_per_h"]
 

@@ -19,8 +19,9 @@ def test_bundled_checkpoint_drives_the_grid_without_collisions(grid_cfg, tmp_pat
     assert s["checkpoint"] == str(default_checkpoint())
     assert s["sampling_steps"] == load_checkpoint(default_checkpoint())[0].cfg.sampling_steps
     assert s["candidates"] == RunConfig.candidates == 1  # the model's one sample (more: --candidates)
-    assert s["move_off"] is RunConfig.move_off is False  # the layer starts no car itself (--move-off does)
-    assert "move_off" not in s["events"]["interventions"]
+    # the layer starts cars itself only where they creep on a junction's lane (on roads too with --move-off)
+    assert s["move_off"] is RunConfig.move_off is False
+    assert s["events"]["interventions"].get("move_off", 0) < 0.02 * s["learned_vehicle_steps"]
     assert s["learned_vehicle_steps"] > 1000
     assert s["events"]["collisions"] == 0 and s["events"]["teleports"] == 0
     mon = json.loads((tmp_path / "monitor.json").read_text())
@@ -63,3 +64,13 @@ def test_a_checkpoint_that_reads_own_signals_drives_the_grid_and_differs_from_on
     assert s["learned_vehicle_steps"] > 1000
     body = lambda run: (tmp_path / run / "fcd.xml").read_bytes().split(b"-->", 1)[1]  # noqa: E731
     assert body("own") != body("plain")
+
+
+def test_with_a_tenth_of_the_grid_learned_no_sumo_driver_runs_into_a_learned_car(grid_cfg, tmp_path):
+    """Mixed traffic, the bundled checkpoint driving a tenth of the grid's cars. SUMO's drivers expect a car
+    inside a junction to leave it: before the layer kept learned cars moving there, a learned left-turner
+    crept across an oncoming lane at 2 m/s and a SUMO car drove into it at 11 m/s (115 s, seed 0)."""
+    s = _run(grid_cfg, tmp_path, steps=1200, seed=0, learned="ratio:0.1", fcd=False)
+    assert 0 < s["vehicles"]["learned"] < s["vehicles"]["seen"]
+    assert s["events"]["collisions"] == 0 and s["events"]["teleports"] == 0
+    assert s["events"]["interventions"].get("move_off", 0) > 0  # (the layer started cars inside junctions)
