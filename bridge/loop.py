@@ -712,8 +712,12 @@ class Loop:
 
             checked = None  # `boxes` of the final targets, where the start's check already is that
             if kickable:
-                kick = safety.move_off(speed_now, speed, start, env, below, accel=table.accel[slot], decel=table.decel[slot],
-                                       tau=table.tau[slot], max_speed=max_speed, dt=self.dt)  # fmt: skip
+                kick = np.zeros(len(ids), dtype=bool)  # [n]
+                c = np.flatnonzero(speed_now < below)  # (a few: `move_off` starts no faster one)
+                if len(c):
+                    kick[c] = safety.move_off(speed_now[c], speed[c], start[c], env.subset(c), below[c],
+                                              accel=table.accel[slot[c]], decel=table.decel[slot[c]], tau=table.tau[slot[c]],
+                                              max_speed=max_speed[c], dt=self.dt)  # fmt: skip
                 if kick.any():  # started only where the box check lets the start through
                     started = target.copy()
                     started[kick] = xy[kick] + heading[kick] * (start[kick] * self.dt)[:, None]
