@@ -30,7 +30,7 @@ def _add_run(sub) -> argparse.ArgumentParser:
                         "accepts (default 1: the model's one sample)")
     p.add_argument("--move-off", dest="move_off", action="store_true", default=None,
                    help="the safety layer starts a standing learned vehicle that is free to go and whose plan waits "
-                        "(counted as a move_off intervention); without it, only one that creeps on a junction's lane")
+                        "(counted as a move_off intervention); without it, only one inside a junction or at its exit")
     p.add_argument("--gui", action="store_true", default=None, help="run sumo-gui over TraCI")
     p.add_argument("--port", type=int, help="use TraCI on this port instead of libsumo")
     p.add_argument("--out", help="output folder (default runs/latest)")

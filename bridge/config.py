@@ -38,8 +38,8 @@ class RunConfig:
         move_off: the safety layer starts a learned vehicle that stands on a road where nothing ahead
             holds it and its plan gains less than half its type's acceleration: it gets that
             acceleration for the step, counted as a `move_off` intervention. Without it the layer does
-            so only for a vehicle that creeps on a junction's lane it could leave (always, with the
-            layer on: SUMO's drivers drive into a car that stands inside a junction). Needs the safety
+            so only for a vehicle that creeps on a junction's lane it could leave or stands at a
+            junction's exit (always, with the layer on: SUMO's drivers drive into such cars). Needs the safety
             layer. See `safety.move_off` for the rule and why, and README "Starting standing cars" for
             why it is not the default.
         gui: run sumo-gui over TraCI.

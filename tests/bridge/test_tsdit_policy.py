@@ -19,7 +19,7 @@ def test_bundled_checkpoint_drives_the_grid_without_collisions(grid_cfg, tmp_pat
     assert s["checkpoint"] == str(default_checkpoint())
     assert s["sampling_steps"] == load_checkpoint(default_checkpoint())[0].cfg.sampling_steps
     assert s["candidates"] == RunConfig.candidates == 1  # the model's one sample (more: --candidates)
-    # the layer starts cars itself only where they creep on a junction's lane (on roads too with --move-off)
+    # the layer starts cars itself only inside junctions and at their exits (anywhere with --move-off)
     assert s["move_off"] is RunConfig.move_off is False
     assert s["events"]["interventions"].get("move_off", 0) < 0.02 * s["learned_vehicle_steps"]
     assert s["learned_vehicle_steps"] > 1000
