@@ -115,12 +115,14 @@ class _Survey:
         loc: where they are (`Located` [m]).
         env: what lies ahead of them (`Surroundings` [m]; `nothing` where gone or off lane); None
             without the safety layer.
+        longest: m, the longest vehicle in the frame (the whole simulation's).
     """
 
     vids: list[str]
     pos_of: np.ndarray
     loc: Located
     env: safety.Surroundings | None
+    longest: float
 
     def present(self) -> tuple[np.ndarray, list[str], np.ndarray]:
         """The surveyed vehicles still present: their positions in the survey [m'], their ids and their
@@ -536,6 +538,7 @@ class Loop:
         loc = act.locate(vids, errors)
         pos_of = np.full(frame.num_vehicles, -1, dtype=np.int64)
         pos_of[rows] = np.arange(len(rows))
+        longest = float(self.table.length[frame.slot].max(initial=0.0))  # m
         env = None
         if self.cfg.safety:
             env = safety.Surroundings.nothing(len(rows))
@@ -549,7 +552,7 @@ class Loop:
                     act.vehicle, ids, frame.speed_of, speed_now, table.decel[slot],
                     loc.to_end[on], top, table.tau[slot],
                     lambda r, within: self._signals_at_end(act, frame, loc, on[r], within),
-                    min_gap=table.min_gap[slot], longest=float(table.length[frame.slot].max()),
+                    min_gap=table.min_gap[slot], longest=longest,
                     free_ahead=self._free_ahead(act, frame, rows, loc, on, errors),
                     commanded=act.commanded_at(loc.row[on]), dawdle=table.sigma[slot] * table.accel[slot] * self.dt,
                     minor_at_end=lambda r: self._minor_at_end(act, api, loc, on[r]),
@@ -558,7 +561,7 @@ class Loop:
                 env.leader_gap[on], env.leader_speed[on] = got.leader_gap, got.leader_speed
                 env.stop_dist[on], env.sumo_speed[on], env.held[on] = got.stop_dist, got.sumo_speed, got.held
                 env.yield_dist[on] = got.yield_dist
-        return _Survey(vids, pos_of, loc, env)
+        return _Survey(vids, pos_of, loc, env, longest)
 
     def _free_ahead(self, act: Actuator, frame, rows: np.ndarray, loc, on: np.ndarray,
                     errors) -> np.ndarray | None:  # fmt: skip
@@ -682,8 +685,7 @@ class Loop:
             # was: SUMO's drivers drove into a learned car that stood or crept inside a junction, or, stuck inside
             # one behind a learned car that stood at its exit, were hit there. With --move-off: every standing one.
             clears = self._clears(act, loc, sel)  # [n]
-            longest = float(table.length[frame.slot].max())
-            exit_zone = ~loc.internal[sel] & (loc.left_row[sel] > 0) & (loc.pos[sel] - table.length[slot] < longest)
+            exit_zone = ~loc.internal[sel] & (loc.left_row[sel] > 0) & (loc.pos[sel] - table.length[slot] < survey.longest)
             kickable = self.cfg.move_off or bool(clears.any() or exit_zone.any())
             ask = speed
             if kickable:  # a standing vehicle asks its link as if it planned to start: the layer may start it
