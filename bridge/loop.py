@@ -55,6 +55,7 @@ log = logging.getLogger(__name__)
 PHASES = ("read", "tensorize", "infer", "write", "sumo")
 RING_STEPS = 4096
 LOOKAHEAD_STEPS = round(AHEAD_S / STEP_S)  # plan steps ahead that show a lane change in progress
+MERGE_S = 3.0  # a learned car whose route needs a lane change that SUMO's gap check refuses is SUMO's this long
 
 
 def _grown(a: np.ndarray, n: int) -> np.ndarray:
@@ -281,6 +282,7 @@ class Loop:
         self._approach_path: list[np.ndarray] = []
         self._approach_foes: list[frozenset[int]] = []  # the foe lanes (rows) of the junction lane it enters
         self._approach_major: list[int] = []
+        self._merging: list[str] = []  # the vehicles `_write` gave SUMO's driver at this step, to merge (MERGE_S)
         self.interrupted = False
         self.exit_code = 0
 
@@ -360,7 +362,7 @@ class Loop:
         last_xy = np.zeros((0, 2))  # ... the box centres they were moved to [n, 2] (net) ...
         last_slots = np.zeros(0, dtype=np.int64)  # ... and their rows [n] of the vehicle table then
         last_admitted = last_slots  # [n] those rows' admission numbers then (`VehicleTable.rows_now`)
-        teleported: dict[str, int] = {}  # vehicle id -> step until which it is SUMO's (just teleported)
+        given_back: dict[str, int] = {}  # vehicle id -> step until which it is SUMO's (just teleported, or merging)
         show = sys.stderr.isatty() if cfg.progress is None else cfg.progress
         bar = tqdm(total=n_steps, disable=not show, unit="step", desc=self.scenario.config.stem)
         laps = _Laps(st.phase_s)
@@ -394,15 +396,15 @@ class Loop:
             # a vehicle SUMO has just teleported is SUMO's until its history is continuous again: the
             # jump in it is no motion the model knows (measured over an hour of a jammed grid: SUMO
             # collisions 28 -> 3; 24 of the 28 were our placements, mostly of just-teleported vehicles)
-            if teleported:
-                teleported = {v: until for v, until in teleported.items() if until > k and v in current}
-                back = np.fromiter((v in teleported and v in taken for v in ids), dtype=bool, count=len(ids))
+            if given_back:
+                given_back = {v: until for v, until in given_back.items() if until > k and v in current}
+                back = np.fromiter((v in given_back and v in taken for v in ids), dtype=bool, count=len(ids))
                 self._hand_back_rows(act, taken, frame, np.flatnonzero(back), "teleported")
             # moves SUMO placed far from their target (silent snapping) are hand-backs
             if last_ids:
                 rows = table.rows_now(frame.slot, last_slots, last_admitted)
-                if teleported:  # not judged: SUMO's for now
-                    rows[[j for j, v in enumerate(last_ids) if v in teleported]] = -1
+                if given_back:  # not judged: SUMO's for now
+                    rows[[j for j, v in enumerate(last_ids) if v in given_back]] = -1
                 here = rows >= 0
                 snapped = safety.row_norms(frame.xy[rows[here]] - last_xy[here]) > cfg.snap_tolerance_m
                 if snapped.any():
@@ -419,8 +421,8 @@ class Loop:
 
             # ---- plan ----
             learned_now = chosen[frame.slot]  # [A]
-            if finished or teleported:
-                learned_now &= np.fromiter((v not in finished and v not in teleported for v in ids), bool, len(ids))
+            if finished or given_back:
+                learned_now &= np.fromiter((v not in finished and v not in given_back for v in ids), bool, len(ids))
             if self.tap is not None:
                 sumo_drives = self.tap(k, obs, frame, learned_now)  # [A] bool
                 handed = [j for j in np.flatnonzero(sumo_drives).tolist() if ids[j] in taken]  # logged once
@@ -470,6 +472,8 @@ class Loop:
             if plan is not None and len(plan.rows):
                 last_ids, last_xy, last_slots = self._write(act, frame, plan, plan_row, k - plan_step, learned_now,
                                                             taken, finished, survey)  # fmt: skip
+                for vid in self._merging:
+                    given_back[vid] = k + round(MERGE_S / self.dt)
             last_admitted = table.admitted[last_slots]
             laps.lap("write")
 
@@ -484,7 +488,7 @@ class Loop:
                     st.travel_times.append(api.simulation.getTime() - st.depart.pop(vid))
             st.teleports += int(api.simulation.getStartingTeleportNumber())
             for vid in api.simulation.getEndingTeleportIDList():
-                teleported[vid] = k + 1 + T_HISTORY
+                given_back[vid] = k + 1 + T_HISTORY
             pairs = {(c.collider, c.victim) for c in api.simulation.getCollisions()}
             st.collisions += len(pairs - active_collisions)  # a pair counts once while in contact
             active_collisions = pairs
@@ -648,15 +652,26 @@ class Loop:
         cur_lane = loc.lane_index
         hint_lane = lanes.hint_lane.copy()
         along = lanes.along.copy()
+        self._merging = []
         if self.cfg.safety:
-            change = np.flatnonzero(keep & (hint_lane >= 0) & (hint_lane != cur_lane) & ~lanes.required)
-            blocked = [j for j in change if not act.lane_change_safe(vids[j], int(hint_lane[j] - cur_lane[j]))]
-            # an optional change SUMO's own gap check refuses: stay (a change the route needs is made;
-            # the box check below still guards it)
+            change = np.flatnonzero(keep & (hint_lane >= 0) & (hint_lane != cur_lane))
+            refused = [j for j in change if not act.lane_change_safe(vids[j], int(hint_lane[j] - cur_lane[j]))]
+            # an optional change SUMO's own gap check refuses: stay on the lane. One the route needs (off an
+            # on-ramp's acceleration lane, into a turn lane): SUMO's driver makes it, for MERGE_S, finding the gap
+            # as SUMO's drivers do, with the others' cooperation. Made without that check, a learned car left the
+            # highway's acceleration lane 0.35 m ahead of a SUMO car 10 m/s faster, which hit it (half the
+            # traffic learned, seed 1, 27.5 s; the box check keeps only its 0.3 m margin). Waiting at the lane's
+            # end for the check to pass instead locked a learned car beside a SUMO car that stood for it
+            merge = np.array([j for j in refused if lanes.required[j]], dtype=np.int64)
+            blocked = [j for j in refused if not lanes.required[j]]
             ev.add("intervention", "lane_change_blocked", t_s, [vids[j] for j in blocked], frame.xy[fr[blocked]])
             for j in blocked:
                 hint_lane[j] = cur_lane[j]
                 along[j] = abs(loc.lat[j] + lateral[j]) < ALONG_LAT_M and act.euler
+            if len(merge):
+                self._hand_back_rows(act, taken, frame, fr[merge], "merge")
+                self._merging = pick(vids, merge)
+                keep[merge] = False
         sel = np.flatnonzero(keep)
         if not len(sel):
             return nothing

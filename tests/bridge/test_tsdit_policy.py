@@ -1,12 +1,15 @@
 """The bundled checkpoint driving SUMO for real."""
 
 import json
+from pathlib import Path
 
 from bridge.cli import main
 from bridge.config import RunConfig
 from bridge.loop import Loop
 from bridge.policies import default_checkpoint
 from model.checkpoint import load_checkpoint
+
+NETWORKS = Path(__file__).resolve().parents[2] / "networks"
 
 
 def _run(grid_cfg, out, **kw) -> dict:
@@ -74,3 +77,16 @@ def test_with_a_tenth_of_the_grid_learned_no_sumo_driver_runs_into_a_learned_car
     assert 0 < s["vehicles"]["learned"] < s["vehicles"]["seen"]
     assert s["events"]["collisions"] == 0 and s["events"]["teleports"] == 0
     assert s["events"]["interventions"].get("move_off", 0) > 0  # (the layer started cars inside junctions)
+
+
+def test_a_learned_car_on_the_on_ramp_merges_as_sumos_driver_where_sumos_gap_check_refuses_its_change(tmp_path):
+    """Mixed traffic on the highway, half of it learned. A change the route needs (off the on-ramp's acceleration
+    lane before it ends) that SUMO's own gap check refuses is SUMO's driver's to make. Made without that check, a
+    learned car merged 0.35 m ahead of a SUMO car 10 m/s faster, which hit it (27.5 s, seed 1)."""
+    s = _run(NETWORKS / "highway" / "highway.sumocfg", tmp_path, steps=320, seed=1, learned="ratio:0.5")
+    assert 0 < s["vehicles"]["learned"] < s["vehicles"]["seen"]
+    assert s["events"]["collisions"] == 0 and s["events"]["teleports"] == 0
+    rows = [line.split(",") for line in (tmp_path / "interventions.csv").read_text().splitlines()[1:]]
+    # handed over on the acceleration lane (merge0_accelEnd0_0: y 50.49, x 1001-1246, net coordinates)
+    merges = [r for r in rows if r[2:4] == ["handback", "merge"]]
+    assert merges and all(1001 < float(r[4]) < 1246 and abs(float(r[5]) - 50.49) < 0.1 for r in merges)
