@@ -597,6 +597,7 @@ class Loop:
         ids of the vehicles moved, their targets [n, 2] (box centre, net coordinates) and their rows [n] of
         the vehicle table."""
         nothing = ([], np.zeros((0, 2)), np.zeros(0, dtype=np.int64))
+        self._merging = []
         st, table, ev, t_s = self.stats, self.table, self.events, frame.time_s
         if age >= plan.xy.shape[1]:
             rows = np.flatnonzero(learned_now & (plan_row >= 0))
@@ -652,7 +653,6 @@ class Loop:
         cur_lane = loc.lane_index
         hint_lane = lanes.hint_lane.copy()
         along = lanes.along.copy()
-        self._merging = []
         if self.cfg.safety:
             change = np.flatnonzero(keep & (hint_lane >= 0) & (hint_lane != cur_lane))
             refused = [j for j in change if not act.lane_change_safe(vids[j], int(hint_lane[j] - cur_lane[j]))]
