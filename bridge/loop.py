@@ -395,7 +395,8 @@ class Loop:
                 st.seen.add(ids[j])
             # a vehicle SUMO has just teleported is SUMO's until its history is continuous again: the
             # jump in it is no motion the model knows (measured over an hour of a jammed grid: SUMO
-            # collisions 28 -> 3; 24 of the 28 were our placements, mostly of just-teleported vehicles)
+            # collisions 28 -> 3; 24 of the 28 were our placements, mostly of just-teleported vehicles).
+            # One merging as SUMO's driver (`_write`, MERGE_S) is SUMO's until then too, never taken meanwhile
             if given_back:
                 given_back = {v: until for v, until in given_back.items() if until > k and v in current}
                 back = np.fromiter((v in given_back and v in taken for v in ids), dtype=bool, count=len(ids))
