@@ -3,6 +3,8 @@
 import json
 from pathlib import Path
 
+import libsumo
+
 from bridge.cli import main
 from bridge.config import RunConfig
 from bridge.loop import Loop
@@ -83,10 +85,22 @@ def test_a_learned_car_on_the_on_ramp_merges_as_sumos_driver_where_sumos_gap_che
     """Mixed traffic on the highway, half of it learned. A change the route needs (off the on-ramp's acceleration
     lane before it ends) that SUMO's own gap check refuses is SUMO's driver's to make. Made without that check, a
     learned car merged 0.35 m ahead of a SUMO car 10 m/s faster, which hit it (27.5 s, seed 1)."""
-    s = _run(NETWORKS / "highway" / "highway.sumocfg", tmp_path, steps=320, seed=1, learned="ratio:0.5")
+    modes = {}  # (steps done, vehicle) -> SUMO's speed mode: 0 while the bridge drives it, 31 while SUMO's driver does
+
+    def on_step(k, _stats):
+        modes.update(((k, v), libsumo.vehicle.getSpeedMode(v)) for v in libsumo.vehicle.getIDList())
+
+    cfg = RunConfig(scenario=str(NETWORKS / "highway" / "highway.sumocfg"), policy="tsdit", out=str(tmp_path),
+                    progress=False, threads=1, steps=320, seed=1, learned="ratio:0.5")  # fmt: skip
+    s = Loop(cfg.validate(), on_step=on_step).run()
     assert 0 < s["vehicles"]["learned"] < s["vehicles"]["seen"]
     assert s["events"]["collisions"] == 0 and s["events"]["teleports"] == 0
     rows = [line.split(",") for line in (tmp_path / "interventions.csv").read_text().splitlines()[1:]]
     # handed over on the acceleration lane (merge0_accelEnd0_0: y 50.49, x 1001-1246, net coordinates)
     merges = [r for r in rows if r[2:4] == ["handback", "merge"]]
     assert merges and all(1001 < float(r[4]) < 1246 and abs(float(r[5]) - 50.49) < 0.1 for r in merges)
+    # SUMO's driver has it for MERGE_S (30 steps), then the bridge again
+    for r in merges:
+        k, vid = round(float(r[0]) / 0.1) + 1, r[1]  # (steps done after the write that handed it over)
+        assert {modes[k + j, vid] for j in range(30)} == {31}
+        assert modes[k + 30, vid] == 0
