@@ -282,7 +282,6 @@ class Loop:
         self._approach_path: list[np.ndarray] = []
         self._approach_foes: list[frozenset[int]] = []  # the foe lanes (rows) of the junction lane it enters
         self._approach_major: list[int] = []
-        self._merging: list[str] = []  # the vehicles `_write` gave SUMO's driver at this step, to merge (MERGE_S)
         self.interrupted = False
         self.exit_code = 0
 
@@ -472,9 +471,7 @@ class Loop:
             last_ids, last_xy, last_slots = [], last_xy[:0], last_slots[:0]
             if plan is not None and len(plan.rows):
                 last_ids, last_xy, last_slots = self._write(act, frame, plan, plan_row, k - plan_step, learned_now,
-                                                            taken, finished, survey)  # fmt: skip
-                for vid in self._merging:
-                    given_back[vid] = k + round(MERGE_S / self.dt)
+                                                            taken, finished, survey, given_back, k)  # fmt: skip
             last_admitted = table.admitted[last_slots]
             laps.lap("write")
 
@@ -591,14 +588,14 @@ class Loop:
                 return None
         return safety.free_ahead(lane, pos, self.table.length[frame.slot])[rows[on]]
 
-    def _write(self, act, frame, plan, plan_row, age, learned_now, taken, finished,
-               survey: _Survey) -> tuple[list[str], np.ndarray, np.ndarray]:  # fmt: skip
+    def _write(self, act, frame, plan, plan_row, age, learned_now, taken, finished, survey: _Survey,
+               given_back: dict[str, int], k: int) -> tuple[list[str], np.ndarray, np.ndarray]:  # fmt: skip
         """Move every learned vehicle to the next pose of its plan (its advance along the heading from the plan's
         mean acceleration over `track_s`, its sideways step as planned; guarded unless --no-safety); returns the
         ids of the vehicles moved, their targets [n, 2] (box centre, net coordinates) and their rows [n] of
-        the vehicle table."""
+        the vehicle table. A vehicle handed to SUMO's driver to merge (at step `k`) enters `given_back` until
+        MERGE_S later."""
         nothing = ([], np.zeros((0, 2)), np.zeros(0, dtype=np.int64))
-        self._merging = []
         st, table, ev, t_s = self.stats, self.table, self.events, frame.time_s
         if age >= plan.xy.shape[1]:
             rows = np.flatnonzero(learned_now & (plan_row >= 0))
@@ -671,7 +668,7 @@ class Loop:
                 along[j] = abs(loc.lat[j] + lateral[j]) < ALONG_LAT_M and act.euler
             if len(merge):
                 self._hand_back_rows(act, taken, frame, fr[merge], "merge")
-                self._merging = pick(vids, merge)
+                given_back.update(dict.fromkeys(pick(vids, merge), k + round(MERGE_S / self.dt)))
                 keep[merge] = False
         sel = np.flatnonzero(keep)
         if not len(sel):
