@@ -549,33 +549,31 @@ class Loop:
                 table, fr = self.table, rows[on]
                 slot, ids, speed_now = frame.slot[fr], pick(vids, on), frame.speed[fr]
                 top = np.minimum(table.max_speed[slot], speed_now + table.accel[slot] * self.dt)  # [m'] m/s
-                everyone = len(rows) == frame.num_vehicles and bool(loc.present.all())  # every vehicle located
+                lanes = self._lanes_of_all(act, frame, rows, loc, errors)
                 got = safety.read_surroundings(
                     act.vehicle, ids, frame.speed_of, speed_now, table.decel[slot],
                     loc.to_end[on], top, table.tau[slot],
                     lambda r, within: self._signals_at_end(act, frame, loc, on[r], within),
                     min_gap=table.min_gap[slot], longest=longest,
-                    free_ahead=self._free_ahead(act, frame, rows, loc, on, errors),
+                    **self._free_ahead(act, frame, fr, lanes),
                     commanded=act.commanded_at(loc.row[on]), dawdle=table.sigma[slot] * table.accel[slot] * self.dt,
                     minor_at_end=lambda r: self._minor_at_end(act, api, loc, on[r]),
-                    crossing_wait=lambda r: self._crossing_wait(act, api, loc, on[r], everyone, frame, rows), dt=self.dt,
+                    crossing_wait=lambda r: self._crossing_wait(act, api, loc, on[r], frame, rows, lanes), dt=self.dt,
                 )  # fmt: skip
                 env.leader_gap[on], env.leader_speed[on] = got.leader_gap, got.leader_speed
                 env.stop_dist[on], env.sumo_speed[on], env.held[on] = got.stop_dist, got.sumo_speed, got.held
                 env.yield_dist[on] = got.yield_dist
         return _Survey(vids, pos_of, loc, env, longest)
 
-    def _free_ahead(self, act: Actuator, frame, rows: np.ndarray, loc, on: np.ndarray,
-                    errors) -> np.ndarray | None:  # fmt: skip
-        """`safety.free_ahead` [m'] of the vehicles at positions `on` [m'] of the surveyed frame `rows`,
-        from every vehicle's lane and position: the others' are read here when they are no more than
-        the surveyed ones (each read costs about what a leader search it saves does). None where
-        that is not known: more others, one gone, or vehicles that can stand beside each other on a
-        lane (sublanes), whose leaders are not simply the next ones along it."""
+    def _lanes_of_all(self, act: Actuator, frame, rows: np.ndarray, loc, errors) -> tuple[np.ndarray, np.ndarray] | None:
+        """Every vehicle's lane [N] (row of `Actuator.lane_columns()`, 0: on none) and position on it [N] (m,
+        front bumper) in `frame`: those at the surveyed `rows` [m] from `loc`, the others read here when
+        they are no more than the surveyed ones (each read costs about what a leader search it saves
+        does). None where that is not known: more others, or one gone since the frame was read."""
         others = np.ones(frame.num_vehicles, dtype=bool)
         others[rows] = False
         o = np.flatnonzero(others)
-        if act.lateral or len(o) > len(rows):
+        if len(o) > len(rows):
             return None
         lane, pos = np.zeros(frame.num_vehicles, dtype=np.int64), np.zeros(frame.num_vehicles)
         lane[rows], pos[rows] = loc.lane_row, loc.pos
@@ -586,7 +584,25 @@ class Loop:
                 pos[o] = np.fromiter(map(act.vehicle.getLanePosition, ids), np.float64, len(ids))
             except errors:
                 return None
-        return safety.free_ahead(lane, pos, self.table.length[frame.slot])[rows[on]]
+        return lane, pos
+
+    def _free_ahead(self, act: Actuator, frame, at: np.ndarray, lanes: tuple[np.ndarray, np.ndarray] | None) -> dict:
+        """`read_surroundings`' `free_ahead`, `mate_gap` and `mate_speed` [m'] of the vehicles at frame rows `at`
+        [m'] (`safety.free_ahead`), from every vehicle's lane and position `lanes` (`_lanes_of_all`). Empty
+        (every vehicle asks SUMO) where those are not known, or where vehicles can stand beside each other
+        on a lane (sublanes), whose leaders are not simply the next ones along it."""
+        if act.lateral or lanes is None:
+            return {}
+        lane, pos = lanes
+        length = self.table.length[frame.slot]  # [N] m
+        free, mate = safety.free_ahead(lane, pos, length)
+        m = mate[at]  # [m'] the frame row of each one's next vehicle along the lane (-1: not known)
+        known = m >= 0
+        mate_gap, mate_speed = np.full(len(at), np.nan), np.zeros(len(at))
+        # (SUMO's own operations: the leader's back position, less the position, less the minGap)
+        mate_gap[known] = pos[m[known]] - length[m[known]] - pos[at[known]] - self.table.min_gap[frame.slot[at[known]]]
+        mate_speed[known] = frame.speed[m[known]]
+        return {"free_ahead": free[at], "mate_gap": mate_gap, "mate_speed": mate_speed}
 
     def _write(self, act, frame, plan, plan_row, age, learned_now, taken, finished, survey: _Survey,
                given_back: dict[str, int], k: int) -> tuple[list[str], np.ndarray, np.ndarray]:  # fmt: skip
@@ -904,7 +920,8 @@ class Loop:
             out[at] = [not self._crossings.after_wait(lane) for lane in act.lane_ids(loc.lane_row[sel[at]])]
         return out
 
-    def _crossing_wait(self, act: Actuator, api, loc, sel: np.ndarray, everyone: bool, frame, rows: np.ndarray) -> np.ndarray:
+    def _crossing_wait(self, act: Actuator, api, loc, sel: np.ndarray, frame, rows: np.ndarray,
+                       lanes: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:  # fmt: skip
         """`safety.read_surroundings`' crossing_wait [k] m for the located vehicles at `sel` [k]: from a
         normal lane, its end where the junction lane the vehicle enters towards its route's next edge has
         a foe with a vehicle on it; on a junction lane that ends at an inner waiting point, that point where
@@ -913,9 +930,11 @@ class Loop:
         (`_arriving`), unless that one can still stop comfortably and its own junction lane has the
         vehicle's lane as a foe: it waits for the vehicle by this same rule, and waiting for it too would
         lock both. `loc` locates the vehicles at `rows` [m] of `frame`.
-        `everyone`: `loc` holds every vehicle in the simulation, whose lanes then tell which lanes are taken
-        (no calls; a vehicle whose back is still on the junction lane it drove off takes that lane too);
-        else SUMO is asked how many vehicles are on each foe lane, once a step."""
+        `lanes`: every vehicle's lane and position (`_lanes_of_all`; no calls), which then tell which lanes are
+        taken: those with a vehicle's front on them, SUMO's own count (`lane.getLastStepVehicleNumber`, which
+        counts no vehicle whose back only is on the lane: measured on the arterial, none of 1,396 backs
+        still on the junction lane their vehicle drove off), and those a located vehicle's back is still on.
+        Where `lanes` is None, SUMO is asked how many vehicles are on each foe lane, once a step."""
         known = self._crossing_of  # (lane row, next edge) -> crossing (-1: none)
         keys = list(zip(loc.lane_row[sel].tolist(), act.next_edges_at(loc.row[sel])))
         ids = np.fromiter(map(known.get, keys, itertools.repeat(-2)), np.int64, len(keys))  # [k]
@@ -927,10 +946,11 @@ class Loop:
         if not len(at):
             return out
         flat, first, sizes, gives = self._crossing_index
-        if everyone:
-            size = max(int(loc.lane_row.max(initial=0)), int(loc.left_row.max(initial=0)), self._crossing_top)
+        if lanes is not None:
+            lane = lanes[0]
+            size = max(int(lane.max(initial=0)), int(loc.left_row.max(initial=0)), self._crossing_top)
             taken = np.zeros(size + 1, dtype=bool)
-            taken[loc.lane_row] = True
+            taken[lane] = True
             taken[loc.left_row[loc.pos < self.table.length[frame.slot[rows]]]] = True  # (measured: a car turned into a truck's back)
             taken[0] = False  # (row 0: off any lane)
         else:  # the foe lanes of the crossings asked about now

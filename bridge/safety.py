@@ -124,6 +124,7 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
                       decel: np.ndarray, to_lane_end: np.ndarray, top_speed: np.ndarray, tau: np.ndarray,
                       signal_at_end: Callable[[np.ndarray, np.ndarray], list[str]] | None = None, *,
                       min_gap: np.ndarray, longest: float, free_ahead: np.ndarray | None = None,
+                      mate_gap: np.ndarray | None = None, mate_speed: np.ndarray | None = None,
                       commanded: np.ndarray | None = None, dawdle: np.ndarray | None = None,
                       minor_at_end: Callable[[np.ndarray], np.ndarray] | None = None,
                       crossing_wait: Callable[[np.ndarray], np.ndarray] | None = None, dt: float = 0.1) -> Surroundings:  # fmt: skip
@@ -147,7 +148,10 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
     search returns the next vehicle on the lane whenever there is one, however far, and searches past
     the lane's end only when there is none. So a vehicle whose every lane-mate ahead is too far to
     bind, or that has none and is too far from its lane's end for anything past it to bind, is not
-    asked: whatever SUMO would report cannot slow it.
+    asked: whatever SUMO would report cannot slow it. `mate_gap` [n] (m; NaN, or None for all: not known)
+    is SUMO's leader gap to the next vehicle along the lane, where `free_ahead`'s `mate` knows it, and
+    `mate_speed` [n] (m/s) that one's speed: those vehicles are not asked either (SUMO would answer with
+    that vehicle at that gap; ~5 us a search in the bench's 500-vehicle grid).
 
     `commanded` [n] (m/s; NaN, or None for all: not commanded since taken) is the last `setSpeed` sent
     to each vehicle, `dawdle` [n] (m/s; None: 0) how far below it SUMO's driver may drop a step by its
@@ -186,6 +190,10 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
     free = np.zeros(n) if free_ahead is None else _f64(free_ahead)
     ask, look, near, binds = _reach(_f64(speed), _f64(top_speed), _f64(decel), _f64(tau), _f64(min_gap),
                                     _f64(to_lane_end), float(longest), free, free_ahead is not None)  # fmt: skip
+    if mate_gap is not None:  # the leaders known from the lane-mates, as SUMO's search would report them
+        mate = ask & ~np.isnan(mate_gap)  # [n]
+        gap[mate], lspeed[mate] = mate_gap[mate], mate_speed[mate]
+        ask &= ~mate
     ask = np.flatnonzero(ask)  # [k]
     found = list(map(v.getLeader, pick(ids, ask), look[ask].tolist()))  # (leader id, gap), or ("", -1) / None
     if len(found):
@@ -320,12 +328,15 @@ def let_go(v, ids: list[str], env: Surroundings, speed_plan: np.ndarray,
         env.sumo_speed[ask[opened]] = np.inf
 
 
-def free_ahead(lane: np.ndarray, pos: np.ndarray, length: np.ndarray) -> np.ndarray:
+def free_ahead(lane: np.ndarray, pos: np.ndarray, length: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """For vehicles on lanes `lane` [N] (ids, 0: on none) at `pos` [N] (m, front bumper on the lane), with
-    lengths `length` [N] (m): the distance [N] (m) from each front to the nearest back of any other
+    lengths `length` [N] (m): the distance `free` [N] (m) from each front to the nearest back of any other
     vehicle on its lane at the same position or ahead (inf: none; -inf for vehicles level with another,
-    whose order on the lane is SUMO's to decide, and off lanes). One sort by lane and position, then
-    one walk from each lane's far end (a compiled loop: 9-19 us on 100 recorded steps of the bench's
+    whose order on the lane is SUMO's to decide, and off lanes), and `mate` [N] i64, the vehicle whose
+    back that is where it is also the next one along the lane, level with no other (-1 elsewhere): that
+    one is SUMO's leader of this vehicle, however far (`getLeader` answers with the next vehicle on the
+    lane whenever there is one), at the gap `free - minGap`. One sort by lane and position, then one
+    walk from each lane's far end (a compiled loop: 9-19 us on 100 recorded steps of the bench's
     500-vehicle grid, against 106 for the numpy calls it replaced, which offset each lane's backs by a
     multiple of its id and so could miss the exact gap by ~1e-11 m)."""
     return _free_ahead(np.ascontiguousarray(lane, dtype=np.int64), _f64(pos), _f64(length))
@@ -362,24 +373,28 @@ def _by_lane_and_position(lane: np.ndarray, pos: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _free_ahead(lane: np.ndarray, pos: np.ndarray, length: np.ndarray) -> np.ndarray:
+def _free_ahead(lane: np.ndarray, pos: np.ndarray, length: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """`free_ahead`'s loop (see there)."""
     n = len(lane)
-    out = np.full(n, -np.inf)
+    out, mate = np.full(n, -np.inf), np.full(n, -1, np.int64)
     order = _by_lane_and_position(lane, pos)
-    nearest = np.inf  # the nearest back ahead on the lane walked, from its far end
+    nearest, who = np.inf, -1  # the nearest back ahead on the lane walked, from its far end, and whose it is
+    next_level = False  # the vehicle walked before (the next one along the lane) is level with another
     for k in range(n - 1, -1, -1):
         a = order[k]
         after = k + 1 < n and lane[order[k + 1]] == lane[a]  # the next in the order is on the same lane
         before = k > 0 and lane[order[k - 1]] == lane[a]
         if not after:
-            nearest = np.inf
+            nearest, who = np.inf, -1
         level = (after and pos[order[k + 1]] == pos[a]) or (before and pos[order[k - 1]] == pos[a])
         out[a] = -np.inf if level or lane[a] == 0 else nearest - pos[a]
+        if after and not level and not next_level and lane[a] != 0 and who == order[k + 1]:
+            mate[a] = who
         back = pos[a] - length[a]
         if back < nearest or back != back:  # (np.minimum's NaN)
-            nearest = back
-    return out
+            nearest, who = back, a
+        next_level = level
+    return out, mate
 
 
 def every_row(rows: np.ndarray, n: int) -> bool:

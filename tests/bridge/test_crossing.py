@@ -98,10 +98,10 @@ def test_no_learned_car_drives_onto_a_junction_lane_it_could_still_wait_for_whil
                         progress=False).validate()  # fmt: skip
         loop = Loop(cfg, policy=straight(lambda v: v, lambda v: np.full(len(v), 1.5)), on_step=on_step)
         if not rule:
-            loop._crossing_wait = lambda act, api, loc, sel, everyone, *rest: np.full(len(sel), np.inf)
+            loop._crossing_wait = lambda act, api, loc, sel, *rest: np.full(len(sel), np.inf)
         if ask_sumo:
             located = loop._crossing_wait
-            loop._crossing_wait = lambda act, api, loc, sel, everyone, *rest: located(act, api, loc, sel, False, *rest)
+            loop._crossing_wait = lambda *args: located(*args[:-1], None)  # (`lanes` not known: SUMO is asked)
         loop.run()
         return bad
 

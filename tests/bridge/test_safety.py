@@ -383,11 +383,14 @@ def test_free_ahead_is_the_gap_to_the_nearest_back_ahead_on_the_same_lane_only()
     lane = np.array([2, 1, 2, 2, 1, 0, 3, 3])
     pos = np.array([10.0, 5.0, 30.0, 50.0, 40.0, 7.0, 12.0, 12.0])
     length = np.array([5.0, 5.0, 5.0, 30.0, 5.0, 5.0, 5.0, 5.0])
-    free = safety.free_ahead(lane, pos, length)
+    free, mate = safety.free_ahead(lane, pos, length)
     # lane 2: the long vehicle at 50 m reaches back to 20 m, over the one at 30 m: both behind it count it
     assert free[:5].tolist() == [10.0, 30.0, -10.0, np.inf, np.inf]
     assert free[5] == -np.inf  # off lane
     assert free[6:].tolist() == [-np.inf, -np.inf]  # level with each other: SUMO's order decides
+    # the next one along the lane is the leader where its back is the nearest: not for the first on lane 2,
+    # whose nearest back is the long vehicle's, beyond the next one (they overlap)
+    assert mate.tolist() == [-1, 4, 3, -1, -1, -1, -1, -1]
 
 
 @pytest.mark.parametrize("lanes, vehicles", [(1, 120), (6, 40), (40, 300), (3, 0)])
@@ -398,30 +401,38 @@ def test_free_ahead_equals_a_search_over_every_pair_on_the_same_lane(lanes, vehi
     lane = g.integers(0, lanes + 1, vehicles)
     pos = np.round(g.uniform(0.0, 200.0, vehicles), 1)  # (one decimal: some vehicles level)
     length = g.choice([4.5, 12.0], vehicles)
-    want = np.full(vehicles, np.inf)
+    want, want_mate = np.full(vehicles, np.inf), np.full(vehicles, -1)
+    level = [lane[a] != 0 and any(b != a and lane[b] == lane[a] and pos[b] == pos[a] for b in range(vehicles))
+             for a in range(vehicles)]  # fmt: skip
     for a in range(vehicles):
         mates = [b for b in range(vehicles) if b != a and lane[b] == lane[a] and pos[b] >= pos[a]]
-        if lane[a] == 0 or any(pos[b] == pos[a] for b in mates):
+        if lane[a] == 0 or level[a]:
             want[a] = -np.inf
         elif mates:
             want[a] = min(pos[b] - length[b] for b in mates) - pos[a]
-    got = safety.free_ahead(lane, pos, length)
+            nxt = min(mates, key=lambda b: pos[b])  # the next one along the lane: its leader, if level with none
+            if not level[nxt] and all(pos[nxt] - length[nxt] < pos[b] - length[b] for b in mates if b != nxt):
+                want_mate[a] = nxt
+    got, mate = safety.free_ahead(lane, pos, length)
     assert got.tobytes() == want.tobytes()
-    assert vehicles == 0 or np.isfinite(got).any()
+    assert mate.tolist() == want_mate.tolist()
+    assert vehicles == 0 or (np.isfinite(got).any() and (mate >= 0).any())
 
 
-def test_a_leader_search_left_out_for_lane_mates_out_of_reach_never_misses_a_leader_that_binds(tmp_path):
+def test_a_leader_search_left_out_for_lane_mates_never_misses_a_leader_that_binds_nor_changes_its_gap(tmp_path):
     """`read_surroundings` does not ask SUMO for the leader of a vehicle whose lane-mates ahead are all
-    too far to bind, or that has none and is far from its lane's end. Over 200 steps of a busy grid
-    driven by the model, with the safety layer, the leaders it reads that way bind exactly where those
-    of a search for every vehicle do, at the same gap and speed; most searches are left out."""
+    too far to bind, or that has none and is far from its lane's end, nor of one whose next vehicle along
+    the lane `free_ahead` knows (its `mate`). Over 200 steps of a busy grid driven by the model, with the
+    safety layer, the leaders it reads that way bind exactly where those of a search for every vehicle
+    do, at the same gap and speed; every mate is SUMO's leader, at its gap to the bit; most searches
+    are left out."""
     from bridge.actuate import Actuator
     from bridge.bench import BenchCase, build_scenario
     from bridge.config import RunConfig
     from bridge.loop import Loop
 
     scenario = build_scenario(BenchCase(300, grid=6), cache=tmp_path)  # 300 vehicles inserted at once
-    seen = {"vehicles": 0, "binding": 0, "left_out": 0}
+    seen = {"vehicles": 0, "binding": 0, "left_out": 0, "mates": 0}
 
     def check(k, obs, frame, learned):
         api, t, slot, ids = obs.api, obs.table, frame.slot, list(frame.ids)
@@ -432,11 +443,21 @@ def test_a_leader_search_left_out_for_lane_mates_out_of_reach_never_misses_a_lea
         ids, slot = [ids[i] for i in on.tolist()], slot[on]
         speed = frame.speed[on]
         top = np.minimum(t.max_speed[slot], speed + t.accel[slot] * 0.1)
-        free = safety.free_ahead(loc.lane_row, loc.pos, t.length[frame.slot])[on]
+        free, mate = safety.free_ahead(loc.lane_row, loc.pos, t.length[frame.slot])
+        free, mate = free[on], mate[on]
+        known = mate >= 0
+        mate_gap, mate_speed = np.full(len(on), np.nan), np.zeros(len(on))
+        m = mate[known]
+        mate_gap[known] = loc.pos[m] - t.length[frame.slot[m]] - loc.pos[on[known]] - t.min_gap[slot[known]]
+        mate_speed[known] = frame.speed[m]
         args = (api.vehicle, ids, frame.speed_of, speed, t.decel[slot], loc.to_end[on], top, t.tau[slot])
         kw = dict(min_gap=t.min_gap[slot], longest=float(t.length[frame.slot].max()))
         every = safety.read_surroundings(*args, **kw)
-        short = safety.read_surroundings(*args, **kw, free_ahead=free)
+        short = safety.read_surroundings(*args, **kw, free_ahead=free, mate_gap=mate_gap, mate_speed=mate_speed)
+        # the next vehicle along the lane is SUMO's leader, at SUMO's gap to the bit (the search asks every one)
+        np.testing.assert_array_equal(every.leader_gap[known], mate_gap[known])
+        np.testing.assert_array_equal(every.leader_speed[known], mate_speed[known])
+        seen["mates"] += int(known.sum())
         bind = safety.stopping_gap(top + safety.TOLERANCE_MPS, t.decel[slot], t.tau[slot])
         binding = every.leader_gap <= bind
         np.testing.assert_array_equal(short.leader_gap <= bind, binding)
@@ -450,7 +471,7 @@ def test_a_leader_search_left_out_for_lane_mates_out_of_reach_never_misses_a_lea
     cfg = RunConfig(scenario=str(scenario), steps=200, replan_every=5, out=str(tmp_path / "run"), fcd=False,
                     progress=False, monitor=False, threads=1)  # fmt: skip
     Loop(cfg, tap=check).run()
-    assert seen["binding"] > 1000 and seen["left_out"] > 1000, seen
+    assert seen["binding"] > 1000 and seen["left_out"] > 1000 and seen["mates"] > 1000, seen
 
 
 def _eager(top_mps: float):
