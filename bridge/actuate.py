@@ -224,6 +224,38 @@ class Actuator:
         self._routes[r] = tuple(v.getRoute(vid))
         self._route_len[r] = len(self._routes[r])
         self._index_edge[r] = -1  # (its route index is read again, now with its route known)
+        if not self._lane_at[r]:  # not located before: where it is, and the junction lane its back may still be on
+            self._lane_at[r], self._left[r] = self._entered_from(vid, self._routes[r])
+
+    def _entered_from(self, vid: str, route: tuple[str, ...]) -> tuple[int, int]:
+        """The lane row the vehicle is on and, where its back still reaches off the start of that normal lane,
+        the row of the junction lane before it on the way from the route's previous edge (0: none), as
+        `Located.left_row` has it for a vehicle located all along (measured: a learned truck handed to SUMO's
+        driver on a junction's exit and taken again there lost it, and with it the layer's start of a
+        vehicle standing where others may still be inside the junction behind it)."""
+        v, lane_api = self.api.vehicle, self.api.lane
+        lane = v.getLaneID(vid)
+        row = int(self.lane_rows([lane])[0])
+        if not row or lane.startswith(":") or v.getLanePosition(vid) >= v.getLength(vid):
+            return row, 0
+        ri = v.getRouteIndex(vid)
+        if not 0 < ri < len(route):
+            return row, 0
+        prev, edge = route[ri - 1], route[ri]
+        # the junction lanes from the previous edge into this lane, or (a lane change made since, with the back
+        # still on the junction) into another lane of its edge: the nearest by lane index
+        vias = [(abs(int(succ.rsplit("_", 1)[1]) - int(lane.rsplit("_", 1)[1])), via)
+                for i in range(self.api.edge.getLaneNumber(prev))
+                for succ, _prio, _open, _foe, via, *_ in lane_api.getLinks(f"{prev}_{i}")
+                if via and succ.rsplit("_", 1)[0] == edge]  # fmt: skip
+        if not vias:
+            return row, 0
+        via = min(vias)[1]
+        while True:  # (a junction lane split at an inner waiting point: the last one before the lane)
+            after = lane_api.getLinks(via)
+            if not after or not after[0][4]:
+                return row, int(self.lane_rows([via])[0])
+            via = after[0][4]
 
     def release(self, vid: str) -> None:
         """Hand the vehicle back to SUMO's car-following and lane changing."""

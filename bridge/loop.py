@@ -56,6 +56,7 @@ PHASES = ("read", "tensorize", "infer", "write", "sumo")
 RING_STEPS = 4096
 LOOKAHEAD_STEPS = round(AHEAD_S / STEP_S)  # plan steps ahead that show a lane change in progress
 MERGE_S = 3.0  # a learned car whose route needs a lane change that SUMO's gap check refuses is SUMO's this long
+HELD_S = 1.0  # a learned vehicle the box check holds this long with its body on a junction is SUMO's for MERGE_S
 
 
 def _grown(a: np.ndarray, n: int) -> np.ndarray:
@@ -362,6 +363,7 @@ class Loop:
         last_slots = np.zeros(0, dtype=np.int64)  # ... and their rows [n] of the vehicle table then
         last_admitted = last_slots  # [n] those rows' admission numbers then (`VehicleTable.rows_now`)
         given_back: dict[str, int] = {}  # vehicle id -> step until which it is SUMO's (just teleported, or merging)
+        held: dict[str, tuple[int, int]] = {}  # vehicle id -> (first, last) step of the box check holding it on a junction
         show = sys.stderr.isatty() if cfg.progress is None else cfg.progress
         bar = tqdm(total=n_steps, disable=not show, unit="step", desc=self.scenario.config.stem)
         laps = _Laps(st.phase_s)
@@ -471,7 +473,7 @@ class Loop:
             last_ids, last_xy, last_slots = [], last_xy[:0], last_slots[:0]
             if plan is not None and len(plan.rows):
                 last_ids, last_xy, last_slots = self._write(act, frame, plan, plan_row, k - plan_step, learned_now,
-                                                            taken, finished, survey, given_back, k)  # fmt: skip
+                                                            taken, finished, survey, given_back, held, k)  # fmt: skip
             last_admitted = table.admitted[last_slots]
             laps.lap("write")
 
@@ -605,12 +607,12 @@ class Loop:
         return {"free_ahead": free[at], "mate_gap": mate_gap, "mate_speed": mate_speed}
 
     def _write(self, act, frame, plan, plan_row, age, learned_now, taken, finished, survey: _Survey,
-               given_back: dict[str, int], k: int) -> tuple[list[str], np.ndarray, np.ndarray]:  # fmt: skip
+               given_back: dict[str, int], held: dict[str, tuple[int, int]], k: int) -> tuple[list[str], np.ndarray, np.ndarray]:  # fmt: skip
         """Move every learned vehicle to the next pose of its plan (its advance along the heading from the plan's
         mean acceleration over `track_s`, its sideways step as planned; guarded unless --no-safety); returns the
         ids of the vehicles moved, their targets [n, 2] (box centre, net coordinates) and their rows [n] of
-        the vehicle table. A vehicle handed to SUMO's driver to merge (at step `k`) enters `given_back` until
-        MERGE_S later."""
+        the vehicle table. A vehicle handed to SUMO's driver to merge (at step `k`), or because the box check
+        has held it on a junction for HELD_S (`held`, kept here), enters `given_back` until MERGE_S later."""
         nothing = ([], np.zeros((0, 2)), np.zeros(0, dtype=np.int64))
         st, table, ev, t_s = self.stats, self.table, self.events, frame.time_s
         if age >= plan.xy.shape[1]:
@@ -686,6 +688,18 @@ class Loop:
                 self._hand_back_rows(act, taken, frame, fr[merge], "merge")
                 given_back.update(dict.fromkeys(pick(vids, merge), k + round(MERGE_S / self.dt)))
                 keep[merge] = False
+            # one the box check has held on a junction for HELD_S: SUMO's driver takes it off, as it does its own
+            # (whose bodies' overlaps SUMO does not check). A learned 12 m truck, held with its back across
+            # another entry to the arterial's junction after its left turn, stood there 18 s, and the SUMO
+            # truck waiting at that entry drove into it at green (half the traffic learned, seed 0, 271 s)
+            if held:
+                since = {v: first for v, (first, last) in held.items() if last == k - 1}  # held until the last step
+                stuck = np.array([j for j, v in enumerate(vids) if keep[j] and k - since.get(v, k) >= round(HELD_S / self.dt)],
+                                 dtype=np.int64)  # fmt: skip
+                if len(stuck):
+                    self._hand_back_rows(act, taken, frame, fr[stuck], "held_on_junction")
+                    given_back.update(dict.fromkeys(pick(vids, stuck), k + round(MERGE_S / self.dt)))
+                    keep[stuck] = False
         sel = np.flatnonzero(keep)
         if not len(sel):
             return nothing
@@ -762,11 +776,16 @@ class Loop:
             for code in np.unique(cause[cause != safety.OK]):
                 hit = cause == code
                 ev.add("intervention", safety.CAUSES[int(code)], t_s, _where(ids, hit), frame.xy[fr[hit]])
-            target, held, off = boxes(target) if checked is None else checked
+            target, held_now, off = boxes(target) if checked is None else checked
             hint_lane[sel[off]] = cur_lane[sel[off]]
             ev.add("intervention", "lane_change_blocked", t_s, _where(ids, off), frame.xy[fr[off]])
-            speed = np.where(held, np.minimum(speed, safety.row_norms(target - xy) / self.dt), speed)
-            ev.add("intervention", "box_overlap", t_s, _where(ids, held), frame.xy[fr[held]])
+            speed = np.where(held_now, np.minimum(speed, safety.row_norms(target - xy) / self.dt), speed)
+            ev.add("intervention", "box_overlap", t_s, _where(ids, held_now), frame.xy[fr[held_now]])
+            # (the held ones whose front or back is on a junction's lane; the others leave `held`)
+            on_junction = held_now & (loc.internal[sel] | ((loc.left_row[sel] > 0) & (loc.pos[sel] < table.length[slot])))
+            before = held.copy() if held else held
+            held.clear()
+            held.update((v, (before[v][0] if before.get(v, (k, -1))[1] == k - 1 else k, k)) for v in _where(ids, on_junction))
         # a speed command advances the vehicle along its lane by the target's component along its heading
         advance = np.maximum(np.einsum("ij,ij->i", target - xy, heading), 0.0) / self.dt
         along_sel = along[sel]

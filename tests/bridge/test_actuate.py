@@ -192,3 +192,33 @@ def test_a_located_vehicle_knows_the_junction_lane_it_drove_off_last(grid_cfg):
                 last[vid] = lane
             assert act.lane_ids(loc.left_row) == [expect.get(v, "") for v in ids]
         assert left_junction > 30  # (vehicles driving off a junction onto a normal lane)
+
+
+def test_a_vehicle_taken_with_its_back_still_on_a_junction_lane_knows_that_lane_as_one_located_all_along(grid_cfg):
+    """Over 600 steps of the grid (SUMO's drivers), a vehicle taken for the first time (or again, after a hand-back)
+    just off a junction, its back still on the junction lane it drove off, has that lane as its `left_row` at
+    once, as it has for an actuator that located it all along: the layer starts a vehicle standing where others
+    may still be inside the junction behind it only where it knows that (measured: a learned truck handed to
+    SUMO's driver on the arterial and taken again there stood at the junction's exit, and a SUMO car stuck on
+    the junction behind it was hit there)."""
+    scenario = load_scenario(grid_cfg)
+    with SumoSession(SessionOptions(config=scenario.config, out_dir=None)) as sim:
+        api = sim.api
+        act = Actuator(api)
+        errors, known, checked = Loop._traci_errors(), set(), 0
+        for _ in range(600):
+            sim.step()
+            ids = list(api.vehicle.getIDList())
+            for vid in known - set(ids):
+                act.forget(vid)
+            known = set(ids)
+            loc = act.locate(ids, errors)
+            length = np.array([api.vehicle.getLength(v) for v in ids])
+            for j in np.flatnonzero((loc.left_row > 0) & ~loc.internal & (loc.pos < length)).tolist():
+                fresh = Actuator(api)
+                fresh.take(ids[j])
+                again = fresh.locate([ids[j]], errors)
+                assert fresh.lane_ids(again.left_row) == act.lane_ids(loc.left_row[j : j + 1]), ids[j]
+                fresh.release(ids[j])
+                checked += 1
+        assert checked > 30
