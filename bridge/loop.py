@@ -56,7 +56,7 @@ PHASES = ("read", "tensorize", "infer", "write", "sumo")
 RING_STEPS = 4096
 LOOKAHEAD_STEPS = round(AHEAD_S / STEP_S)  # plan steps ahead that show a lane change in progress
 MERGE_S = 3.0  # a learned car whose route needs a lane change that SUMO's gap check refuses is SUMO's this long
-HELD_S = 1.0  # a learned vehicle the box check holds this long with its body on a junction is SUMO's for MERGE_S
+HELD_S = 1.0  # a learned vehicle the box check holds this long with its back on a junction is SUMO's for MERGE_S
 
 
 def _grown(a: np.ndarray, n: int) -> np.ndarray:
@@ -688,8 +688,8 @@ class Loop:
                 self._hand_back_rows(act, taken, frame, fr[merge], "merge")
                 given_back.update(dict.fromkeys(pick(vids, merge), k + round(MERGE_S / self.dt)))
                 keep[merge] = False
-            # one the box check has held on a junction for HELD_S: SUMO's driver takes it off, as it does its own
-            # (whose bodies' overlaps SUMO does not check). A learned 12 m truck, held with its back across
+            # one the box check has held at a junction's exit for HELD_S, its back still on the junction: SUMO's driver
+            # takes it off, as it does its own (whose bodies' overlaps SUMO does not check). A learned 12 m truck, held with its back across
             # another entry to the arterial's junction after its left turn, stood there 18 s, and the SUMO
             # truck waiting at that entry drove into it at green (half the traffic learned, seed 0, 271 s)
             if held:
@@ -781,8 +781,10 @@ class Loop:
             ev.add("intervention", "lane_change_blocked", t_s, _where(ids, off), frame.xy[fr[off]])
             speed = np.where(held_now, np.minimum(speed, safety.row_norms(target - xy) / self.dt), speed)
             ev.add("intervention", "box_overlap", t_s, _where(ids, held_now), frame.xy[fr[held_now]])
-            # (the held ones whose front or back is on a junction's lane; the others leave `held`)
-            on_junction = held_now & (loc.internal[sel] | ((loc.left_row[sel] > 0) & (loc.pos[sel] < table.length[slot])))
+            # (the held ones whose front is on the lane after a junction, their back still on the junction's lane;
+            # the others leave `held`. One whose front is on the junction too stays the layer's: given SUMO's
+            # driver, two learned cars the check held apart on a junction of the bench's grid drove into each other)
+            on_junction = held_now & ~loc.internal[sel] & (loc.left_row[sel] > 0) & (loc.pos[sel] < table.length[slot])
             before = held.copy() if held else held
             held.clear()
             held.update((v, (before[v][0] if before.get(v, (k, -1))[1] == k - 1 else k, k)) for v in _where(ids, on_junction))

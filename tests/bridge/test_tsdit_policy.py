@@ -104,3 +104,28 @@ def test_a_learned_car_on_the_on_ramp_merges_as_sumos_driver_where_sumos_gap_che
         k, vid = round(float(r[0]) / 0.1) + 1, r[1]  # (steps done after the write that handed it over)
         assert {modes[k + j, vid] for j in range(30)} == {31}
         assert modes[k + 30, vid] == 0
+
+
+def test_a_learned_truck_the_box_check_holds_on_a_junction_is_taken_off_it_by_sumos_driver(tmp_path):
+    """Mixed traffic on the arterial, half of it learned (seed 0, 275 s). A learned 12 m truck leaving a left
+    turn at J2 came within 4 cm of a SUMO truck waiting at the red light of another entry, its back across
+    that entry, and the box check held it there; the SUMO truck drove into it at green (271 s). Held for
+    HELD_S on the junction, it is SUMO's driver's for MERGE_S: it drives on off the junction, and is
+    learned again after."""
+    modes = {}  # (steps done, vehicle) -> SUMO's speed mode, for the truck
+
+    def on_step(k, _stats):
+        if "arterial_158" in libsumo.vehicle.getIDList():
+            modes[k] = libsumo.vehicle.getSpeedMode("arterial_158")
+
+    cfg = RunConfig(scenario=str(NETWORKS / "arterial" / "arterial.sumocfg"), policy="tsdit", out=str(tmp_path),
+                    progress=False, threads=1, steps=2750, seed=0, learned="ratio:0.5", fcd=False)  # fmt: skip
+    s = Loop(cfg.validate(), on_step=on_step).run()
+    assert s["events"]["collisions"] == 0 and s["events"]["teleports"] == 0
+    rows = [line.split(",") for line in (tmp_path / "interventions.csv").read_text().splitlines()[1:]]
+    held = [r for r in rows if r[2:4] == ["handback", "held_on_junction"]]
+    assert [r[1] for r in held] == ["arterial_158"]
+    k = round(float(held[0][0]) / 0.1) + 1  # (steps done after the write that handed it over)
+    # held on the junction (box_overlap) the HELD_S before
+    assert sum(r[1] == "arterial_158" and r[3] == "box_overlap" and k - 12 < float(r[0]) / 0.1 < k for r in rows) == 10
+    assert {modes[k + j] for j in range(30)} == {31} and modes[k + 30] == 0
