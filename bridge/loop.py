@@ -607,7 +607,8 @@ class Loop:
         return {"free_ahead": free[at], "mate_gap": mate_gap, "mate_speed": mate_speed}
 
     def _write(self, act, frame, plan, plan_row, age, learned_now, taken, finished, survey: _Survey,
-               given_back: dict[str, int], held: dict[str, tuple[int, int]], k: int) -> tuple[list[str], np.ndarray, np.ndarray]:  # fmt: skip
+               given_back: dict[str, int], held: dict[str, tuple[int, int]],
+               k: int) -> tuple[list[str], np.ndarray, np.ndarray]:  # fmt: skip
         """Move every learned vehicle to the next pose of its plan (its advance along the heading from the plan's
         mean acceleration over `track_s`, its sideways step as planned; guarded unless --no-safety); returns the
         ids of the vehicles moved, their targets [n, 2] (box centre, net coordinates) and their rows [n] of
@@ -688,14 +689,15 @@ class Loop:
                 self._hand_back_rows(act, taken, frame, fr[merge], "merge")
                 given_back.update(dict.fromkeys(pick(vids, merge), k + round(MERGE_S / self.dt)))
                 keep[merge] = False
-            # one the box check has held at a junction's exit for HELD_S, its back still on the junction: SUMO's driver
-            # takes it off, as it does its own (whose bodies' overlaps SUMO does not check). A learned 12 m truck, held with its back across
-            # another entry to the arterial's junction after its left turn, stood there 18 s, and the SUMO
-            # truck waiting at that entry drove into it at green (half the traffic learned, seed 0, 271 s)
+            # one the box check has held at a junction's exit for HELD_S, its back still on the junction: SUMO's
+            # driver takes it off, as it does its own (whose bodies' overlaps SUMO does not check). A learned 12 m
+            # truck, held with its back across another entry to the arterial's junction after its left turn, stood
+            # there 18 s, and the SUMO truck waiting at that entry drove into it at green (half the traffic
+            # learned, seed 0, 271 s)
             if held:
                 since = {v: first for v, (first, last) in held.items() if last == k - 1}  # held until the last step
-                stuck = np.array([j for j, v in enumerate(vids) if keep[j] and k - since.get(v, k) >= round(HELD_S / self.dt)],
-                                 dtype=np.int64)  # fmt: skip
+                long_s = round(HELD_S / self.dt)  # steps
+                stuck = np.array([j for j, v in enumerate(vids) if keep[j] and k - since.get(v, k) >= long_s], np.int64)
                 if len(stuck):
                     self._hand_back_rows(act, taken, frame, fr[stuck], "held_on_junction")
                     given_back.update(dict.fromkeys(pick(vids, stuck), k + round(MERGE_S / self.dt)))
@@ -787,7 +789,9 @@ class Loop:
             on_junction = held_now & ~loc.internal[sel] & (loc.left_row[sel] > 0) & (loc.pos[sel] < table.length[slot])
             before = held.copy() if held else held
             held.clear()
-            held.update((v, (before[v][0] if before.get(v, (k, -1))[1] == k - 1 else k, k)) for v in _where(ids, on_junction))
+            for v in _where(ids, on_junction):
+                first, last = before.get(v, (k, -1))
+                held[v] = (first if last == k - 1 else k, k)  # (held at the last step too: since then)
         # a speed command advances the vehicle along its lane by the target's component along its heading
         advance = np.maximum(np.einsum("ij,ij->i", target - xy, heading), 0.0) / self.dt
         along_sel = along[sel]

@@ -151,7 +151,7 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
     asked: whatever SUMO would report cannot slow it. `mate_gap` [n] (m; NaN, or None for all: not known)
     is SUMO's leader gap to the next vehicle along the lane, where `free_ahead`'s `mate` knows it, and
     `mate_speed` [n] (m/s) that one's speed: those vehicles are not asked either (SUMO would answer with
-    that vehicle at that gap; ~5 us a search in the bench's 500-vehicle grid).
+    that vehicle, at that gap to the bit: checked on the bundled networks and the bench's grid).
 
     `commanded` [n] (m/s; NaN, or None for all: not commanded since taken) is the last `setSpeed` sent
     to each vehicle, `dawdle` [n] (m/s; None: 0) how far below it SUMO's driver may drop a step by its

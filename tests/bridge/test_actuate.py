@@ -55,6 +55,20 @@ def test_a_speed_command_equal_to_the_last_is_not_sent_again_and_still_holds(gri
         assert counting.sent[6:] == [(ids[0], 0.0)]
 
 
+def _located(sim, act: Actuator, steps: int):
+    """Step the simulation `steps` times; after each, forget the vehicles gone and locate the others: yields the
+    ids of the vehicles there, the set of those gone since the last step and `act.locate` of the ids."""
+    errors, known = Loop._traci_errors(), set()
+    for _ in range(steps):
+        sim.step()
+        ids = list(sim.api.vehicle.getIDList())
+        gone = known - set(ids)
+        for vid in gone:
+            act.forget(vid)
+        known = set(ids)
+        yield ids, gone, act.locate(ids, errors)
+
+
 def test_route_indices_are_asked_of_sumo_only_when_a_vehicles_edge_changes_and_always_match(grid_cfg):
     """Over 300 steps of the grid (SUMO's drivers, vehicles coming and going), the located route index
     of every vehicle is SUMO's at every step, while SUMO is asked only for vehicles whose edge
@@ -64,14 +78,8 @@ def test_route_indices_are_asked_of_sumo_only_when_a_vehicles_edge_changes_and_a
         api = sim.api
         act = Actuator(api)
         asked = act.vehicle.getRouteIndex = _Counting(act.vehicle.getRouteIndex)
-        errors, located, known = Loop._traci_errors(), 0, set()
-        for _ in range(300):
-            sim.step()
-            ids = list(api.vehicle.getIDList())
-            for vid in known - set(ids):
-                act.forget(vid)
-            known = set(ids)
-            loc = act.locate(ids, errors)
+        located = 0
+        for ids, _gone, loc in _located(sim, act, 300):
             assert loc.route_index.tolist() == [api.vehicle.getRouteIndex(v) for v in ids]
             located += len(ids)
         assert located > 2000
@@ -172,19 +180,13 @@ def test_a_located_vehicle_knows_the_junction_lane_it_drove_off_last(grid_cfg):
     with SumoSession(SessionOptions(config=scenario.config, out_dir=None)) as sim:
         api = sim.api
         act = Actuator(api)
-        errors, known = Loop._traci_errors(), set()
         expect: dict[str, str] = {}  # vehicle -> the junction lane it drove off last ("": none)
         last: dict[str, str] = {}  # vehicle -> its lane when last located
         left_junction = 0
-        for _ in range(600):
-            sim.step()
-            ids = list(api.vehicle.getIDList())
-            for vid in known - set(ids):
-                act.forget(vid)
+        for ids, gone, loc in _located(sim, act, 600):
+            for vid in gone:
                 expect.pop(vid, None)
                 last.pop(vid, None)
-            known = set(ids)
-            loc = act.locate(ids, errors)
             for vid, lane in zip(ids, act.lane_ids(loc.lane_row)):
                 if vid in last and last[vid] != lane:
                     expect[vid] = last[vid] if last[vid].startswith(":") else ""
@@ -205,14 +207,8 @@ def test_a_vehicle_taken_with_its_back_still_on_a_junction_lane_knows_that_lane_
     with SumoSession(SessionOptions(config=scenario.config, out_dir=None)) as sim:
         api = sim.api
         act = Actuator(api)
-        errors, known, checked = Loop._traci_errors(), set(), 0
-        for _ in range(600):
-            sim.step()
-            ids = list(api.vehicle.getIDList())
-            for vid in known - set(ids):
-                act.forget(vid)
-            known = set(ids)
-            loc = act.locate(ids, errors)
+        errors, checked = Loop._traci_errors(), 0
+        for ids, _gone, loc in _located(sim, act, 600):
             length = np.array([api.vehicle.getLength(v) for v in ids])
             for j in np.flatnonzero((loc.left_row > 0) & ~loc.internal & (loc.pos < length)).tolist():
                 fresh = Actuator(api)
