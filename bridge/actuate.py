@@ -31,6 +31,7 @@ import numba
 import numpy as np
 import traci.constants as tc
 
+from bridge.crossing import Crossings
 from bridge.safety import every_row, pick
 from bridge.session import VehicleCalls
 
@@ -166,6 +167,7 @@ class Actuator:
         self.euler = euler
         self.lateral = lateral
         self.invalid_angle = float(tc.INVALID_DOUBLE_VALUE)
+        self.crossings = Crossings(api.lane)  # SUMO's junction topology, read once per lane (the loop's too)
         self._lane_row: dict[str, int] = {"": 0}  # lane id -> row of lane_columns() (0: not on a lane)
         self._row_info: list[LaneInfo | None] = [None]
         self._columns: tuple[np.ndarray, ...] = tuple(np.zeros(0, d) for d in _COLUMN_DTYPES)
@@ -224,7 +226,7 @@ class Actuator:
         self._routes[r] = tuple(v.getRoute(vid))
         self._route_len[r] = len(self._routes[r])
         self._index_edge[r] = -1  # (its route index is read again, now with its route known)
-        if not self._lane_at[r]:  # not located before: where it is, and the junction lane its back may still be on
+        if not self._lane_at[r]:  # not located before: where it is, and the junction lane its back may be on
             self._lane_at[r], self._left[r] = self._entered_from(vid, self._routes[r])
 
     def _entered_from(self, vid: str, route: tuple[str, ...]) -> tuple[int, int]:
@@ -251,11 +253,9 @@ class Actuator:
         if not vias:
             return row, 0
         via = min(vias)[1]
-        while True:  # (a junction lane split at an inner waiting point: the last one before the lane)
-            after = lane_api.getLinks(via)
-            if not after or not after[0][4]:
-                return row, int(self.lane_rows([via])[0])
-            via = after[0][4]
+        while after := self.crossings.after_wait(via):  # (a split at an inner waiting point: the last part)
+            via = after
+        return row, int(self.lane_rows([via])[0])
 
     def release(self, vid: str) -> None:
         """Hand the vehicle back to SUMO's car-following and lane changing."""

@@ -338,11 +338,11 @@ class Loop:
         self.signals = obs.signals
         self.table = obs.table
         self.routes = RouteAhead(api, self.map.origin) if self.policy.reads_route else None
-        self._crossings = Crossings(api.lane)
         self.monitor = ClosedLoopMonitor(self.map, obs.signals, dt=self.dt) if cfg.monitor else None
         option = api.simulation.getOption
         act = Actuator(api, euler=str(option("step-method.ballistic")).lower() != "true",
                        lateral=float(option("lateral-resolution")) > 0 or float(option("lanechange.duration")) > 0)
+        self._crossings = act.crossings
         self._read_topology(act, api)
         active_collisions: set[tuple[str, str]] = set()  # pairs in contact at the last step
         # per vehicle table row: the selector's choice for the row's vehicle, the admission number of the
@@ -685,10 +685,14 @@ class Loop:
             for j in blocked:
                 hint_lane[j] = cur_lane[j]
                 along[j] = abs(loc.lat[j] + lateral[j]) < ALONG_LAT_M and act.euler
+
+            def to_sumo(at: np.ndarray, cause: str) -> None:  # the vehicles at `at` (of `vids`): SUMO's for MERGE_S
+                self._hand_back_rows(act, taken, frame, fr[at], cause)
+                given_back.update(dict.fromkeys(pick(vids, at), k + round(MERGE_S / self.dt)))
+                keep[at] = False
+
             if len(merge):
-                self._hand_back_rows(act, taken, frame, fr[merge], "merge")
-                given_back.update(dict.fromkeys(pick(vids, merge), k + round(MERGE_S / self.dt)))
-                keep[merge] = False
+                to_sumo(merge, "merge")
             # one the box check has held at a junction's exit for HELD_S, its back still on the junction: SUMO's
             # driver takes it off, as it does its own (whose bodies' overlaps SUMO does not check). A learned 12 m
             # truck, held with its back across another entry to the arterial's junction after its left turn, stood
@@ -699,9 +703,7 @@ class Loop:
                 long_s = round(HELD_S / self.dt)  # steps
                 stuck = np.array([j for j, v in enumerate(vids) if keep[j] and k - since.get(v, k) >= long_s], np.int64)
                 if len(stuck):
-                    self._hand_back_rows(act, taken, frame, fr[stuck], "held_on_junction")
-                    given_back.update(dict.fromkeys(pick(vids, stuck), k + round(MERGE_S / self.dt)))
-                    keep[stuck] = False
+                    to_sumo(stuck, "held_on_junction")
         sel = np.flatnonzero(keep)
         if not len(sel):
             return nothing
