@@ -32,6 +32,7 @@ or holding the move), and every correction is counted by cause.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from collections.abc import Callable, Sequence
 
 import numba
@@ -219,25 +220,33 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
     known = signal_at_end(rows, binds[rows] + STOP_MARGIN_M) if signal_at_end is not None else [""] * len(rows)
     # at a red stop line at its lane's end the vehicle stops before every conflict point of the junction
     # (they lie beyond it): its foes are not asked
-    foes = [() if is_red(s) else v.getJunctionFoes(ids[i], JUNCTION_LOOKAHEAD_M)
-            for i, s in zip(rows.tolist(), known)]  # fmt: skip
-    foe_speeds = iter(speed_of([foe[0] for of_one in foes for foe in of_one]).tolist())
-    for i, state_at_end, of_one in zip(rows.tolist(), known, foes):
-        vid = ids[i]
-        for foe, foe_speed in zip(of_one, foe_speeds):
-            foe_id, ego_dist, foe_dist, _ego_exit, foe_exit, _el, _fl, ego_yields, _foe_yields = foe
+    asking = rows[np.fromiter((not is_red(s) for s in known), bool, len(rows))]  # [k']
+    foes = list(map(v.getJunctionFoes, pick(ids, asking), itertools.repeat(JUNCTION_LOOKAHEAD_M)))
+    per = np.fromiter(map(len, foes), np.int64, len(foes))  # [k'] foes of each
+    if per.any():  # one row per (vehicle, foe) pair
+        foe_id, ego_dist, foe_dist, _ego_exit, foe_exit, _el, _fl, ego_yields, _foe_yields = zip(*itertools.chain(*foes))
+        ego_dist, foe_dist, foe_exit = (np.asarray(c, dtype=np.float64) for c in (ego_dist, foe_dist, foe_exit))
+        foe_speed = np.asarray(speed_of(foe_id), dtype=np.float64)
+        with np.errstate(divide="ignore", invalid="ignore"):  # (a standing foe's time to arrive is not used)
             # a foe that stands (at its own red light, say) is not arriving: yielding to it deadlocks
-            arriving = ego_yields and foe_speed > FOE_MOVING_MPS and foe_dist / foe_speed < YIELD_HORIZON_S
-            occupying = foe_dist <= 0.0 < foe_exit  # in the conflict area already, priority or not
-            if ego_dist > 0.0 and (arriving or occupying):
-                yld[i] = min(yld[i], ego_dist - STOP_MARGIN_M)
-        if state_at_end == NO_SIGNAL_WITHIN:
-            continue
-        tls = [(None, None, to_lane_end[i], state_at_end)] if state_at_end else v.getNextTLS(vid)
-        if tls:
-            _tls, _link, dist, state = tls[0]
-            if state in RED or (state in "yY" and speed[i] ** 2 / (2.0 * decel[i]) < dist - STOP_MARGIN_M):
-                stop[i] = min(stop[i], dist - STOP_MARGIN_M)
+            arriving = np.asarray(ego_yields, dtype=bool) & (foe_speed > FOE_MOVING_MPS) & (foe_dist / foe_speed < YIELD_HORIZON_S)
+        occupying = (foe_dist <= 0.0) & (0.0 < foe_exit)  # in the conflict area already, priority or not
+        hit = (ego_dist > 0.0) & (arriving | occupying)
+        np.minimum.at(yld, np.repeat(asking, per)[hit], ego_dist[hit] - STOP_MARGIN_M)
+    # the next signal: the one at the lane's end where the frame knows it, else SUMO's `getNextTLS`
+    at = [j for j, s in enumerate(known) if s != NO_SIGNAL_WITHIN]  # positions in rows
+    tls = [(None, None, to_lane_end[rows[j]], known[j]) if known[j] else (v.getNextTLS(ids[rows[j]]) or [None])[0]
+           for j in at]  # fmt: skip
+    at = [j for j, t in zip(at, tls) if t is not None]
+    if at:
+        r = rows[at]
+        _tls, _link, dist, state = zip(*(t for t in tls if t is not None))
+        dist = np.asarray(dist, dtype=np.float64)
+        red = np.fromiter((s in RED for s in state), bool, len(at))
+        yellow = np.fromiter((s in "yY" for s in state), bool, len(at))
+        sp, dec = np.asarray(speed, dtype=np.float64)[r], np.asarray(decel, dtype=np.float64)[r]
+        hit = red | (yellow & (sp**2 / (2.0 * dec) < dist - STOP_MARGIN_M))
+        stop[r[hit]] = np.minimum(stop[r[hit]], dist[hit] - STOP_MARGIN_M)
     if minor_at_end is not None and len(rows):
         # right of way at a minor link: a moving vehicle on a normal lane yields where its link is closed, if it
         # can still stop braking at its comfortable deceleration, with its reaction time; a link that closes
