@@ -31,7 +31,7 @@ import numba
 import numpy as np
 import traci.constants as tc
 
-from bridge.crossing import Crossings
+from bridge.crossing import Crossings, LaneEnds
 from bridge.safety import every_row, pick
 from bridge.session import VehicleCalls
 
@@ -173,6 +173,7 @@ class Actuator:
         self._columns: tuple[np.ndarray, ...] = tuple(np.zeros(0, d) for d in _COLUMN_DTYPES)
         self._lanes_to: dict[tuple[str, str], tuple[int, ...]] = {}
         self._edge_length: dict[str, float] = {}
+        self._edge_from: dict[str, str] = {}  # edge -> the junction it leaves
         self._edge_ids: dict[str, int] = {}  # edge -> id (1, 2, ...)
         self._row_edge = np.zeros(0, dtype=np.int64)  # [rows] each lane row's edge id (0: not on a lane)
         self._row_lane: list[str] = [""]  # row of lane_columns() -> lane id
@@ -418,6 +419,17 @@ class Actuator:
                 self._add_row(lane)
             rows[new] = [row_of[lane_ids[j]] for j in new.tolist()]
         return rows
+
+    def lane_ends(self) -> LaneEnds:
+        """What lies past the end of every lane met so far (`LaneEnds`), from SUMO's links (`Crossings`: one
+        `getLinks` per normal lane not read before) and the junction each edge leaves (read once per edge)."""
+        return LaneEnds.of(list(self._row_lane), self.crossings.next_lanes, self._from_junction)
+
+    def _from_junction(self, edge: str) -> str:
+        got = self._edge_from.get(edge)
+        if got is None:
+            got = self._edge_from[edge] = str(self.api.edge.getFromJunction(edge))
+        return got
 
     def lane_columns(self) -> tuple[np.ndarray, ...]:
         """Per-lane arrays [rows] of every lane met so far (row 0: not on a lane): on a lane, internal,

@@ -38,6 +38,9 @@ makes the learned vehicle's own driver wait for them: `safety.read_surroundings`
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Callable
+
 import numba
 import numpy as np
 
@@ -56,6 +59,8 @@ class Crossings:
         # internal lane -> the internal lane after its inner waiting point ("") and that link's state
         self._after_wait: dict[str, tuple[str, str]] = {}
         self._foes: dict[str, tuple[str, ...]] = {}  # internal lane -> its internal foe lanes
+        # lane -> (the lane it leads to, the internal lane it leads through: "" none) of each of its links
+        self._next: dict[str, tuple[tuple[str, str], ...]] = {}
 
     def _entry(self, lane: str, next_edge: str) -> tuple[str, str]:
         key = (lane, next_edge)
@@ -87,6 +92,12 @@ class Crossings:
         `m`)."""
         return self._wait(internal)[1]
 
+    def next_lanes(self, lane: str) -> tuple[tuple[str, str], ...]:
+        """(The lane it leads to, the internal lane it leads through: "" none) of each of `lane`'s links."""
+        if lane not in self._next:
+            self.read_lane(lane)
+        return self._next[lane]
+
     def path(self, lane: str, next_edge: str) -> tuple[str, ...]:
         """The internal lanes a vehicle drives from the end of normal `lane` towards `next_edge`: the one it
         enters and each one after an inner waiting point."""
@@ -102,6 +113,7 @@ class Crossings:
         answer of it: the loop reads every lane so before the first step, and the answers are the same
         whenever a lane is read. Returns the edges its links lead to, in SUMO's order."""
         links = self.lane.getLinks(lane)
+        self._next.setdefault(lane, tuple((str(link[0]), str(link[4])) for link in links))
         for link in links:
             self._entered.setdefault((lane, str(link[0]).rpartition("_")[0]), (str(link[4]), str(link[5])))
         inner = [link for link in links if str(link[4]).startswith(":")]
@@ -113,6 +125,65 @@ class Crossings:
         if got is None:
             got = self._foes[internal] = tuple(self.lane.getInternalFoes(internal))
         return got
+
+
+def junction_of(internal: str) -> str:
+    """The junction of the internal lane `internal` (SUMO's ids: ":<junction>_<link>_<lane>")."""
+    return internal[1:].rpartition("_")[0].rpartition("_")[0]
+
+
+@dataclasses.dataclass(frozen=True)
+class LaneEnds:
+    """What lies past the end of each lane, as `safety.free_past_end` needs it (arrays [R] over the rows of
+    `Actuator.lane_columns()`; junctions are numbered 0 .. junctions - 1).
+
+    Attributes:
+        junction: [R] i64, the junction of an internal lane (-1: a normal lane, or none).
+        end_junction: [R] i64, the junction whose internal lanes every link of a normal lane leads through
+            (-1: none, or a link that leads through none).
+        from_junction: [R] i64, the junction whose internal lanes lead onto a normal lane (-1: none).
+        first, count: [R] i64, where each lane's next lanes begin in `flat`, and how many it has.
+        flat: [E] i64, the rows of the lanes each lane's links lead to, one lane after the other.
+        junctions: the number of junctions.
+    """
+
+    junction: np.ndarray
+    end_junction: np.ndarray
+    from_junction: np.ndarray
+    first: np.ndarray
+    count: np.ndarray
+    flat: np.ndarray
+    junctions: int
+
+    @staticmethod
+    def of(ids: list[str], next_lanes: Callable[[str], tuple[tuple[str, str], ...]],
+           from_junction: Callable[[str], str]) -> LaneEnds:  # fmt: skip
+        """The lane ends of the lanes `ids` [R] (by row; "": row 0, no lane), from `next_lanes(lane)`
+        (`Crossings.next_lanes`) of each normal lane and `from_junction(edge)`, the junction each normal lane's
+        edge leaves (SUMO's `edge.getFromJunction`). A lane whose links lead to a lane not among `ids` has no
+        end junction (nothing is known past its end)."""
+        index: dict[str, int] = {}
+        row_of = {lane: r for r, lane in enumerate(ids)}
+        n = len(ids)
+        junction, end, start = np.full(n, -1, np.int64), np.full(n, -1, np.int64), np.full(n, -1, np.int64)
+        count, flat = np.zeros(n, np.int64), []
+        for r, lane in enumerate(ids):
+            if not lane:
+                continue
+            if lane.startswith(":"):
+                junction[r] = index.setdefault(junction_of(lane), len(index))
+                continue
+            start[r] = index.setdefault(from_junction(lane.rpartition("_")[0]), len(index))
+            links = next_lanes(lane)
+            to = [row_of.get(to, -1) for to, _via in links]
+            through = {junction_of(via) if via else "" for _to, via in links}
+            if links and min(to) > 0 and len(through) == 1 and "" not in through:
+                end[r] = index.setdefault(through.pop(), len(index))
+                count[r] = len(to)
+                flat.append(np.asarray(to, dtype=np.int64))
+        first = np.cumsum(count) - count
+        flat = np.concatenate(flat) if flat else np.zeros(0, np.int64)
+        return LaneEnds(junction, end, start, first, count, flat, len(index))
 
 
 @numba.njit(cache=True)

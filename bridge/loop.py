@@ -36,7 +36,7 @@ from bridge import crossing, safety
 from bridge.actuate import AHEAD_S, ALONG_LAT_M, Actuator, Located
 from bridge.config import RunConfig
 from bridge.convert import centre_to_front, to_net
-from bridge.crossing import Crossings
+from bridge.crossing import Crossings, LaneEnds
 from bridge.errors import InputError, SimulationError
 from bridge.events import EventLog
 from bridge.monitor import ClosedLoopMonitor
@@ -267,6 +267,7 @@ class Loop:
         self.signals = None  # the SignalLayout, once SUMO runs
         self._minor_links: dict[tuple[str, str], bool] = {}  # (lane, next edge) -> minor link, unsignalised lanes
         self._crossings: Crossings | None = None  # the junction topology of the crossing rule (`_drive`)
+        self._lane_ends: LaneEnds | None = None  # what lies past each lane's end (`_free_ahead`; None: not read)
         # the crossing rule's crossings: each one's foe lanes as rows of the actuator's lane columns and its junction
         # (whose lanes in are read once, `_junction_of`); and, over all crossings, their foe lanes one after the
         # other, where each crossing's begin, how many it has, and its `_link_states` code (its vehicle gives way)
@@ -526,6 +527,7 @@ class Loop:
         for lane, row in zip(lanes, rows):
             keys += [(row, edge) for edge in self._crossings.read_lane(lane)]
         self._add_crossings(act, api, keys)
+        self._lane_ends = act.lane_ends()
 
     def _survey(self, act: Actuator, api, frame, rows: np.ndarray, taken: set) -> _Survey:
         """Take the vehicles at frame `rows` [m], locate them and, with the safety layer, read what lies
@@ -598,6 +600,11 @@ class Loop:
         lane, pos = lanes
         length = self.table.length[frame.slot]  # [N] m
         free, mate = safety.free_ahead(lane, pos, length)
+        if self._lane_ends is not None:  # (read with the crossing rule's topology, under libsumo)
+            if int(lane.max(initial=0)) >= len(self._lane_ends.junction):  # a lane met since
+                self._lane_ends = act.lane_ends()
+            free = safety.free_past_end(free, lane, pos, length, frame.speed, act.lane_columns()[3],
+                                        float(length.max(initial=0.0)), self._lane_ends)  # fmt: skip
         m = mate[at]  # [m'] the frame row of each one's next vehicle along the lane (-1: not known)
         known = m >= 0
         mate_gap, mate_speed = np.full(len(at), np.nan), np.zeros(len(at))

@@ -406,6 +406,68 @@ def _free_ahead(lane: np.ndarray, pos: np.ndarray, length: np.ndarray) -> tuple[
     return out, mate
 
 
+def free_past_end(free: np.ndarray, lane: np.ndarray, pos: np.ndarray, length: np.ndarray, speed: np.ndarray,
+                  lane_length: np.ndarray, longest: float, ends) -> np.ndarray:  # fmt: skip
+    """`free_ahead`'s `free` [N] (m) of the vehicles on lanes `lane` [N] (rows of `Actuator.lane_columns()`, 0:
+    on none; `lane_length` [R] m, of the normal lanes) at `pos` [N] (m, front bumper), of lengths `length` [N]
+    (m), driving at `speed` [N] (m/s), carried on past the lane's end where it is inf (no vehicle's back ahead
+    on the lane): a lower bound on the distance to the nearest back along any way on (`ends`, the
+    `bridge.crossing.LaneEnds` of every lane row in `lane`; `longest`: the longest vehicle, m).
+
+    SUMO's leader search past a lane's end (`MSLane::getLeaderOnConsecutive`) finds a vehicle whose back is
+    still on the lane, then the junction's vehicles on the foe lanes of the link it takes, then the
+    rearmost vehicle of each lane on, the lane's last vehicle (its front or its back on it) until it has
+    looked far enough. So where no vehicle's front is on an internal lane of the junction at the lane's end,
+    none has its back there (its front on a lane just after that junction), and each lane after the
+    junction has its rearmost back ahead of this one and is longer than `longest` (so that nothing beyond it
+    reaches back onto it), every vehicle that search can find lies at least the rest of this lane plus the
+    nearest of those further on (the junction's own lanes taken as 0 m). Elsewhere `free` stays.
+    Vehicles slower than MOVE_OFF_BELOW_MPS keep theirs: `move_off` reads a standing one's leader beyond
+    what binds."""
+    return _free_past_end(_f64(free), np.ascontiguousarray(lane, dtype=np.int64), _f64(pos), _f64(length),
+                          _f64(speed), _f64(lane_length), float(longest), MOVE_OFF_BELOW_MPS, ends.junction,
+                          ends.end_junction, ends.from_junction, ends.first, ends.count, ends.flat,
+                          ends.junctions)  # fmt: skip
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _free_past_end(free, lane, pos, length, speed, lane_length, longest, slowest, junction, end_junction,
+                   from_junction, first, count, flat, junctions) -> np.ndarray:  # fmt: skip
+    """`free_past_end`'s loops (see there): which junctions hold a vehicle and each lane's rearmost back, then
+    each vehicle's way on."""
+    n, rows = len(lane), len(junction)
+    taken = np.zeros(junctions, np.bool_)
+    rear = np.full(rows, np.inf)  # [R] m, the rearmost back on each normal lane (-inf: not known)
+    for a in range(n):
+        r = lane[a]
+        if r <= 0:
+            continue
+        if r >= rows:  # (a lane met since `ends` was read: nothing is known)
+            return free.copy()
+        if junction[r] >= 0:
+            taken[junction[r]] = True
+            continue
+        back = pos[a] - length[a]
+        rear[r] = min(rear[r], back) if back == back else -np.inf
+        if from_junction[r] >= 0 and not back >= 0.0:  # its back still on the junction before the lane
+            taken[from_junction[r]] = True
+    out = free.copy()
+    for a in range(n):
+        r = lane[a]
+        if r <= 0 or free[a] != np.inf or not speed[a] >= slowest or junction[r] >= 0 or count[r] == 0:
+            continue
+        j = end_junction[r]
+        if j < 0 or taken[j]:
+            continue
+        clear = np.inf  # m past the lane's end
+        for k in range(first[r], first[r] + count[r]):
+            s = flat[k]
+            clear = min(clear, rear[s], lane_length[s] - longest)
+        if clear > 0.0:
+            out[a] = (lane_length[r] - pos[a]) + clear
+    return out
+
+
 def every_row(rows: np.ndarray, n: int) -> bool:
     """Whether `rows` [k] is every position 0 .. n - 1 in order (with every vehicle learned, most of the
     loop's selections are): told by its length, ends and order, 2.5 us at 500 vehicles against 7.5 for

@@ -419,59 +419,81 @@ def test_free_ahead_equals_a_search_over_every_pair_on_the_same_lane(lanes, vehi
     assert vehicles == 0 or (np.isfinite(got).any() and (mate >= 0).any())
 
 
-def test_a_leader_search_left_out_for_lane_mates_never_misses_a_leader_that_binds_nor_changes_its_gap(tmp_path):
+def test_a_leader_search_left_out_for_lane_mates_or_a_clear_way_on_never_misses_a_leader_that_binds_nor_changes_its_gap(
+    tmp_path,
+):
     """`read_surroundings` does not ask SUMO for the leader of a vehicle whose lane-mates ahead are all
     too far to bind, or that has none and is far from its lane's end, nor of one whose next vehicle along
-    the lane `free_ahead` knows (its `mate`). Over 200 steps of a busy grid driven by the model, with the
+    the lane `free_ahead` knows (its `mate`), nor of one whose way past its lane's end `free_past_end`
+    knows clear for longer than could bind. Over 200 steps of a busy grid driven by the model, with the
     safety layer, the leaders it reads that way bind exactly where those of a search for every vehicle
-    do, at the same gap and speed; every mate is SUMO's leader, at its gap to the bit; most searches
-    are left out."""
+    do, at the same gap and speed; every mate is SUMO's leader, at its gap to the bit; every leader SUMO
+    finds past a lane's end lies at least as far as `free_past_end` says; most searches are left out, and
+    `free_past_end` leaves out more."""
     from bridge.actuate import Actuator
     from bridge.bench import BenchCase, build_scenario
     from bridge.config import RunConfig
     from bridge.loop import Loop
 
     scenario = build_scenario(BenchCase(300, grid=6), cache=tmp_path)  # 300 vehicles inserted at once
-    seen = {"vehicles": 0, "binding": 0, "left_out": 0, "mates": 0}
+    seen = {"vehicles": 0, "binding": 0, "left_out": 0, "mates": 0, "past_end": 0, "past_end_found": 0,
+            "left_out_past_end": 0}  # fmt: skip
+    held = {}
 
     def check(k, obs, frame, learned):
         api, t, slot, ids = obs.api, obs.table, frame.slot, list(frame.ids)
         if not ids:
             return np.zeros(0, dtype=bool)
-        loc = Actuator(api, lateral=False).locate(ids, Loop._traci_errors())
+        act = held.setdefault("act", Actuator(api, lateral=False))
+        loc = act.locate(ids, Loop._traci_errors())
         on = np.flatnonzero(loc.on_lane)
         ids, slot = [ids[i] for i in on.tolist()], slot[on]
         speed = frame.speed[on]
         top = np.minimum(t.max_speed[slot], speed + t.accel[slot] * 0.1)
-        free, mate = safety.free_ahead(loc.lane_row, loc.pos, t.length[frame.slot])
-        free, mate = free[on], mate[on]
+        length = t.length[frame.slot]
+        free_all, mate = safety.free_ahead(loc.lane_row, loc.pos, length)
+        ends = act.lane_ends()
+        past = safety.free_past_end(free_all, loc.lane_row, loc.pos, length, frame.speed, act.lane_columns()[3],
+                                    float(length.max()), ends)[on]  # fmt: skip
+        free, mate = free_all[on], mate[on]
         known = mate >= 0
         mate_gap, mate_speed = np.full(len(on), np.nan), np.zeros(len(on))
         m = mate[known]
         mate_gap[known] = loc.pos[m] - t.length[frame.slot[m]] - loc.pos[on[known]] - t.min_gap[slot[known]]
         mate_speed[known] = frame.speed[m]
         args = (api.vehicle, ids, frame.speed_of, speed, t.decel[slot], loc.to_end[on], top, t.tau[slot])
-        kw = dict(min_gap=t.min_gap[slot], longest=float(t.length[frame.slot].max()))
+        kw = dict(min_gap=t.min_gap[slot], longest=float(length.max()))
         every = safety.read_surroundings(*args, **kw)
         short = safety.read_surroundings(*args, **kw, free_ahead=free, mate_gap=mate_gap, mate_speed=mate_speed)
+        shorter = safety.read_surroundings(*args, **kw, free_ahead=past, mate_gap=mate_gap, mate_speed=mate_speed)
         # the next vehicle along the lane is SUMO's leader, at SUMO's gap to the bit (the search asks every one)
         np.testing.assert_array_equal(every.leader_gap[known], mate_gap[known])
         np.testing.assert_array_equal(every.leader_speed[known], mate_speed[known])
         seen["mates"] += int(known.sum())
+        # past the lane's end SUMO finds no vehicle nearer than `free_past_end` says (less the minGap its gaps leave out)
+        extended = np.flatnonzero(past != free)
+        assert np.isinf(free[extended]).all() and np.isfinite(past[extended]).all()
+        found = extended[np.isfinite(every.leader_gap[extended])]
+        assert (every.leader_gap[found] >= past[found] - t.min_gap[slot[found]] - 1e-9).all()
+        seen["past_end"] += len(extended)
+        seen["past_end_found"] += len(found)
         bind = safety.stopping_gap(top + safety.TOLERANCE_MPS, t.decel[slot], t.tau[slot])
         binding = every.leader_gap <= bind
-        np.testing.assert_array_equal(short.leader_gap <= bind, binding)
-        np.testing.assert_array_equal(short.leader_gap[binding], every.leader_gap[binding])
-        np.testing.assert_array_equal(short.leader_speed[binding], every.leader_speed[binding])
+        for got in (short, shorter):
+            np.testing.assert_array_equal(got.leader_gap <= bind, binding)
+            np.testing.assert_array_equal(got.leader_gap[binding], every.leader_gap[binding])
+            np.testing.assert_array_equal(got.leader_speed[binding], every.leader_speed[binding])
         seen["vehicles"] += len(ids)
         seen["binding"] += int(binding.sum())
         seen["left_out"] += int((np.isinf(short.leader_gap) & np.isfinite(every.leader_gap)).sum())
+        seen["left_out_past_end"] += int((np.isinf(shorter.leader_gap) & np.isfinite(short.leader_gap)).sum())
         return np.zeros(frame.num_vehicles, dtype=bool)
 
     cfg = RunConfig(scenario=str(scenario), steps=200, replan_every=5, out=str(tmp_path / "run"), fcd=False,
                     progress=False, monitor=False, threads=1)  # fmt: skip
     Loop(cfg, tap=check).run()
     assert seen["binding"] > 1000 and seen["left_out"] > 1000 and seen["mates"] > 1000, seen
+    assert seen["past_end"] > 1000 and seen["past_end_found"] > 100 and seen["left_out_past_end"] > 100, seen
 
 
 def _eager(top_mps: float):
