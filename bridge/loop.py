@@ -1060,7 +1060,7 @@ class Loop:
     def _junction_of(self, act: Actuator, api, internal: str) -> int:
         """The junction of the junction lane `internal`, as an index into `_junction_feeders`: its lanes into the
         junction as lane rows, read once per junction (none where SUMO does not say: no arrivals are looked for)."""
-        junction = internal[1:].rpartition("_")[0].rpartition("_")[0]  # (":<junction>_<link>_<lane>")
+        junction = crossing.junction_of(internal)
         got = self._junction_index.get(junction)
         if got is None:
             try:
