@@ -354,30 +354,27 @@ def free_ahead(lane: np.ndarray, pos: np.ndarray, length: np.ndarray) -> tuple[n
 @numba.njit(cache=True, error_model="numpy")
 def _by_lane_and_position(lane: np.ndarray, pos: np.ndarray) -> np.ndarray:
     """The order [N] of the vehicles by lane (ids >= 0), then by position (`np.lexsort((pos, lane))`, ties in
-    index order): a counting sort by lane, then each lane's few vehicles sorted by insertion (a stable
-    merge sort where a lane holds many)."""
+    index order): a stable sort by lane, then each lane's few vehicles sorted by insertion (a stable merge
+    sort where a lane holds many). Its cost grows with the vehicles, not with the lanes: a counting sort over
+    the lane ids took 243 us a step on the bench's 32x32 grid (27,152 lanes), against 49 on its 10x10."""
     n = len(lane)
-    start = np.zeros(lane.max() + 2 if n else 1, np.int64)  # [lanes + 1] where each lane's vehicles begin
-    for a in range(n):
-        start[lane[a] + 1] += 1
-    for k in range(1, len(start)):
-        start[k] += start[k - 1]
-    order, fill = np.empty(n, np.int64), start.copy()
-    for a in range(n):
-        order[fill[lane[a]]] = a
-        fill[lane[a]] += 1
-    for k in range(len(start) - 1):
-        lo, hi = start[k], start[k + 1]
+    order = np.argsort(lane, kind="mergesort")
+    lo = 0
+    while lo < n:
+        hi = lo + 1
+        while hi < n and lane[order[hi]] == lane[order[lo]]:
+            hi += 1
         if hi - lo > 32:
             group = order[lo:hi].copy()
             order[lo:hi] = group[np.argsort(pos[group], kind="mergesort")]
-            continue
-        for m in range(lo + 1, hi):
-            a, q = order[m], m
-            while q > lo and pos[order[q - 1]] > pos[a]:
-                order[q] = order[q - 1]
-                q -= 1
-            order[q] = a
+        else:
+            for m in range(lo + 1, hi):
+                a, q = order[m], m
+                while q > lo and pos[order[q - 1]] > pos[a]:
+                    order[q] = order[q - 1]
+                    q -= 1
+                order[q] = a
+        lo = hi
     return order
 
 
