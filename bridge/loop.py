@@ -747,8 +747,8 @@ class Loop:
                 standing = np.where(exit_zone | self.cfg.move_off, safety.MOVE_OFF_BELOW_MPS, 0.0)  # [n]
                 below = np.where(clears, safety.JUNCTION_CLEAR_MPS, standing)  # [n]
                 ask = np.where(speed_now < below, np.maximum(speed, start), speed)
-            safety.let_go(act.vehicle, ids, env, ask,
-                          lambda r: self._signals_at_end(act, frame, loc, sel[r], within[r]))  # fmt: skip
+            safety.let_go(act.vehicle, ids, env, ask, lambda r: self._signals_at_end(act, frame, loc, sel[r], within[r]),
+                          loc.internal[sel])  # fmt: skip
             speed, cause = self._guard(speed_now, speed, env, slot, max_speed)
             target, backwards = safety.clamp_advance(xy, target, speed, self.dt, yaw, heading)
             ev.add("intervention", "reverse", t_s, _where(ids, backwards), frame.xy[fr[backwards]])
@@ -891,7 +891,7 @@ class Loop:
         if env.held is not None:  # a vehicle our command holds: SUMO's link says whether it may move off
             within = np.full(m, np.inf)
             safety.let_go(act.vehicle, pick(survey.vids, at), env, np.where(valid, speed, 0.0).max(0),
-                          lambda r: self._signals_at_end(act, frame, loc, r, within[r]))  # fmt: skip
+                          lambda r: self._signals_at_end(act, frame, loc, r, within[r]), loc.internal)  # fmt: skip
             survey.env.sumo_speed[at] = env.sumo_speed  # (the write does not ask again)
         tile = np.tile(np.arange(m), k)  # [K * m] each vehicle once per sample
         guarded, cause = self._guard(speed_now[tile], speed.ravel(), env.subset(tile), slot[tile],

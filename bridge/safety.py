@@ -314,7 +314,8 @@ def _reach(speed, top_speed, decel, tau, min_gap, to_lane_end, longest, free_ahe
 
 
 def let_go(v, ids: list[str], env: Surroundings, speed_plan: np.ndarray,
-           signal_at_end: Callable[[np.ndarray], list[str]] | None = None) -> None:  # fmt: skip
+           signal_at_end: Callable[[np.ndarray], list[str]] | None = None,
+           on_junction: np.ndarray | None = None) -> None:  # fmt: skip
     """For the `held` vehicles [n] whose plan moves them off (`speed_plan` [n] m/s beyond the tolerance),
     ask SUMO's link at the end of the lane (`getNextLinks`' isOpen: the signal, right of way and foes,
     for this vehicle): where it is open, SUMO's driver would move off, and the junction limit is lifted
@@ -324,11 +325,23 @@ def let_go(v, ids: list[str], env: Surroundings, speed_plan: np.ndarray,
     at `rows` [k]): where the link at the end of a vehicle's lane is known to show red, it is closed
     without asking (SUMO's link is closed at red for drivers that do not drive after red, SUMO's
     default; measured at 500 vehicles replanning every 5 steps: 75 % of the links asked, at ~22 us a
-    call)."""
+    call).
+
+    `on_junction` [n] bool (None: none is): the vehicles on a junction's internal lane. They are let go
+    without asking: `getNextLinks` lists only links from normal lanes, so its first link is the next
+    junction's, and a car standing inside one junction waited for the light of the next (measured on the
+    bench's 500-vehicle grid, every 5 steps, 300 steps: 10 cars held so on junction lanes for 1,462 steps,
+    one of them 263 steps, 194 m short of the red light that held it). Inside the junction the layer's own
+    rules hold them where they must wait: its foes (`getJunctionFoes`), the crossing rule at an inner
+    waiting point, the leader and the box check."""
     if env.held is None:
         return
     # (one let go already, by the choice among the model's samples, is not asked again)
-    ask = np.flatnonzero(env.held & (speed_plan > TOLERANCE_MPS) & (env.sumo_speed < np.inf))  # [k]
+    ask = env.held & (speed_plan > TOLERANCE_MPS) & (env.sumo_speed < np.inf)  # [n]
+    if on_junction is not None:
+        env.sumo_speed[ask & on_junction] = np.inf
+        ask &= ~on_junction
+    ask = np.flatnonzero(ask)  # [k]
     if len(ask) and signal_at_end is not None:
         ask = ask[[not is_red(c) for c in signal_at_end(ask)]]
     if len(ask):

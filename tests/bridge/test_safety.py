@@ -419,6 +419,42 @@ def test_free_ahead_equals_a_search_over_every_pair_on_the_same_lane(lanes, vehi
     assert vehicles == 0 or (np.isfinite(got).any() and (mate >= 0).any())
 
 
+def _ends_of_one_junction():
+    """Lane rows: 1 a 50 m lane into junction J (its internal lanes: rows 3 and 4), 2 a 100 m lane out of it
+    (from row 1 through row 3), 5 a 100 m lane out of it too, the way of row 4 (from a lane not shown)."""
+    from bridge.crossing import LaneEnds
+
+    ids = ["", "a_0", "b_0", ":J_0_0", ":J_1_0", "c_0"]
+    links = {"a_0": (("b_0", ":J_0_0"),), "b_0": (), "c_0": ()}
+    ends = LaneEnds.of(ids, links.__getitem__, lambda edge: "J" if edge in ("b", "c") else "I")
+    return ends, np.array([0.0, 50.0, 100.0, 0.0, 0.0, 100.0])
+
+
+def test_free_past_end_carries_a_free_way_over_an_empty_junction_onto_the_lane_after_it():
+    """A car 10 m before its lane's end, with no vehicle on the junction and the next one's back 40 m into
+    the lane after it, is free 10 + 40 m on; 12 m long vehicles, the longest, could reach back no further."""
+    ends, lane_length = _ends_of_one_junction()
+    j = ends.end_junction[1]  # J's number
+    assert ends.junction.tolist() == [-1, -1, -1, j, j, -1] and ends.end_junction[[2, 5]].tolist() == [-1, -1]
+    assert ends.from_junction[[2, 5]].tolist() == [j, j] and ends.from_junction[1] not in (-1, j)
+
+    def free(lane, pos, length, speed, mate_free=np.inf):
+        f = np.full(len(lane), np.inf)
+        f[0] = mate_free
+        return safety.free_past_end(f, np.array(lane), np.array(pos), np.array(length), np.array(speed), lane_length,
+                                    12.0, ends)[0]  # fmt: skip
+
+    assert free([1, 2], [40.0, 45.0], [5.0, 5.0], [8.0, 8.0]) == 10.0 + 40.0  # the back of the car ahead
+    assert free([1, 2], [40.0, 99.0], [5.0, 5.0], [8.0, 8.0]) == 10.0 + (100.0 - 12.0)  # far on: the lane, less 12 m
+    assert free([1], [40.0], [5.0], [8.0]) == 10.0 + 88.0  # nothing on
+    # where a vehicle is on the junction, has its back on it, or the car is slow or has a lane-mate: as it was
+    assert free([1, 4], [40.0, 1.0], [5.0, 5.0], [8.0, 8.0]) == np.inf  # on a junction lane, even another way's
+    assert free([1, 5], [40.0, 3.0], [5.0, 5.0], [8.0, 8.0]) == np.inf  # its back still on the junction
+    assert free([1, 2], [40.0, 3.0], [5.0, 5.0], [8.0, 8.0]) == np.inf  # (the same, on the car's own way)
+    assert free([1], [40.0], [5.0], [0.2]) == np.inf  # standing: `move_off` reads its leader beyond what binds
+    assert free([1, 1], [40.0, 45.0], [5.0, 5.0], [8.0, 8.0], mate_free=0.0) == 0.0  # a lane-mate ahead
+
+
 def test_a_leader_search_left_out_for_lane_mates_or_a_clear_way_on_never_misses_a_leader_that_binds_nor_changes_its_gap(
     tmp_path,
 ):
@@ -609,6 +645,53 @@ def test_sumos_junction_speed_is_capped_by_the_last_command_so_a_held_car_asks_i
             if seen["green"] >= 50:
                 break
     assert vid is not None and seen["red"] > 10 and seen["green"] >= 50, (vid, seen)
+
+
+def test_a_car_held_on_a_junction_lane_is_let_go_whatever_the_light_of_the_next_junction(grid_cfg, tmp_path):
+    """`getNextLinks` lists only the links from normal lanes: for a car on a junction's internal lane its
+    first link is the next junction's. So a car the layer held standing inside a junction was let go only
+    when that junction's light, a whole edge ahead, showed green. Told which vehicles are on a junction
+    lane, `let_go` lets them go without asking: here a car held on one of the grid's junction lanes while
+    the next junction's link on its route is red (SUMO's answer to the old question: closed)."""
+    from bridge.crossing import junction_of
+    from bridge.loop import Loop
+
+    vid, held, checked = None, 0, 0
+    for api, obs, act, frame in _frames(grid_cfg, tmp_path, 900):
+        if vid is None:
+            for v in frame.ids:
+                lane = api.vehicle.getLaneID(v)
+                if lane.startswith(":") and not act.crossings.after_wait(lane) and api.vehicle.getLanePosition(v) < 2.0:
+                    links = api.vehicle.getNextLinks(v)
+                    if links and links[0][5] in safety.RED:
+                        vid = v
+                        act.take(vid)
+                        break
+            continue
+        if vid not in frame.ids:
+            break
+        act.advance_all([vid], np.zeros(1), Loop._traci_errors())  # held where it stands
+        held += 1
+        loc = act.locate([vid], Loop._traci_errors())
+        links = api.vehicle.getNextLinks(vid)
+        if not loc.internal[0] or not links or links[0][5] not in safety.RED:
+            break  # (off the junction, or the next light turned)
+        j = frame.ids.index(vid)
+        t, slot = obs.table, frame.slot[[j]]
+        args = (api.vehicle, [vid], frame.speed_of, frame.speed[[j]], t.decel[slot], loc.to_end, t.max_speed[slot], t.tau[slot])
+        kw = dict(min_gap=t.min_gap[slot], longest=float(t.length[frame.slot].max()))
+        env = safety.read_surroundings(*args, **kw, commanded=act.commanded([vid]), dawdle=np.zeros(1))
+        if held < 3:
+            continue  # (SUMO's answer read at a step is its driver's of the step before)
+        assert env.held[0] and env.sumo_speed[0] == 0.0
+        # the first link SUMO lists lies past the next junction, not at the end of the car's junction lane
+        assert junction_of(links[0][4]) != junction_of(loc.lanes[0].edge + "_0"), links[0]
+        safety.let_go(api.vehicle, [vid], env, np.array([0.26]))  # asked: the next junction's red answers
+        assert env.sumo_speed[0] < safety.MOVING_MPS
+        safety.let_go(api.vehicle, [vid], env, np.array([0.26]), on_junction=np.array([True]))
+        assert env.sumo_speed[0] == np.inf
+        checked += 1
+    assert vid is not None and checked >= 3, (vid, checked)
 
 
 def test_learned_cars_that_stop_near_a_junction_drive_on_once_it_lets_them(grid_cfg, tmp_path):
