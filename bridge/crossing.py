@@ -159,8 +159,8 @@ class LaneEnds:
     def of(ids: list[str], next_lanes: Callable[[str], tuple[tuple[str, str], ...]],
            from_junction: Callable[[str], str]) -> LaneEnds:  # fmt: skip
         """The lane ends of the lanes `ids` [R] (by row; "": row 0, no lane), from `next_lanes(lane)`
-        (`Crossings.next_lanes`) of each normal lane and `from_junction(edge)`, the junction each normal lane's
-        edge leaves (SUMO's `edge.getFromJunction`). A lane whose links lead to a lane not among `ids` has no
+        (`Crossings.next_lanes`) of each normal lane and `from_junction(edge)`, the junction each normal
+        lane's edge leaves (SUMO's `edge.getFromJunction`). A lane whose links lead to a lane not among `ids` has no
         end junction (nothing is known past its end)."""
         index: dict[str, int] = {}
         row_of = {lane: r for r, lane in enumerate(ids)}

@@ -267,7 +267,7 @@ class Loop:
         self.signals = None  # the SignalLayout, once SUMO runs
         self._minor_links: dict[tuple[str, str], bool] = {}  # (lane, next edge) -> minor link, unsignalised lanes
         self._crossings: Crossings | None = None  # the junction topology of the crossing rule (`_drive`)
-        self._lane_ends: LaneEnds | None = None  # what lies past each lane's end (`_free_ahead`; None: not read)
+        self._lane_ends: LaneEnds | None = None  # what lies past each lane's end (`_free_ahead`; None: unread)
         # the crossing rule's crossings: each one's foe lanes as rows of the actuator's lane columns and its junction
         # (whose lanes in are read once, `_junction_of`); and, over all crossings, their foe lanes one after the
         # other, where each crossing's begin, how many it has, and its `_link_states` code (its vehicle gives way)
@@ -747,8 +747,8 @@ class Loop:
                 standing = np.where(exit_zone | self.cfg.move_off, safety.MOVE_OFF_BELOW_MPS, 0.0)  # [n]
                 below = np.where(clears, safety.JUNCTION_CLEAR_MPS, standing)  # [n]
                 ask = np.where(speed_now < below, np.maximum(speed, start), speed)
-            safety.let_go(act.vehicle, ids, env, ask, lambda r: self._signals_at_end(act, frame, loc, sel[r], within[r]),
-                          loc.internal[sel])  # fmt: skip
+            safety.let_go(act.vehicle, ids, env, ask,
+                          lambda r: self._signals_at_end(act, frame, loc, sel[r], within[r]), loc.internal[sel])  # fmt: skip
             speed, cause = self._guard(speed_now, speed, env, slot, max_speed)
             target, backwards = safety.clamp_advance(xy, target, speed, self.dt, yaw, heading)
             ev.add("intervention", "reverse", t_s, _where(ids, backwards), frame.xy[fr[backwards]])
@@ -891,7 +891,8 @@ class Loop:
         if env.held is not None:  # a vehicle our command holds: SUMO's link says whether it may move off
             within = np.full(m, np.inf)
             safety.let_go(act.vehicle, pick(survey.vids, at), env, np.where(valid, speed, 0.0).max(0),
-                          lambda r: self._signals_at_end(act, frame, loc, r, within[r]), loc.internal)  # fmt: skip
+                          lambda r: self._signals_at_end(act, frame, loc, r, within[r]),
+                          loc.internal)  # fmt: skip
             survey.env.sumo_speed[at] = env.sumo_speed  # (the write does not ask again)
         tile = np.tile(np.arange(m), k)  # [K * m] each vehicle once per sample
         guarded, cause = self._guard(speed_now[tile], speed.ravel(), env.subset(tile), slot[tile],

@@ -224,17 +224,20 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
     foes = list(map(v.getJunctionFoes, pick(ids, asking), itertools.repeat(JUNCTION_LOOKAHEAD_M)))
     per = np.fromiter(map(len, foes), np.int64, len(foes))  # [k'] foes of each
     if per.any():  # one row per (vehicle, foe) pair
-        foe_id, ego_dist, foe_dist, _ego_exit, foe_exit, _el, _fl, ego_yields, _foe_yields = zip(*itertools.chain(*foes))
+        pairs = list(itertools.chain(*foes))
+        foe_id, ego_dist, foe_dist, _ego_exit, foe_exit, _el, _fl, ego_yields, _foe_yields = zip(*pairs)
         ego_dist, foe_dist, foe_exit = (np.asarray(c, dtype=np.float64) for c in (ego_dist, foe_dist, foe_exit))
         foe_speed = np.asarray(speed_of(foe_id), dtype=np.float64)
         with np.errstate(divide="ignore", invalid="ignore"):  # (a standing foe's time to arrive is not used)
             # a foe that stands (at its own red light, say) is not arriving: yielding to it deadlocks
-            arriving = np.asarray(ego_yields, dtype=bool) & (foe_speed > FOE_MOVING_MPS) & (foe_dist / foe_speed < YIELD_HORIZON_S)
+            soon = foe_dist / foe_speed < YIELD_HORIZON_S
+            arriving = np.asarray(ego_yields, dtype=bool) & (foe_speed > FOE_MOVING_MPS) & soon
         occupying = (foe_dist <= 0.0) & (0.0 < foe_exit)  # in the conflict area already, priority or not
         hit = (ego_dist > 0.0) & (arriving | occupying)
         np.minimum.at(yld, np.repeat(asking, per)[hit], ego_dist[hit] - STOP_MARGIN_M)
     # the next signal: the one at the lane's end where the frame knows it, else SUMO's `getNextTLS`
     at = [j for j, s in enumerate(known) if s != NO_SIGNAL_WITHIN]  # positions in rows
+    # (None: SUMO knows no light ahead)
     tls = [(None, None, to_lane_end[rows[j]], known[j]) if known[j] else (v.getNextTLS(ids[rows[j]]) or [None])[0]
            for j in at]  # fmt: skip
     at = [j for j, t in zip(at, tls) if t is not None]
@@ -418,8 +421,8 @@ def _free_ahead(lane: np.ndarray, pos: np.ndarray, length: np.ndarray) -> tuple[
 
 def free_past_end(free: np.ndarray, lane: np.ndarray, pos: np.ndarray, length: np.ndarray, speed: np.ndarray,
                   lane_length: np.ndarray, longest: float, ends) -> np.ndarray:  # fmt: skip
-    """`free_ahead`'s `free` [N] (m) of the vehicles on lanes `lane` [N] (rows of `Actuator.lane_columns()`, 0:
-    on none; `lane_length` [R] m, of the normal lanes) at `pos` [N] (m, front bumper), of lengths `length` [N]
+    """`free_ahead`'s `free` [N] (m) of the vehicles on lanes `lane` [N] (rows of `Actuator.lane_columns()`,
+    0: on none; `lane_length` [R] m, of the normal lanes) at `pos` [N] (m, front bumper), of lengths `length` [N]
     (m), driving at `speed` [N] (m/s), carried on past the lane's end where it is inf (no vehicle's back ahead
     on the lane): a lower bound on the distance to the nearest back along any way on (`ends`, the
     `bridge.crossing.LaneEnds` of every lane row in `lane`; `longest`: the longest vehicle, m).

@@ -441,17 +441,17 @@ def test_free_past_end_carries_a_free_way_over_an_empty_junction_onto_the_lane_a
     def free(lane, pos, length, speed, mate_free=np.inf):
         f = np.full(len(lane), np.inf)
         f[0] = mate_free
-        return safety.free_past_end(f, np.array(lane), np.array(pos), np.array(length), np.array(speed), lane_length,
-                                    12.0, ends)[0]  # fmt: skip
+        return safety.free_past_end(f, np.array(lane), np.array(pos), np.array(length), np.array(speed),
+                                    lane_length, 12.0, ends)[0]  # fmt: skip
 
     assert free([1, 2], [40.0, 45.0], [5.0, 5.0], [8.0, 8.0]) == 10.0 + 40.0  # the back of the car ahead
-    assert free([1, 2], [40.0, 99.0], [5.0, 5.0], [8.0, 8.0]) == 10.0 + (100.0 - 12.0)  # far on: the lane, less 12 m
+    assert free([1, 2], [40.0, 99.0], [5.0, 5.0], [8.0, 8.0]) == 10.0 + (100.0 - 12.0)  # far on: less 12 m
     assert free([1], [40.0], [5.0], [8.0]) == 10.0 + 88.0  # nothing on
     # where a vehicle is on the junction, has its back on it, or the car is slow or has a lane-mate: as it was
-    assert free([1, 4], [40.0, 1.0], [5.0, 5.0], [8.0, 8.0]) == np.inf  # on a junction lane, even another way's
+    assert free([1, 4], [40.0, 1.0], [5.0, 5.0], [8.0, 8.0]) == np.inf  # on a junction lane (another way's)
     assert free([1, 5], [40.0, 3.0], [5.0, 5.0], [8.0, 8.0]) == np.inf  # its back still on the junction
     assert free([1, 2], [40.0, 3.0], [5.0, 5.0], [8.0, 8.0]) == np.inf  # (the same, on the car's own way)
-    assert free([1], [40.0], [5.0], [0.2]) == np.inf  # standing: `move_off` reads its leader beyond what binds
+    assert free([1], [40.0], [5.0], [0.2]) == np.inf  # standing: `move_off` reads its leader further on
     assert free([1, 1], [40.0, 45.0], [5.0, 5.0], [8.0, 8.0], mate_free=0.0) == 0.0  # a lane-mate ahead
 
 
@@ -489,8 +489,8 @@ def test_a_leader_search_left_out_for_lane_mates_or_a_clear_way_on_never_misses_
         length = t.length[frame.slot]
         free_all, mate = safety.free_ahead(loc.lane_row, loc.pos, length)
         ends = act.lane_ends()
-        past = safety.free_past_end(free_all, loc.lane_row, loc.pos, length, frame.speed, act.lane_columns()[3],
-                                    float(length.max()), ends)[on]  # fmt: skip
+        past = safety.free_past_end(free_all, loc.lane_row, loc.pos, length, frame.speed,
+                                    act.lane_columns()[3], float(length.max()), ends)[on]  # fmt: skip
         free, mate = free_all[on], mate[on]
         known = mate >= 0
         mate_gap, mate_speed = np.full(len(on), np.nan), np.zeros(len(on))
@@ -501,12 +501,14 @@ def test_a_leader_search_left_out_for_lane_mates_or_a_clear_way_on_never_misses_
         kw = dict(min_gap=t.min_gap[slot], longest=float(length.max()))
         every = safety.read_surroundings(*args, **kw)
         short = safety.read_surroundings(*args, **kw, free_ahead=free, mate_gap=mate_gap, mate_speed=mate_speed)
-        shorter = safety.read_surroundings(*args, **kw, free_ahead=past, mate_gap=mate_gap, mate_speed=mate_speed)
+        shorter = safety.read_surroundings(*args, **kw, free_ahead=past, mate_gap=mate_gap,
+                                           mate_speed=mate_speed)  # fmt: skip
         # the next vehicle along the lane is SUMO's leader, at SUMO's gap to the bit (the search asks every one)
         np.testing.assert_array_equal(every.leader_gap[known], mate_gap[known])
         np.testing.assert_array_equal(every.leader_speed[known], mate_speed[known])
         seen["mates"] += int(known.sum())
-        # past the lane's end SUMO finds no vehicle nearer than `free_past_end` says (less the minGap its gaps leave out)
+        # past the lane's end SUMO finds no vehicle nearer than `free_past_end` says (less the minGap its
+        # gaps leave out)
         extended = np.flatnonzero(past != free)
         assert np.isinf(free[extended]).all() and np.isfinite(past[extended]).all()
         found = extended[np.isfinite(every.leader_gap[extended])]
@@ -661,7 +663,8 @@ def test_a_car_held_on_a_junction_lane_is_let_go_whatever_the_light_of_the_next_
         if vid is None:
             for v in frame.ids:
                 lane = api.vehicle.getLaneID(v)
-                if lane.startswith(":") and not act.crossings.after_wait(lane) and api.vehicle.getLanePosition(v) < 2.0:
+                entering = api.vehicle.getLanePosition(v) < 2.0
+                if lane.startswith(":") and not act.crossings.after_wait(lane) and entering:
                     links = api.vehicle.getNextLinks(v)
                     if links and links[0][5] in safety.RED:
                         vid = v
@@ -678,7 +681,8 @@ def test_a_car_held_on_a_junction_lane_is_let_go_whatever_the_light_of_the_next_
             break  # (off the junction, or the next light turned)
         j = frame.ids.index(vid)
         t, slot = obs.table, frame.slot[[j]]
-        args = (api.vehicle, [vid], frame.speed_of, frame.speed[[j]], t.decel[slot], loc.to_end, t.max_speed[slot], t.tau[slot])
+        args = (api.vehicle, [vid], frame.speed_of, frame.speed[[j]], t.decel[slot], loc.to_end, t.max_speed[slot],
+                t.tau[slot])  # fmt: skip
         kw = dict(min_gap=t.min_gap[slot], longest=float(t.length[frame.slot].max()))
         env = safety.read_surroundings(*args, **kw, commanded=act.commanded([vid]), dawdle=np.zeros(1))
         if held < 3:
