@@ -19,6 +19,10 @@ sides). The cases take turns too: each round runs every case once, so the ratios
 `host_probe_ms` ({"cpu", "memory"}) times fixed work that does not depend on the code under test
 (`host_probe_ms()`): on a quiet host it stays put, so a case beside higher figures ran on a slowed
 host (a case's figure is the median of the probes before each of its rounds).
+
+`overhead_vs_native_by_round` pairs each learned round's overhead with the two native runs beside it (its
+own median over its own steps against theirs): where the host's speed drifts between rounds, their spread
+shows how far the pooled `overhead_vs_native` can be trusted.
 """
 
 from __future__ import annotations
@@ -130,6 +134,15 @@ def _summary(ring: np.ndarray, learned_vehicle_steps: int) -> dict:
     names = (*PHASES, "total")
     return {"median": dict(zip(names, np.round(med, 3).tolist())), "iqr": dict(zip(names, np.round(iqr, 3).tolist())),
             "learned_vehicle_steps": learned_vehicle_steps}  # fmt: skip
+
+
+def _overhead(ring: np.ndarray) -> float:
+    """The bridge's overhead (ms a step) of the phase times `ring` [steps, phases + 1]: the medians of `read`,
+    `tensorize` and `write`, summed, as the case's `bridge_overhead_ms` is."""
+    from bridge.loop import PHASES
+
+    med = np.median(ring, axis=0)
+    return float(sum(med[PHASES.index(p)] for p in ("read", "tensorize", "write")))
 
 
 def _model_and_policy(checkpoint: str | None):
@@ -297,12 +310,15 @@ def run_bench(quick: bool = False, checkpoint: str | None = None, threads: int |
         total = lm["median"]["total"]
         overhead = lm["median"]["read"] + lm["median"]["tensorize"] + lm["median"]["write"]
         probe = {k: round(float(np.median([p[k] for p in probes[c]])), 3) for k in ("cpu", "memory")}
+        by_round = [round(_overhead(ring) / float(np.median(np.concatenate(natives[c][r : r + 2]))), 3)
+                    for r, ring in enumerate(rings[c])]  # fmt: skip
         result["cases"].append({
             "vehicles": counts[c], "inserted": case.vehicles, "grid": case.grid, "lanes": lanes_of[c],
             "replan_every": case.replan_every, "safety": case.safety, "native_ms": round(nat, 3), "native_iqr_ms": round(nat_iqr, 3),
             "native_before_ms": round(float(np.median(before)), 3), "native_after_ms": round(float(np.median(after)), 3),
             "learned_ms": lm["median"], "spread_ms": lm["iqr"],
             "bridge_overhead_ms": round(overhead, 3), "overhead_vs_native": round(overhead / nat, 3) if nat else None,
+            "overhead_vs_native_by_round": by_round,
             "realtime_factor": round(100.0 / total, 3) if total else None, "rss_mb": round(rss[c], 1),
             "host_probe_ms": probe,
         })  # fmt: skip

@@ -22,6 +22,9 @@ def test_the_bench_reports_every_phase_under_its_stable_keys_and_plots_them(tmp_
     lo, hi = sorted([case["native_before_ms"], case["native_after_ms"]])
     assert lo > 0 and lo - 1e-3 <= case["native_ms"] <= hi + 1e-3
     assert case["learned_ms"]["total"] >= case["learned_ms"]["infer"]
+    # each round's overhead against the native runs beside it: one round, the pooled ratio itself
+    (by_round,) = case["overhead_vs_native_by_round"]
+    assert by_round > 0 and abs(by_round - case["overhead_vs_native"]) < 0.01
     assert [g["agents"] for g in result["generate"]] == [100, 500]
     assert all(g["sampling_steps"] == result["model"]["sampling_steps"] and g["ms"] > 0 for g in result["generate"])
     assert {"agents", "world_ms", "agent_ms", "speedup"} <= result["world_vs_agent_centric"].keys()
@@ -60,5 +63,10 @@ def test_cases_taking_turns_each_report_their_own_scenario(tmp_path, monkeypatch
     assert (a["grid"], a["replan_every"], b["grid"], b["replan_every"]) == (4, 1, 7, 5)
     assert 0 < a["vehicles"] <= 30 < b["vehicles"] <= 90 and a["lanes"] < b["lanes"]
     assert a["native_ms"] < b["native_ms"]
+    # one ratio a round, each against the native runs beside it, around the pooled one
+    for case in (a, b):
+        rounds = case["overhead_vs_native_by_round"]
+        assert len(rounds) == 2 and min(rounds) > 0
+        assert min(rounds) / 1.5 <= case["overhead_vs_native"] <= max(rounds) * 1.5
     # replanning every step, the model runs at every step; every 5 steps, at most steps it does not
     assert a["learned_ms"]["infer"] > 0 and b["learned_ms"]["infer"] == 0.0
