@@ -236,7 +236,7 @@ class Actuator:
         `Located.left_row` has it for a vehicle located all along (measured: a learned truck handed to SUMO's
         driver on a junction's exit and taken again there lost it, and with it the layer's start of a
         vehicle standing where others may still be inside the junction behind it)."""
-        v, lane_api = self.api.vehicle, self.api.lane
+        v = self.api.vehicle
         lane = v.getLaneID(vid)
         row = int(self.lane_rows([lane])[0])
         if not row or lane.startswith(":") or v.getLanePosition(vid) >= v.getLength(vid):
@@ -249,7 +249,7 @@ class Actuator:
         # still on the junction) into another lane of its edge: the nearest by lane index
         vias = [(abs(int(succ.rsplit("_", 1)[1]) - int(lane.rsplit("_", 1)[1])), via)
                 for i in range(self.api.edge.getLaneNumber(prev))
-                for succ, _prio, _open, _foe, via, *_ in lane_api.getLinks(f"{prev}_{i}")
+                for succ, via in self.crossings.next_lanes(f"{prev}_{i}")
                 if via and succ.rsplit("_", 1)[0] == edge]  # fmt: skip
         if not vias:
             return row, 0

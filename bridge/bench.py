@@ -303,12 +303,13 @@ def run_bench(quick: bool = False, checkpoint: str | None = None, threads: int |
                 rss.append(_rss_mb())
             natives[c].append(native_times(cfg, warmup, steps)[0])
     for c, case in enumerate(cases):
-        lm = _summary(np.concatenate(rings[c]), vehicle_steps[c])
+        pooled = np.concatenate(rings[c])
+        lm = _summary(pooled, vehicle_steps[c])
         before, after = natives[c][0], natives[c][-1]
         q = np.percentile(np.concatenate(natives[c]), [25, 50, 75])
         nat, nat_iqr = float(q[1]), float(q[2] - q[0])
         total = lm["median"]["total"]
-        overhead = lm["median"]["read"] + lm["median"]["tensorize"] + lm["median"]["write"]
+        overhead = _overhead(pooled)
         probe = {k: round(float(np.median([p[k] for p in probes[c]])), 3) for k in ("cpu", "memory")}
         by_round = [round(_overhead(ring) / float(np.median(np.concatenate(natives[c][r : r + 2]))), 3)
                     for r, ring in enumerate(rings[c])]  # fmt: skip

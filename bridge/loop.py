@@ -559,7 +559,7 @@ class Loop:
                     loc.to_end[on], top, table.tau[slot],
                     lambda r, within: self._signals_at_end(act, frame, loc, on[r], within),
                     min_gap=table.min_gap[slot], longest=longest,
-                    **self._free_ahead(act, frame, fr, lanes),
+                    **self._free_ahead(act, frame, fr, lanes, longest),
                     commanded=act.commanded_at(loc.row[on]), dawdle=table.sigma[slot] * table.accel[slot] * self.dt,
                     minor_at_end=lambda r: self._minor_at_end(act, api, loc, on[r]),
                     crossing_wait=lambda r: self._crossing_wait(act, api, loc, on[r], frame, rows, lanes), dt=self.dt,
@@ -590,11 +590,13 @@ class Loop:
                 return None
         return lane, pos
 
-    def _free_ahead(self, act: Actuator, frame, at: np.ndarray, lanes: tuple[np.ndarray, np.ndarray] | None) -> dict:
+    def _free_ahead(self, act: Actuator, frame, at: np.ndarray, lanes: tuple[np.ndarray, np.ndarray] | None,
+                    longest: float) -> dict:  # fmt: skip
         """`read_surroundings`' `free_ahead`, `mate_gap` and `mate_speed` [m'] of the vehicles at frame rows `at`
         [m'] (`safety.free_ahead`), from every vehicle's lane and position `lanes` (`_lanes_of_all`). Empty
         (every vehicle asks SUMO) where those are not known, or where vehicles can stand beside each other
-        on a lane (sublanes), whose leaders are not simply the next ones along it."""
+        on a lane (sublanes), whose leaders are not simply the next ones along it. Past a lane's end, where the
+        network's lane ends are known (`safety.free_past_end`; `longest`: the longest vehicle, m)."""
         if act.lateral or lanes is None:
             return {}
         lane, pos = lanes
@@ -603,8 +605,8 @@ class Loop:
         if self._lane_ends is not None:  # (read with the crossing rule's topology, under libsumo)
             if int(lane.max(initial=0)) >= len(self._lane_ends.junction):  # a lane met since
                 self._lane_ends = act.lane_ends()
-            free = safety.free_past_end(free, lane, pos, length, frame.speed, act.lane_columns()[3],
-                                        float(length.max(initial=0.0)), self._lane_ends)  # fmt: skip
+            free = safety.free_past_end(free, lane, pos, length, frame.speed, act.lane_columns()[3], longest,
+                                        self._lane_ends)  # fmt: skip
         m = mate[at]  # [m'] the frame row of each one's next vehicle along the lane (-1: not known)
         known = m >= 0
         mate_gap, mate_speed = np.full(len(at), np.nan), np.zeros(len(at))
@@ -748,7 +750,8 @@ class Loop:
                 below = np.where(clears, safety.JUNCTION_CLEAR_MPS, standing)  # [n]
                 ask = np.where(speed_now < below, np.maximum(speed, start), speed)
             safety.let_go(act.vehicle, ids, env, ask,
-                          lambda r: self._signals_at_end(act, frame, loc, sel[r], within[r]), loc.internal[sel])  # fmt: skip
+                          lambda r: self._signals_at_end(act, frame, loc, sel[r], within[r]),
+                          loc.internal[sel])  # fmt: skip
             speed, cause = self._guard(speed_now, speed, env, slot, max_speed)
             target, backwards = safety.clamp_advance(xy, target, speed, self.dt, yaw, heading)
             ev.add("intervention", "reverse", t_s, _where(ids, backwards), frame.xy[fr[backwards]])

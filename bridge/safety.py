@@ -236,14 +236,14 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
         hit = (ego_dist > 0.0) & (arriving | occupying)
         np.minimum.at(yld, np.repeat(asking, per)[hit], ego_dist[hit] - STOP_MARGIN_M)
     # the next signal: the one at the lane's end where the frame knows it, else SUMO's `getNextTLS`
-    at = [j for j, s in enumerate(known) if s != NO_SIGNAL_WITHIN]  # positions in rows
-    # (None: SUMO knows no light ahead)
-    tls = [(None, None, to_lane_end[rows[j]], known[j]) if known[j] else (v.getNextTLS(ids[rows[j]]) or [None])[0]
-           for j in at]  # fmt: skip
-    at = [j for j, t in zip(at, tls) if t is not None]
-    if at:
+    # (position in rows, signal) of each that may have one
+    tls = [(j, (None, None, to_lane_end[rows[j]], s) if s else (v.getNextTLS(ids[rows[j]]) or [None])[0])
+           for j, s in enumerate(known) if s != NO_SIGNAL_WITHIN]  # fmt: skip
+    tls = [(j, t) for j, t in tls if t is not None]  # (None: SUMO knows no light ahead)
+    if tls:
+        at = [j for j, _t in tls]
         r = rows[at]
-        _tls, _link, dist, state = zip(*(t for t in tls if t is not None))
+        _tls, _link, dist, state = zip(*(t for _j, t in tls))
         dist = np.asarray(dist, dtype=np.float64)
         red = np.fromiter((s in RED for s in state), bool, len(at))
         yellow = np.fromiter((s in "yY" for s in state), bool, len(at))
@@ -467,9 +467,9 @@ def _free_past_end(free, lane, pos, length, speed, lane_length, longest, slowest
     out = free.copy()
     for a in range(n):
         r = lane[a]
-        if r <= 0 or free[a] != np.inf or not speed[a] >= slowest or junction[r] >= 0 or count[r] == 0:
+        if r <= 0 or free[a] != np.inf or not speed[a] >= slowest:
             continue
-        j = end_junction[r]
+        j = end_junction[r]  # (-1 on a junction's own lanes, and where no link or an unknown lane leads on)
         if j < 0 or taken[j]:
             continue
         clear = np.inf  # m past the lane's end
