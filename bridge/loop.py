@@ -401,14 +401,16 @@ class Loop:
             # One merging as SUMO's driver (`_write`, MERGE_S) is SUMO's until then too, never taken meanwhile
             if given_back:
                 given_back = {v: until for v, until in given_back.items() if until > k and v in current}
-                back = np.fromiter((v in given_back and v in taken for v in ids), dtype=bool, count=len(ids))
+                sumo_now = table.among(frame.slot, given_back)  # [A]
+                back = table.among(frame.slot, [v for v in given_back if v in taken])  # [A]
                 self._hand_back_rows(act, taken, frame, np.flatnonzero(back), "teleported")
             # moves SUMO placed far from their target (silent snapping) are hand-backs
             if last_ids:
                 rows = table.rows_now(frame.slot, last_slots, last_admitted)
+                here = rows >= 0  # (a row >= 0 holds the same vehicle as at the last step)
                 if given_back:  # not judged: SUMO's for now
-                    rows[[j for j, v in enumerate(last_ids) if v in given_back]] = -1
-                here = rows >= 0
+                    rows[here] = np.where(sumo_now[rows[here]], -1, rows[here])
+                    here = rows >= 0
                 snapped = safety.row_norms(frame.xy[rows[here]] - last_xy[here]) > cfg.snap_tolerance_m
                 if snapped.any():
                     self._hand_back_rows(act, taken, frame, rows[here][snapped], "snapped")
@@ -424,8 +426,10 @@ class Loop:
 
             # ---- plan ----
             learned_now = chosen[frame.slot]  # [A]
-            if finished or given_back:
-                learned_now &= np.fromiter((v not in finished and v not in given_back for v in ids), bool, len(ids))
+            if finished:
+                learned_now &= ~table.among(frame.slot, finished)
+            if given_back:
+                learned_now &= ~sumo_now
             if self.tap is not None:
                 sumo_drives = self.tap(k, obs, frame, learned_now)  # [A] bool
                 handed = [j for j in np.flatnonzero(sumo_drives).tolist() if ids[j] in taken]  # logged once

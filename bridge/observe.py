@@ -271,6 +271,15 @@ class VehicleTable:
         self.head = (self.head + 1) % self.t_history
         _push(self.hist, self.hist_valid, self.head, self.t_history, slot, to_scene(xy, self.origin), yaw, speed)
 
+    def among(self, frame_slot: np.ndarray, vids) -> np.ndarray:
+        """[A] bool: which of the frame's vehicles (in rows `frame_slot` [A] of this table) are among `vids`
+        (ids; those not in the table are ignored). Looked up by row, one step per id in `vids`: no pass
+        over the frame's ids (a few vehicles among hundreds)."""
+        slot_of = self.slot_of
+        mark = np.zeros(self.capacity, dtype=bool)
+        mark[[slot_of[v] for v in vids if v in slot_of]] = True
+        return mark[frame_slot]
+
     def rows_now(self, frame_slot: np.ndarray, slots: np.ndarray, admitted: np.ndarray) -> np.ndarray:
         """Each vehicle's row [n] in the current frame (whose vehicles sit in rows `frame_slot` [A] of this
         table), for the vehicles that sat in rows `slots` [n] with admission numbers `admitted` [n] (-1:
