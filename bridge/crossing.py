@@ -143,7 +143,8 @@ class LaneEnds:
             (-1: none, or a link that leads through none).
         from_junction: [R] i64, the junction whose internal lanes lead onto a normal lane (-1: none).
         first, count: [R] i64, where each lane's next lanes begin in `flat`, and how many it has.
-        flat: [E] i64, the rows of the lanes each lane's links lead to, one lane after the other.
+        flat: [E] i64, the rows of the lanes each lane's links lead to, one lane after the other: the normal
+            lanes after its junction (for an internal lane, the one its way through the junction ends on).
         junctions: the number of junctions.
     """
 
@@ -159,7 +160,7 @@ class LaneEnds:
     def of(ids: list[str], next_lanes: Callable[[str], tuple[tuple[str, str], ...]],
            from_junction: Callable[[str], str]) -> LaneEnds:  # fmt: skip
         """The lane ends of the lanes `ids` [R] (by row; "": row 0, no lane), from `next_lanes(lane)`
-        (`Crossings.next_lanes`) of each normal lane and `from_junction(edge)`, the junction each normal
+        (`Crossings.next_lanes`) of each lane and `from_junction(edge)`, the junction each normal
         lane's edge leaves (SUMO's `edge.getFromJunction`). A lane whose links lead to a lane not among `ids` has no
         end junction (nothing is known past its end)."""
         index: dict[str, int] = {}
@@ -170,12 +171,15 @@ class LaneEnds:
         for r, lane in enumerate(ids):
             if not lane:
                 continue
+            links = next_lanes(lane)
+            to = [row_of.get(to, -1) for to, _via in links]  # (an internal lane's: the normal lane its way ends on)
             if lane.startswith(":"):
                 junction[r] = index.setdefault(junction_of(lane), len(index))
+                if len(links) == 1 and to[0] > 0 and not ids[to[0]].startswith(":"):
+                    count[r] = 1
+                    flat.append(np.asarray(to, dtype=np.int64))
                 continue
             start[r] = index.setdefault(from_junction(lane.rpartition("_")[0]), len(index))
-            links = next_lanes(lane)
-            to = [row_of.get(to, -1) for to, _via in links]
             through = {junction_of(via) if via else "" for _to, via in links}
             if links and min(to) > 0 and len(through) == 1 and "" not in through:
                 end[r] = index.setdefault(through.pop(), len(index))

@@ -609,8 +609,7 @@ class Loop:
         if self._lane_ends is not None:  # (read with the crossing rule's topology, under libsumo)
             if int(lane.max(initial=0)) >= len(self._lane_ends.junction):  # a lane met since
                 self._lane_ends = act.lane_ends()
-            free = safety.free_past_end(free, lane, pos, length, frame.speed, act.lane_columns()[3], longest,
-                                        self._lane_ends)  # fmt: skip
+            free = safety.free_past_end(free, lane, pos, length, act.lane_columns()[3], longest, self._lane_ends)
         m = mate[at]  # [m'] the frame row of each one's next vehicle along the lane (-1: not known)
         known = m >= 0
         mate_gap, mate_speed = np.full(len(at), np.nan), np.zeros(len(at))

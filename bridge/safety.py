@@ -129,7 +129,8 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
                       commanded: np.ndarray | None = None, dawdle: np.ndarray | None = None,
                       minor_at_end: Callable[[np.ndarray], np.ndarray] | None = None,
                       crossing_wait: Callable[[np.ndarray], np.ndarray] | None = None, dt: float = 0.1) -> Surroundings:  # fmt: skip
-    """One getLeader per vehicle, looking as far as a leader could slow it; SUMO's junction speed for
+    """One getLeader per vehicle, looking as far as a leader could slow it (a standing one: as far as
+    `move_off` reads whether it may go); SUMO's junction speed for
     those near the end of their lane; the junction's foes and signal for those that could reach its
     stop line too fast to stop. `v` is SUMO's vehicle domain (`api.vehicle`, or the
     `bridge.session.VehicleCalls` of it). `speed_of(ids)` gives the speeds [k] (m/s) of the vehicles
@@ -286,6 +287,13 @@ def _stopping_gap(v: float, decel: float, tau: float) -> float:
 
 
 @numba.njit(cache=True, error_model="numpy")
+def _moving_off_gap(decel: float, tau: float) -> float:
+    """The gap (m) behind a standing leader at which the Krauss safe speed (`safe_speed`) is MOVE_OFF_FREE_MPS:
+    `move_off` lets a standing vehicle go behind a leader at least this far."""
+    return MOVE_OFF_FREE_MPS * MOVE_OFF_FREE_MPS / (2.0 * decel) + MOVE_OFF_FREE_MPS * tau
+
+
+@numba.njit(cache=True, error_model="numpy")
 def _reach(speed, top_speed, decel, tau, min_gap, to_lane_end, longest, free_ahead, has_free) -> tuple[np.ndarray, ...]:  # fmt: skip
     """`read_surroundings`' reach of each vehicle [n] (see there; `has_free`: `free_ahead` is known): whether
     SUMO is asked for its leader, how far that search looks (m), whether it is near a junction, and
@@ -299,14 +307,18 @@ def _reach(speed, top_speed, decel, tau, min_gap, to_lane_end, longest, free_ahe
         # nearer than that is found; the search may report one further, which cannot bind)
         gap = _stopping_gap(top_speed[i] + TOLERANCE_MPS, decel[i], tau[i])
         far = gap + min_gap[i] + LEADER_SLACK_M
+        end = to_lane_end[i]
+        # standing (on a junction's lane: slower than `move_off` starts it there): as far as `move_off`
+        # reads whether it may go
+        if speed[i] < (MOVE_OFF_BELOW_MPS if end > 0.0 else JUNCTION_CLEAR_MPS):
+            far = _maximum(far, _moving_off_gap(decel[i], tau[i]) + min_gap[i] + LEADER_SLACK_M)
         # a leader whose front has left the lane while its back is still on it is found only by a search
         # past the lane's end (measured: missed otherwise); on a junction (to_lane_end 0) as far as before
-        end = to_lane_end[i]
         past_end = end - longest < far
         if has_free:  # (a lane-mate's gap is at least `free_ahead` - min_gap; binding ones are below look - min_gap)
-            f = free_ahead[i]
+            f = free_ahead[i]  # (on a junction's lane: inf where nothing is known, none ahead on it or not)
             clear = (not past_end) if np.isinf(f) else f > far
-            ask[i] = not (end > 0.0 and clear)
+            ask[i] = not (clear if end > 0.0 else (not np.isinf(f)) and f > far)
         if end > 0.0:
             look[i] = _maximum(far, end + LEADER_SLACK_M) if past_end else far
         else:
@@ -419,11 +431,11 @@ def _free_ahead(lane: np.ndarray, pos: np.ndarray, length: np.ndarray) -> tuple[
     return out, mate
 
 
-def free_past_end(free: np.ndarray, lane: np.ndarray, pos: np.ndarray, length: np.ndarray, speed: np.ndarray,
-                  lane_length: np.ndarray, longest: float, ends) -> np.ndarray:  # fmt: skip
+def free_past_end(free: np.ndarray, lane: np.ndarray, pos: np.ndarray, length: np.ndarray, lane_length: np.ndarray,
+                  longest: float, ends) -> np.ndarray:  # fmt: skip
     """`free_ahead`'s `free` [N] (m) of the vehicles on lanes `lane` [N] (rows of `Actuator.lane_columns()`,
     0: on none; `lane_length` [R] m, of the normal lanes) at `pos` [N] (m, front bumper), of lengths `length` [N]
-    (m), driving at `speed` [N] (m/s), carried on past the lane's end where it is inf (no vehicle's back ahead
+    (m), carried on past the lane's end where it is inf (no vehicle's back ahead
     on the lane): a lower bound on the distance to the nearest back along any way on (`ends`, the
     `bridge.crossing.LaneEnds` of every lane row in `lane`; `longest`: the longest vehicle, m).
 
@@ -434,22 +446,24 @@ def free_past_end(free: np.ndarray, lane: np.ndarray, pos: np.ndarray, length: n
     none has its back there (its front on a lane just after that junction), and each lane after the
     junction has its rearmost back ahead of this one and is longer than `longest` (so that nothing beyond it
     reaches back onto it), every vehicle that search can find lies at least the rest of this lane plus the
-    nearest of those further on (the junction's own lanes taken as 0 m). Elsewhere `free` stays.
-    Vehicles slower than MOVE_OFF_BELOW_MPS keep theirs: `move_off` reads a standing one's leader beyond
-    what binds."""
+    nearest of those further on (the junction's own lanes taken as 0 m). From a junction's internal lane the
+    search goes on the same way, through the junction onto the lane the vehicle's way ends on: where no
+    other vehicle is on that junction, by its front or its back, the bound is that lane's rearmost back.
+    Elsewhere `free` stays."""
     return _free_past_end(_f64(free), np.ascontiguousarray(lane, dtype=np.int64), _f64(pos), _f64(length),
-                          _f64(speed), _f64(lane_length), float(longest), MOVE_OFF_BELOW_MPS, ends.junction,
+                          _f64(lane_length), float(longest), ends.junction,
                           ends.end_junction, ends.from_junction, ends.first, ends.count, ends.flat,
                           ends.junctions)  # fmt: skip
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _free_past_end(free, lane, pos, length, speed, lane_length, longest, slowest, junction, end_junction,
+def _free_past_end(free, lane, pos, length, lane_length, longest, junction, end_junction,
                    from_junction, first, count, flat, junctions) -> np.ndarray:  # fmt: skip
-    """`free_past_end`'s loops (see there): which junctions hold a vehicle and each lane's rearmost back, then
-    each vehicle's way on."""
+    """`free_past_end`'s loops (see there): how many vehicles' fronts each junction holds, which hold a back,
+    and each lane's rearmost back, then each vehicle's way on."""
     n, rows = len(lane), len(junction)
-    taken = np.zeros(junctions, np.bool_)
+    fronts = np.zeros(junctions, np.int64)
+    backed = np.zeros(junctions, np.bool_)
     rear = np.full(rows, np.inf)  # [R] m, the rearmost back on each normal lane (-inf: not known)
     for a in range(n):
         r = lane[a]
@@ -458,26 +472,27 @@ def _free_past_end(free, lane, pos, length, speed, lane_length, longest, slowest
         if r >= rows:  # (a lane met since `ends` was read: nothing is known)
             return free.copy()
         if junction[r] >= 0:
-            taken[junction[r]] = True
+            fronts[junction[r]] += 1
             continue
         back = pos[a] - length[a]
         rear[r] = min(rear[r], back) if back == back else -np.inf
         if from_junction[r] >= 0 and not back >= 0.0:  # its back still on the junction before the lane
-            taken[from_junction[r]] = True
+            backed[from_junction[r]] = True
     out = free.copy()
     for a in range(n):
         r = lane[a]
-        if r <= 0 or free[a] != np.inf or not speed[a] >= slowest:
+        if r <= 0 or free[a] != np.inf:
             continue
-        j = end_junction[r]  # (-1 on a junction's own lanes, and where no link or an unknown lane leads on)
-        if j < 0 or taken[j]:
+        inside = junction[r] >= 0  # on one of the junction's own lanes: the only vehicle there?
+        j = junction[r] if inside else end_junction[r]  # (-1 where no link or an unknown lane leads on)
+        if j < 0 or count[r] == 0 or backed[j] or fronts[j] > (1 if inside else 0):
             continue
-        clear = np.inf  # m past the lane's end
+        clear = np.inf  # m past the lane's end (past the junction, from one of its own lanes)
         for k in range(first[r], first[r] + count[r]):
             s = flat[k]
             clear = min(clear, rear[s], lane_length[s] - longest)
         if clear > 0.0:
-            out[a] = (lane_length[r] - pos[a]) + clear
+            out[a] = clear if inside else (lane_length[r] - pos[a]) + clear
     return out
 
 

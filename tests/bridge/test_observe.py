@@ -26,6 +26,17 @@ def test_the_signal_history_holds_the_last_steps_states_oldest_first(grid_cfg, t
     assert checked > 20  # the lights switched while it ran
 
 
+def test_the_vehicle_table_marks_the_frames_vehicles_among_a_few_ids_by_their_rows():
+    from bridge.observe import VehicleTable
+
+    table = VehicleTable(t_history=11, origin=np.zeros(2))
+    table.slot_of.update({"a": 3, "b": 0, "c": 7})  # (as `admit` would have placed them)
+    frame_slot = np.array([7, 3, 0])  # the frame's vehicles: c, a, b
+    assert table.among(frame_slot, ["a", "x"]).tolist() == [False, True, False]  # (x: not in the table)
+    assert table.among(frame_slot, {"b": 1, "c": 2}).tolist() == [True, False, True]
+    assert table.among(frame_slot, set()).tolist() == [False, False, False]
+
+
 def test_a_frame_finds_its_vehicles_rows_and_speeds_by_id():
     frame = Frame(time_s=0.0, ids=("a", "b", "c"), slot=np.arange(3), xy=np.zeros((3, 2)), yaw=np.zeros(3),
                   speed=np.array([1.5, 0.0, 7.25]), signal_state=np.zeros(0, np.int64))  # fmt: skip

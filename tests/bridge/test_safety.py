@@ -425,7 +425,7 @@ def _ends_of_one_junction():
     from bridge.crossing import LaneEnds
 
     ids = ["", "a_0", "b_0", ":J_0_0", ":J_1_0", "c_0"]
-    links = {"a_0": (("b_0", ":J_0_0"),), "b_0": (), "c_0": ()}
+    links = {"a_0": (("b_0", ":J_0_0"),), "b_0": (), "c_0": (), ":J_0_0": (("b_0", ""),), ":J_1_0": (("c_0", ""),)}
     ends = LaneEnds.of(ids, links.__getitem__, lambda edge: "J" if edge in ("b", "c") else "I")
     return ends, np.array([0.0, 50.0, 100.0, 0.0, 0.0, 100.0])
 
@@ -438,21 +438,25 @@ def test_free_past_end_carries_a_free_way_over_an_empty_junction_onto_the_lane_a
     assert ends.junction.tolist() == [-1, -1, -1, j, j, -1] and ends.end_junction[[2, 5]].tolist() == [-1, -1]
     assert ends.from_junction[[2, 5]].tolist() == [j, j] and ends.from_junction[1] not in (-1, j)
 
-    def free(lane, pos, length, speed, mate_free=np.inf):
+    def free(lane, pos, length, mate_free=np.inf):
         f = np.full(len(lane), np.inf)
         f[0] = mate_free
-        return safety.free_past_end(f, np.array(lane), np.array(pos), np.array(length), np.array(speed),
-                                    lane_length, 12.0, ends)[0]  # fmt: skip
+        return safety.free_past_end(f, np.array(lane), np.array(pos), np.array(length), lane_length, 12.0, ends)[0]
 
-    assert free([1, 2], [40.0, 45.0], [5.0, 5.0], [8.0, 8.0]) == 10.0 + 40.0  # the back of the car ahead
-    assert free([1, 2], [40.0, 99.0], [5.0, 5.0], [8.0, 8.0]) == 10.0 + (100.0 - 12.0)  # far on: less 12 m
-    assert free([1], [40.0], [5.0], [8.0]) == 10.0 + 88.0  # nothing on
-    # where a vehicle is on the junction, has its back on it, or the car is slow or has a lane-mate: as it was
-    assert free([1, 4], [40.0, 1.0], [5.0, 5.0], [8.0, 8.0]) == np.inf  # on a junction lane (another way's)
-    assert free([1, 5], [40.0, 3.0], [5.0, 5.0], [8.0, 8.0]) == np.inf  # its back still on the junction
-    assert free([1, 2], [40.0, 3.0], [5.0, 5.0], [8.0, 8.0]) == np.inf  # (the same, on the car's own way)
-    assert free([1], [40.0], [5.0], [0.2]) == np.inf  # standing: `move_off` reads its leader further on
-    assert free([1, 1], [40.0, 45.0], [5.0, 5.0], [8.0, 8.0], mate_free=0.0) == 0.0  # a lane-mate ahead
+    assert free([1, 2], [40.0, 45.0], [5.0, 5.0]) == 10.0 + 40.0  # the back of the car ahead
+    assert free([1, 2], [40.0, 99.0], [5.0, 5.0]) == 10.0 + (100.0 - 12.0)  # far on: less 12 m
+    assert free([1], [40.0], [5.0]) == 10.0 + 88.0  # nothing on
+    # where a vehicle is on the junction, has its back on it, or the car has a lane-mate: as it was
+    assert free([1, 4], [40.0, 1.0], [5.0, 5.0]) == np.inf  # on a junction lane (another way's)
+    assert free([1, 5], [40.0, 3.0], [5.0, 5.0]) == np.inf  # its back still on the junction
+    assert free([1, 2], [40.0, 3.0], [5.0, 5.0]) == np.inf  # (the same, on the car's own way)
+    assert free([1, 1], [40.0, 45.0], [5.0, 5.0], mate_free=0.0) == 0.0  # a lane-mate ahead
+    # on the junction, the only vehicle there: on to the lane its way ends on (the junction's lane as 0 m)
+    assert ends.count[[3, 4]].tolist() == [1, 1] and ends.flat[ends.first[[3, 4]]].tolist() == [2, 5]
+    assert free([3, 2], [2.0, 45.0], [5.0, 5.0]) == 40.0
+    assert free([3], [2.0], [5.0]) == 100.0 - 12.0
+    assert free([3, 4], [2.0, 1.0], [5.0, 5.0]) == np.inf  # another vehicle on the junction
+    assert free([3, 5], [2.0, 3.0], [5.0, 5.0]) == np.inf  # another's back still on it
 
 
 def test_a_leader_search_left_out_for_lane_mates_or_a_clear_way_on_never_misses_a_leader_that_binds_nor_changes_its_gap(
@@ -473,7 +477,7 @@ def test_a_leader_search_left_out_for_lane_mates_or_a_clear_way_on_never_misses_
 
     scenario = build_scenario(BenchCase(300, grid=6), cache=tmp_path)  # 300 vehicles inserted at once
     seen = {"vehicles": 0, "binding": 0, "left_out": 0, "mates": 0, "past_end": 0, "past_end_found": 0,
-            "left_out_past_end": 0}  # fmt: skip
+            "left_out_past_end": 0, "left_out_standing": 0}  # fmt: skip
     held = {}
 
     def check(k, obs, frame, learned):
@@ -489,8 +493,8 @@ def test_a_leader_search_left_out_for_lane_mates_or_a_clear_way_on_never_misses_
         length = t.length[frame.slot]
         free_all, mate = safety.free_ahead(loc.lane_row, loc.pos, length)
         ends = act.lane_ends()
-        past = safety.free_past_end(free_all, loc.lane_row, loc.pos, length, frame.speed,
-                                    act.lane_columns()[3], float(length.max()), ends)[on]  # fmt: skip
+        past = safety.free_past_end(free_all, loc.lane_row, loc.pos, length, act.lane_columns()[3],
+                                    float(length.max()), ends)[on]  # fmt: skip
         free, mate = free_all[on], mate[on]
         known = mate >= 0
         mate_gap, mate_speed = np.full(len(on), np.nan), np.zeros(len(on))
@@ -517,10 +521,16 @@ def test_a_leader_search_left_out_for_lane_mates_or_a_clear_way_on_never_misses_
         seen["past_end_found"] += len(found)
         bind = safety.stopping_gap(top + safety.TOLERANCE_MPS, t.decel[slot], t.tau[slot])
         binding = every.leader_gap <= bind
+        # a standing vehicle whose leader is left out could go behind the one SUMO finds (`move_off`)
+        standing = speed < safety.MOVE_OFF_BELOW_MPS
+        behind = safety.safe_speed(every.leader_gap, every.leader_speed, t.decel[slot], t.tau[slot])
         for got in (short, shorter):
             np.testing.assert_array_equal(got.leader_gap <= bind, binding)
             np.testing.assert_array_equal(got.leader_gap[binding], every.leader_gap[binding])
             np.testing.assert_array_equal(got.leader_speed[binding], every.leader_speed[binding])
+            left_out = standing & np.isinf(got.leader_gap) & np.isfinite(every.leader_gap)
+            assert (behind[left_out] >= safety.MOVE_OFF_FREE_MPS).all()
+        seen["left_out_standing"] += int((standing & np.isinf(shorter.leader_gap) & np.isfinite(every.leader_gap)).sum())
         seen["vehicles"] += len(ids)
         seen["binding"] += int(binding.sum())
         seen["left_out"] += int((np.isinf(short.leader_gap) & np.isfinite(every.leader_gap)).sum())
@@ -532,6 +542,7 @@ def test_a_leader_search_left_out_for_lane_mates_or_a_clear_way_on_never_misses_
     Loop(cfg, tap=check).run()
     assert seen["binding"] > 1000 and seen["left_out"] > 1000 and seen["mates"] > 1000, seen
     assert seen["past_end"] > 1000 and seen["past_end_found"] > 100 and seen["left_out_past_end"] > 100, seen
+    assert seen["left_out_standing"] > 100, seen
 
 
 def _eager(top_mps: float):
