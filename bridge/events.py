@@ -46,6 +46,28 @@ class EventLog:
                 self._discard()
                 raise OSError(e.errno, e.strerror, str(self.path)) from None
 
+    def add_coded(self, kind: str, codes: np.ndarray, names: dict[int, str], time_s: float, vids,
+                  xy: np.ndarray) -> None:  # fmt: skip
+        """`add` for each cause of `names` (code -> cause) in `codes` [n] (a code not in `names`: no event), in
+        the order of the codes, each cause's vehicles in their order in `vids` [n] (at `xy` [n, 2]): the rows
+        a call of `add` per cause would give, in one write."""
+        at = np.flatnonzero(np.isin(codes, list(names)))
+        if not len(at):
+            return
+        at = at[np.argsort(codes[at], kind="stable")]
+        code = codes[at].tolist()
+        for c, n in zip(*np.unique(codes[at], return_counts=True)):
+            self.counts[kind][names[int(c)]] += int(n)
+        if self._f is not None:
+            t = f"{time_s:.2f}"
+            rows = np.asarray(xy, dtype=np.float64).reshape(-1, 2)[at].tolist()
+            try:
+                self._f.writelines(f"{t},{vids[j]},{kind},{names[c]},{p[0]:.2f},{p[1]:.2f}\n"
+                                   for j, c, p in zip(at.tolist(), code, rows))  # fmt: skip
+            except OSError as e:
+                self._discard()
+                raise OSError(e.errno, e.strerror, str(self.path)) from None
+
     def close(self) -> None:
         """Flush and rename the file into place (idempotent). A file that could not be written whole
         (disk full) is removed, never renamed into place."""

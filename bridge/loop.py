@@ -41,7 +41,7 @@ from bridge.errors import InputError, SimulationError
 from bridge.events import EventLog
 from bridge.monitor import ClosedLoopMonitor
 from bridge.network import load_map
-from bridge.observe import Observer
+from bridge.observe import Observer, VehicleTable
 from bridge.policies import Plan, Policy, Samples, make_policy
 from bridge.route import RouteAhead
 from bridge.safety import pick
@@ -84,9 +84,16 @@ def tracked_speed(speed_now: np.ndarray, ahead_m: np.ndarray, horizon_s: float, 
     return np.maximum(speed_now + acc * dt, 0.0)
 
 
-def _plan_rows(plan_of: dict[str, int], ids) -> np.ndarray:
-    """Each vehicle's row in the plan [A] (-1: none)."""
-    return np.fromiter(map(plan_of.get, ids, itertools.repeat(-1)), np.int64, len(ids))
+def _plan_rows(table: VehicleTable, frame_slot: np.ndarray, slots: np.ndarray,
+               admitted: np.ndarray) -> np.ndarray:  # fmt: skip
+    """Each vehicle's row in the plan [A] (-1: none) for the frame's vehicles in rows `frame_slot` [A] of the
+    vehicle table, of a plan made for the vehicles then in rows `slots` [P] with admission numbers `admitted`
+    [P] (`VehicleTable.rows_now`: no id lookup)."""
+    now = table.rows_now(frame_slot, slots, admitted)  # [P] each plan row's frame row (-1: gone)
+    out = np.full(len(frame_slot), -1, dtype=np.int64)
+    here = now >= 0
+    out[now[here]] = np.flatnonzero(here)
+    return out
 
 
 _STATE_NEVER, _STATE_ALWAYS = -2, -1  # `_link_states` codes of a link whose state is never / always one asked for
@@ -355,8 +362,8 @@ class Loop:
         taken: set[str] = set()  # under our control right now
         finished: set[str] = set()  # released at their route's end: SUMO's for good
         plan: Plan | None = None
-        plan_ids: tuple[str, ...] = ()  # the ids of the frame `plan` was made from (`plan.rows` index them)
-        plan_of: dict[str, int] | None = None  # vehicle id -> row in `plan`: built once a step follows the plan
+        # the vehicle table's rows of the vehicles `plan` was made for [P], and their admission numbers then
+        plan_slots = plan_admitted = np.zeros(0, dtype=np.int64)
         plan_row = np.zeros(0, dtype=np.int64)  # [A] this step's row of each vehicle in `plan` (-1: none)
         plan_step = 0
         last_ids: list[str] = []  # the vehicles moved at the last step ...
@@ -445,9 +452,8 @@ class Loop:
                 if replan:
                     moving = learned_now  # [A]
                 else:
-                    if plan_of is None:  # (not built at the replan: replanning every step never needs it)
-                        plan_of = dict(zip(pick(plan_ids, plan.rows), range(len(plan.rows))))
-                    plan_row = _plan_rows(plan_of, ids)  # [A] (the plan stays the same until a replan)
+                    # [A] (the plan stays the same until a replan)
+                    plan_row = _plan_rows(table, frame.slot, plan_slots, plan_admitted)
                     moving = learned_now & (plan_row >= 0)
                 survey = self._survey(act, api, frame, np.flatnonzero(moving), taken)
             laps.lap("read")
@@ -469,7 +475,8 @@ class Loop:
                     plan = self.policy.plan(scene, seed=cfg.seed)
                     laps.lap("infer")
                 st.replans += 1
-                plan_ids, plan_of = ids, None
+                plan_slots = frame.slot[plan.rows]
+                plan_admitted = table.admitted[plan_slots]
                 plan_row = np.full(len(ids), -1, dtype=np.int64)  # [A]
                 plan_row[plan.rows] = np.arange(len(plan.rows))
                 plan_step = k
@@ -790,9 +797,7 @@ class Loop:
                     if blocked.any():  # (those keep their plan: the targets changed, checked again below)
                         checked = None
                 ev.add("intervention", "move_off", t_s, _where(ids, kick), frame.xy[fr[kick]])
-            for code in np.unique(cause[cause != safety.OK]):
-                hit = cause == code
-                ev.add("intervention", safety.CAUSES[int(code)], t_s, _where(ids, hit), frame.xy[fr[hit]])
+            ev.add_coded("intervention", cause, safety.CAUSES, t_s, ids, frame.xy[fr])
             target, held_now, off = boxes(target) if checked is None else checked
             hint_lane[sel[off]] = cur_lane[sel[off]]
             ev.add("intervention", "lane_change_blocked", t_s, _where(ids, off), frame.xy[fr[off]])
