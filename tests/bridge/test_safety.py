@@ -847,3 +847,14 @@ def test_pick_gives_the_items_at_the_rows_asked_for_whatever_their_order():
         got = safety.pick(seq, np.asarray(rows, dtype=np.int64))
         assert got == want and got is not seq, rows
     assert safety.pick([], np.zeros(0, dtype=np.int64)) == []
+
+
+def test_near_any_finds_the_moved_boxes_that_could_come_within_the_margin_of_another():
+    xy = np.array([[0.0, 0.0], [7.0, 0.0], [40.0, 0.0], [0.0, 3.0]])
+    size = np.array([[5.0, 1.8]] * 4)  # (grown by the margin: half-diagonals of 3.1 m)
+    still = xy.copy()
+    assert safety.near_any(np.array([0, 2]), xy, still, size).tolist() == [True, False]  # (0: the boxes 1 and 3)
+    moving = still.copy()
+    moving[2] = [10.0, 0.0]  # 30 m towards box 1 this step
+    assert safety.near_any(np.array([2]), xy, moving, size).tolist() == [True]
+    assert safety.near_any(np.array([0]), xy[[1, 2]], still[[1, 2]], size[:2]).tolist() == [False]  # 33 m apart

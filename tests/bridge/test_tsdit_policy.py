@@ -129,3 +129,28 @@ def test_a_learned_truck_the_box_check_holds_on_a_junction_is_taken_off_it_by_su
     # held on the junction (box_overlap) the HELD_S before
     assert sum(r[1] == "arterial_158" and r[3] == "box_overlap" and k - 12 < float(r[0]) / 0.1 < k for r in rows) == 10
     assert {modes[k + j] for j in range(30)} == {31} and modes[k + 30] == 0
+
+
+def test_a_learned_car_held_inside_a_junction_by_sumos_vehicles_alone_is_taken_on_by_sumos_driver(tmp_path):
+    """The arterial, 10 % of it learned (seed 0). A SUMO truck waiting inside J5 to turn left (from 117 s) stuck
+    its corner into the oncoming lane; a learned car going straight was held against it by the box check (143.8
+    s), and the truck waited for that car. Both stood until the end of the run. With no other learned vehicle
+    near, the car held there for HELD_S is SUMO's driver's: it drives off the junction, and the truck turns."""
+    seen = {}  # vehicle -> (lane, position) at each step done
+
+    def on_step(k, _stats):
+        for v in ("arterial_102", "arterial_24"):
+            if v in libsumo.vehicle.getIDList():
+                seen.setdefault(v, {})[k] = (libsumo.vehicle.getLaneID(v), libsumo.vehicle.getLanePosition(v))
+
+    cfg = RunConfig(scenario=str(NETWORKS / "arterial" / "arterial.sumocfg"), policy="tsdit", out=str(tmp_path),
+                    progress=False, threads=1, steps=1700, seed=0, learned="ratio:0.1", fcd=False)  # fmt: skip
+    s = Loop(cfg.validate(), on_step=on_step).run()
+    assert s["events"]["collisions"] == 0 and s["events"]["teleports"] == 0
+    rows = [line.split(",") for line in (tmp_path / "interventions.csv").read_text().splitlines()[1:]]
+    held = [r for r in rows if r[2:4] == ["handback", "held_on_junction"]]
+    assert [r[1] for r in held] == ["arterial_102"] and 144.0 < float(held[0][0]) < 160.0
+    car, truck = seen["arterial_102"], seen["arterial_24"]
+    assert car[1440][0] == ":J5_4_1" and truck[1440][0] == ":J5_13_0"  # side by side inside J5, both standing
+    assert not car[1700][0].startswith(":J5")  # off the junction
+    assert truck[1700] != truck[1440]  # the truck went on too
