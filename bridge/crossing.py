@@ -171,8 +171,8 @@ class LaneEnds:
         for r, lane in enumerate(ids):
             if not lane:
                 continue
-            links = next_lanes(lane)
-            to = [row_of.get(to, -1) for to, _via in links]  # (an internal lane's: the normal lane its way ends on)
+            links = next_lanes(lane)  # (an internal lane's: to the normal lane its way through the junction ends on)
+            to = [row_of.get(to, -1) for to, _via in links]
             if lane.startswith(":"):
                 junction[r] = index.setdefault(junction_of(lane), len(index))
                 if len(links) == 1 and to[0] > 0 and not ids[to[0]].startswith(":"):

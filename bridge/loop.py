@@ -804,13 +804,14 @@ class Loop:
             ev.add("intervention", "lane_change_blocked", t_s, _where(ids, off), frame.xy[fr[off]])
             speed = np.where(held_now, np.minimum(speed, safety.row_norms(target - xy) / self.dt), speed)
             ev.add("intervention", "box_overlap", t_s, _where(ids, held_now), frame.xy[fr[held_now]])
-            # (the held ones whose front is on the lane after a junction, their back still on the junction's lane;
-            # the others leave `held`. One whose front is on the junction too stays the layer's where another learned
-            # vehicle is near: given SUMO's driver, two learned cars the check held apart on a junction of the bench's
-            # grid drove into each other. Where none is, SUMO's vehicles alone hold it, and SUMO's driver goes on as
-            # its own do: on the arterial a SUMO truck waiting inside J5 to turn left stuck its corner into the
-            # oncoming lane, a learned car going straight was held against it, and the truck waited for that car:
-            # 155 s, until the run's demand ran dry (10 % learned, seed 0, 143.7 s))
+            # (the held ones whose front is on the lane after a junction, their back still on the junction's
+            # lane; the others leave `held`. One whose front is on the junction too stays the layer's where
+            # another learned vehicle is near: given SUMO's driver, two learned cars the check held apart on a
+            # junction of the bench's grid drove into each other. Where none is, SUMO's vehicles alone hold
+            # it, and SUMO's driver goes on as its own do: on the arterial a SUMO truck waiting inside J5 to
+            # turn left stuck its corner into the oncoming lane, a learned car going straight was held against
+            # it, and the truck waited for it among the oncoming traffic; both stood from 143.8 s until the
+            # run ended (10 % learned, seed 0))
             on_junction = held_now & ~loc.internal[sel] & (loc.left_row[sel] > 0) & (loc.pos[sel] < table.length[slot])
             inside = np.flatnonzero(held_now & loc.internal[sel])
             if len(inside):

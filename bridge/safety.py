@@ -940,10 +940,12 @@ def _keep_clear_tries(xy_now: np.ndarray, target: np.ndarray, xy_rest: np.ndarra
 
 
 def near_any(at: np.ndarray, xy_now: np.ndarray, target: np.ndarray, size: np.ndarray) -> np.ndarray:
-    """[k] bool: whether another of the moved boxes at `xy_now` [n, 2] (size [n, 2], length and width, m), moving to
-    `target` [n, 2], could come within the box check's margin of each box at `at` [k] (positions in n) on these
-    moves: their centres no further apart than the circles round the two grown boxes plus both moves."""
-    radius = 0.5 * np.hypot(size[:, 0] + 2.0 * BOX_MARGIN_M, size[:, 1] + 2.0 * BOX_MARGIN_M) + row_norms(target - xy_now)
+    """[k] bool: whether another of the moved boxes at `xy_now` [n, 2] (size [n, 2], length and width, m),
+    moving to `target` [n, 2], could come within the box check's margin of each box at `at` [k] (positions in
+    n) on these moves: their centres no further apart than the circles round the two grown boxes plus both
+    moves."""
+    grown = size + 2.0 * BOX_MARGIN_M  # [n, 2] m
+    radius = 0.5 * np.hypot(grown[:, 0], grown[:, 1]) + row_norms(target - xy_now)  # [n] m
     apart = np.hypot(*(xy_now[None, :, :] - xy_now[at, None, :]).transpose(2, 0, 1))  # [k, n] m
     close = apart <= radius[at, None] + radius[None, :]
     close[np.arange(len(at)), at] = False  # (not itself)
