@@ -106,6 +106,17 @@ def test_a_learned_car_on_the_on_ramp_merges_as_sumos_driver_where_sumos_gap_che
         assert modes[k + 30, vid] == 0
 
 
+def _arterial_held_on_junction(tmp_path, steps: int, learned: str, on_step) -> tuple[list[list[str]], list[list[str]]]:
+    """Run the arterial with the model (seed 0, `learned`) for `steps` with no collision and no teleport; returns
+    the rows of interventions.csv and those of its `held_on_junction` hand-backs."""
+    cfg = RunConfig(scenario=str(NETWORKS / "arterial" / "arterial.sumocfg"), policy="tsdit", out=str(tmp_path),
+                    progress=False, threads=1, steps=steps, seed=0, learned=learned, fcd=False)  # fmt: skip
+    s = Loop(cfg.validate(), on_step=on_step).run()
+    assert s["events"]["collisions"] == 0 and s["events"]["teleports"] == 0
+    rows = [line.split(",") for line in (tmp_path / "interventions.csv").read_text().splitlines()[1:]]
+    return rows, [r for r in rows if r[2:4] == ["handback", "held_on_junction"]]
+
+
 def test_a_learned_truck_the_box_check_holds_on_a_junction_is_taken_off_it_by_sumos_driver(tmp_path):
     """Mixed traffic on the arterial, half of it learned (seed 0, 275 s). A learned 12 m truck leaving a left
     turn at J2 came within 4 cm of a SUMO truck waiting at the red light of another entry, its back across
@@ -118,12 +129,7 @@ def test_a_learned_truck_the_box_check_holds_on_a_junction_is_taken_off_it_by_su
         if "arterial_158" in libsumo.vehicle.getIDList():
             modes[k] = libsumo.vehicle.getSpeedMode("arterial_158")
 
-    cfg = RunConfig(scenario=str(NETWORKS / "arterial" / "arterial.sumocfg"), policy="tsdit", out=str(tmp_path),
-                    progress=False, threads=1, steps=2750, seed=0, learned="ratio:0.5", fcd=False)  # fmt: skip
-    s = Loop(cfg.validate(), on_step=on_step).run()
-    assert s["events"]["collisions"] == 0 and s["events"]["teleports"] == 0
-    rows = [line.split(",") for line in (tmp_path / "interventions.csv").read_text().splitlines()[1:]]
-    held = [r for r in rows if r[2:4] == ["handback", "held_on_junction"]]
+    rows, held = _arterial_held_on_junction(tmp_path, 2750, "ratio:0.5", on_step)
     assert [r[1] for r in held] == ["arterial_158"]
     k = round(float(held[0][0]) / 0.1) + 1  # (steps done after the write that handed it over)
     # held on the junction (box_overlap) the HELD_S before
@@ -143,12 +149,7 @@ def test_a_learned_car_held_inside_a_junction_by_sumos_vehicles_alone_is_taken_o
             if v in libsumo.vehicle.getIDList():
                 seen.setdefault(v, {})[k] = (libsumo.vehicle.getLaneID(v), libsumo.vehicle.getLanePosition(v))
 
-    cfg = RunConfig(scenario=str(NETWORKS / "arterial" / "arterial.sumocfg"), policy="tsdit", out=str(tmp_path),
-                    progress=False, threads=1, steps=1700, seed=0, learned="ratio:0.1", fcd=False)  # fmt: skip
-    s = Loop(cfg.validate(), on_step=on_step).run()
-    assert s["events"]["collisions"] == 0 and s["events"]["teleports"] == 0
-    rows = [line.split(",") for line in (tmp_path / "interventions.csv").read_text().splitlines()[1:]]
-    held = [r for r in rows if r[2:4] == ["handback", "held_on_junction"]]
+    _rows, held = _arterial_held_on_junction(tmp_path, 1700, "ratio:0.1", on_step)
     assert [r[1] for r in held] == ["arterial_102"] and 144.0 < float(held[0][0]) < 160.0
     car, truck = seen["arterial_102"], seen["arterial_24"]
     assert car[1440][0] == ":J5_4_1" and truck[1440][0] == ":J5_13_0"  # side by side inside J5, both standing
