@@ -10,6 +10,7 @@ ends, so a reader never sees a half-written `interventions.csv`.
 from __future__ import annotations
 
 import collections
+import itertools
 import os
 from pathlib import Path
 
@@ -37,14 +38,7 @@ class EventLog:
         if n == 0:
             return
         self.counts[kind][cause] += n
-        if self._f is not None:
-            t = f"{time_s:.2f}"
-            rows = np.asarray(xy, dtype=np.float64).reshape(n, 2).tolist()
-            try:
-                self._f.writelines(f"{t},{vid},{kind},{cause},{p[0]:.2f},{p[1]:.2f}\n" for vid, p in zip(vids, rows))
-            except OSError as e:
-                self._discard()
-                raise OSError(e.errno, e.strerror, str(self.path)) from None
+        self._write(kind, time_s, vids, itertools.repeat(cause), np.asarray(xy, dtype=np.float64).reshape(n, 2))
 
     def add_coded(self, kind: str, codes: np.ndarray, names: dict[int, str], time_s: float, vids,
                   xy: np.ndarray) -> None:  # fmt: skip
@@ -55,18 +49,22 @@ class EventLog:
         if not len(at):
             return
         at = at[np.argsort(codes[at], kind="stable")]
-        code = codes[at].tolist()
         for c, n in zip(*np.unique(codes[at], return_counts=True)):
             self.counts[kind][names[int(c)]] += int(n)
-        if self._f is not None:
-            t = f"{time_s:.2f}"
-            rows = np.asarray(xy, dtype=np.float64).reshape(-1, 2)[at].tolist()
-            try:
-                self._f.writelines(f"{t},{vids[j]},{kind},{names[c]},{p[0]:.2f},{p[1]:.2f}\n"
-                                   for j, c, p in zip(at.tolist(), code, rows))  # fmt: skip
-            except OSError as e:
-                self._discard()
-                raise OSError(e.errno, e.strerror, str(self.path)) from None
+        self._write(kind, time_s, [vids[j] for j in at.tolist()], map(names.__getitem__, codes[at].tolist()),
+                    np.asarray(xy, dtype=np.float64).reshape(-1, 2)[at])  # fmt: skip
+
+    def _write(self, kind: str, time_s: float, vids, causes, xy: np.ndarray) -> None:
+        """Stream one row per vehicle in `vids` [n], with its cause from `causes` and its place `xy` [n, 2]."""
+        if self._f is None:
+            return
+        t = f"{time_s:.2f}"
+        try:
+            self._f.writelines(f"{t},{vid},{kind},{cause},{p[0]:.2f},{p[1]:.2f}\n"
+                               for vid, cause, p in zip(vids, causes, xy.tolist()))  # fmt: skip
+        except OSError as e:
+            self._discard()
+            raise OSError(e.errno, e.strerror, str(self.path)) from None
 
     def close(self) -> None:
         """Flush and rename the file into place (idempotent). A file that could not be written whole

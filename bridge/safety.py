@@ -939,13 +939,19 @@ def _keep_clear_tries(xy_now: np.ndarray, target: np.ndarray, xy_rest: np.ndarra
     return xy_all[:n].copy(), level
 
 
+def _grown_radius(size: np.ndarray) -> np.ndarray:
+    """The radius [n] (m) of the circle round each box of `size` [n, 2] (length, width, m) grown by BOX_MARGIN_M on
+    each side: half its diagonal."""
+    grown = size + 2.0 * BOX_MARGIN_M
+    return 0.5 * np.hypot(grown[:, 0], grown[:, 1])
+
+
 def near_any(at: np.ndarray, xy_now: np.ndarray, target: np.ndarray, size: np.ndarray) -> np.ndarray:
     """[k] bool: whether another of the moved boxes at `xy_now` [n, 2] (size [n, 2], length and width, m),
     moving to `target` [n, 2], could come within the box check's margin of each box at `at` [k] (positions in
     n) on these moves: their centres no further apart than the circles round the two grown boxes plus both
     moves."""
-    grown = size + 2.0 * BOX_MARGIN_M  # [n, 2] m
-    radius = 0.5 * np.hypot(grown[:, 0], grown[:, 1]) + row_norms(target - xy_now)  # [n] m
+    radius = _grown_radius(size) + row_norms(target - xy_now)  # [n] m
     apart = np.hypot(*(xy_now[None, :, :] - xy_now[at, None, :]).transpose(2, 0, 1))  # [k, n] m
     close = apart <= radius[at, None] + radius[None, :]
     close[np.arange(len(at)), at] = False  # (not itself)
@@ -975,10 +981,9 @@ class BoxPairs:
         n = len(xy_now)
         xy0 = _f64(np.concatenate([xy_now, xy_rest]))  # [n + m, 2]
         yaw_all, size_all = np.concatenate([yaw, yaw_rest]), np.concatenate([size, size_rest])
-        grown_all = size_all + 2.0 * BOX_MARGIN_M
         reach_of = np.zeros(len(xy0))  # [n + m] m, how far each box may move (the rest stand)
         reach_of[:n] = move
-        half_diag = 0.5 * np.hypot(grown_all[:, 0], grown_all[:, 1])  # [n + m] m, radius of the grown box
+        half_diag = _grown_radius(size_all)  # [n + m] m
         reach = 2.0 * float(half_diag.max() + reach_of.max()) if len(xy0) else 1.0
         i, j = _close_pairs(xy0, half_diag + reach_of, reach, n)
         # the boxes only move, never turn: each pair's axes and extents hold for every try (numpy's cos and
