@@ -221,7 +221,10 @@ class _Laps:
 
 
 class _Stop:
-    """Set by SIGTERM: the loop finishes the step, writes everything and exits 143."""
+    """Set by SIGTERM or SIGINT (Ctrl-C): the loop finishes the step, writes everything and exits 143 or 130. A
+    KeyboardInterrupt raised where the signal arrives could land inside a compiled loop (numba), whose
+    dispatcher then fails with a SystemError instead (measured: 1 of 16 runs of the grid interrupted at random
+    exited 1 with that traceback)."""
 
     def __init__(self):
         self.signum: int | None = None
@@ -305,7 +308,7 @@ class Loop:
             out_dir=self.out, fcd=cfg.fcd, gui=cfg.gui, port=cfg.port, extra_args=self.sumo_args,
         )  # fmt: skip
         stop = _Stop()
-        old_term = signal.signal(signal.SIGTERM, stop)
+        old_term, old_int = signal.signal(signal.SIGTERM, stop), signal.signal(signal.SIGINT, stop)
         t0 = time.perf_counter()
         self.events = EventLog(self.out)
         # the summary's counters are the event log's: a count and its rows in interventions.csv agree
@@ -323,6 +326,7 @@ class Loop:
             raise
         finally:
             signal.signal(signal.SIGTERM, old_term)
+            signal.signal(signal.SIGINT, old_int)
             wall = time.perf_counter() - t0
             close_error = None
             try:
