@@ -44,13 +44,18 @@ class EventLog:
                   xy: np.ndarray) -> None:  # fmt: skip
         """`add` for each cause of `names` (code -> cause) in `codes` [n] (a code not in `names`: no event), in
         the order of the codes, each cause's vehicles in their order in `vids` [n] (at `xy` [n, 2]): the rows
-        a call of `add` per cause would give, in one write."""
-        at = np.flatnonzero(np.isin(codes, list(names)))
+        a call of `add` per cause would give, in one write. Codes are never negative."""
+        codes = np.asarray(codes, dtype=np.int64)
+        # (a lookup table, not np.isin: a step's call is ~25 us cheaper; codes out of its range name nothing)
+        named = np.zeros(max(names, default=0) + 2, dtype=bool)  # [C + 2] (the last: every code out of range)
+        named[list(names)] = True
+        at = np.flatnonzero(named[np.clip(codes, -1, len(named) - 1)])
         if not len(at):
             return
         at = at[np.argsort(codes[at], kind="stable")]
-        for c, n in zip(*np.unique(codes[at], return_counts=True)):
-            self.counts[kind][names[int(c)]] += int(n)
+        counts = np.bincount(codes[at])
+        for c in np.flatnonzero(counts).tolist():
+            self.counts[kind][names[c]] += int(counts[c])
         self._write(kind, time_s, [vids[j] for j in at.tolist()], map(names.__getitem__, codes[at].tolist()),
                     np.asarray(xy, dtype=np.float64).reshape(-1, 2)[at])  # fmt: skip
 

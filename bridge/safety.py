@@ -116,9 +116,15 @@ class Surroundings:
                             np.full(n, np.inf))  # fmt: skip
 
 
-def is_red(state: str) -> bool:
-    """Whether a signal state character means stop ("" -- not known -- and NO_SIGNAL_WITHIN do not)."""
-    return len(state) == 1 and state in RED
+_RED_STATES = frozenset(RED)  # (one character each: "" -- not known -- and NO_SIGNAL_WITHIN are not among them)
+_YELLOW_STATES = frozenset("yY")
+_NO_SIGNAL = frozenset(NO_SIGNAL_WITHIN)
+_MINOR_LIGHTS = frozenset("go")  # a light's states of a link that gives way
+
+
+def _states_in(states: Sequence[str], of: frozenset[str]) -> np.ndarray:
+    """[k] bool: whether each of `states` [k] (signal state characters) is one of `of`."""
+    return np.fromiter(map(of.__contains__, states), bool, len(states))
 
 
 def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.ndarray], speed: np.ndarray,
@@ -221,7 +227,7 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
     known = signal_at_end(rows, binds[rows] + STOP_MARGIN_M) if signal_at_end is not None else [""] * len(rows)
     # at a red stop line at its lane's end the vehicle stops before every conflict point of the junction
     # (they lie beyond it): its foes are not asked
-    asking = rows[np.fromiter((not is_red(s) for s in known), bool, len(rows))]  # [k']
+    asking = rows[~_states_in(known, _RED_STATES)]  # [k']
     foes = list(map(v.getJunctionFoes, pick(ids, asking), itertools.repeat(JUNCTION_LOOKAHEAD_M)))
     per = np.fromiter(map(len, foes), np.int64, len(foes))  # [k'] foes of each
     if per.any():  # one row per (vehicle, foe) pair
@@ -236,18 +242,21 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
         occupying = (foe_dist <= 0.0) & (0.0 < foe_exit)  # in the conflict area already, priority or not
         hit = (ego_dist > 0.0) & (arriving | occupying)
         np.minimum.at(yld, np.repeat(asking, per)[hit], ego_dist[hit] - STOP_MARGIN_M)
-    # the next signal: the one at the lane's end where the frame knows it, else SUMO's `getNextTLS`
-    # (position in rows, signal) of each that may have one
-    tls = [(j, (None, None, to_lane_end[rows[j]], s) if s else (v.getNextTLS(ids[rows[j]]) or [None])[0])
-           for j, s in enumerate(known) if s != NO_SIGNAL_WITHIN]  # fmt: skip
-    tls = [(j, t) for j, t in tls if t is not None]  # (None: SUMO knows no light ahead)
-    if tls:
-        at = [j for j, _t in tls]
+    # the next signal of each that may have one: the one at the lane's end where the frame knows it, else
+    # SUMO's `getNextTLS` (none: SUMO knows no light ahead)
+    lens = np.fromiter(map(len, known), np.int64, len(known))  # [k] (0: not known)
+    lit = (lens == 1) & ~_states_in(known, _NO_SIGNAL)  # [k] the light at the lane's end known
+    at = np.flatnonzero(lit)  # [k1] positions in rows
+    state, dist = [known[a] for a in at.tolist()], to_lane_end[rows[at]].tolist()
+    nxt = [(a, t[0]) for a in np.flatnonzero(lens == 0).tolist() if (t := v.getNextTLS(ids[rows[a]]))]
+    if nxt:  # (SUMO asked where nothing is known; each row is met once, so the order does not matter)
+        at = np.concatenate([at, np.array([a for a, _t in nxt], dtype=np.int64)])
+        state += [t[3] for _a, t in nxt]
+        dist += [t[2] for _a, t in nxt]
+    if len(at):
         r = rows[at]
-        _tls, _link, dist, state = zip(*(t for _j, t in tls))
         dist = np.asarray(dist, dtype=np.float64)
-        red = np.fromiter((s in RED for s in state), bool, len(at))
-        yellow = np.fromiter((s in "yY" for s in state), bool, len(at))
+        red, yellow = _states_in(state, _RED_STATES), _states_in(state, _YELLOW_STATES)
         sp, dec = np.asarray(speed, dtype=np.float64)[r], np.asarray(decel, dtype=np.float64)[r]
         hit = red | (yellow & (sp**2 / (2.0 * dec) < dist - STOP_MARGIN_M))
         stop[r[hit]] = np.minimum(stop[r[hit]], dist[hit] - STOP_MARGIN_M)
@@ -259,8 +268,8 @@ def read_surroundings(v, ids: list[str], speed_of: Callable[[Sequence[str]], np.
         calm = safe_speed(dist, np.zeros(len(rows)), decel[rows], tau[rows]) >= sp - decel[rows] * dt
         at = np.flatnonzero((sp >= MOVING_MPS) & (to_lane_end[rows] > 0.0) & calm)  # [k'] positions in rows
         # the light at the lane's end is known already (`known`); the other links are minor_at_end's
-        light = np.array([len(known[a]) == 1 and known[a] != NO_SIGNAL_WITHIN for a in at.tolist()], dtype=bool)
-        minor = np.array([known[a] in ("g", "o") for a in at.tolist()], dtype=bool)  # [k'] (a light: g, o)
+        light = lit[at]
+        minor = _states_in([known[a] for a in at.tolist()], _MINOR_LIGHTS)  # [k']
         if (~light).any():
             minor[~light] = minor_at_end(rows[at[~light]])
         at = at[minor]
@@ -358,7 +367,7 @@ def let_go(v, ids: list[str], env: Surroundings, speed_plan: np.ndarray,
         ask &= ~on_junction
     ask = np.flatnonzero(ask)  # [k]
     if len(ask) and signal_at_end is not None:
-        ask = ask[[not is_red(c) for c in signal_at_end(ask)]]
+        ask = ask[~_states_in(signal_at_end(ask), _RED_STATES)]
     if len(ask):
         opened = np.fromiter((not links or bool(links[0][2]) for links in map(v.getNextLinks, pick(ids, ask))),
                              bool, len(ask))  # fmt: skip
