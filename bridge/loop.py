@@ -722,9 +722,11 @@ class Loop:
             # there 18 s, and the SUMO truck waiting at that entry drove into it at green (half the traffic
             # learned, seed 0, 271 s)
             if held:
-                since = {v: first for v, (first, last) in held.items() if last == k - 1}  # held until the last step
                 long_s = round(HELD_S / self.dt)  # steps
-                stuck = np.array([j for j, v in enumerate(vids) if keep[j] and k - since.get(v, k) >= long_s], np.int64)
+                # held until the last step, since HELD_S or longer
+                long_held = {v for v, (first, last) in held.items() if last == k - 1 and k - first >= long_s}
+                stuck = np.array([j for j, v in enumerate(vids) if v in long_held and keep[j]], np.int64) \
+                    if long_held else ()  # fmt: skip
                 if len(stuck):
                     to_sumo(stuck, "held_on_junction")
         sel = np.flatnonzero(keep)
