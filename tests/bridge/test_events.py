@@ -5,7 +5,7 @@ from bridge.events import EventLog
 
 def test_coded_events_are_logged_and_counted_as_one_add_per_cause_in_the_codes_order(tmp_path):
     names = {1: "leader_gap", 2: "red_light", 5: "speed_limit"}
-    codes = np.array([5, 0, 1, 5, 2, 1, 0])  # (0: no event)
+    codes = np.array([5, 0, 1, 5, 2, 1, 0, 3, 9])  # (0, 3 and 9 name no cause: no event)
     vids = [f"v{j}" for j in range(len(codes))]
     xy = np.arange(2 * len(codes), dtype=np.float64).reshape(-1, 2) + 0.5
     (tmp_path / "one").mkdir()
