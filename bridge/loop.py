@@ -725,10 +725,10 @@ class Loop:
                 long_s = round(HELD_S / self.dt)  # steps
                 # held until the last step, since HELD_S or longer
                 long_held = {v for v, (first, last) in held.items() if last == k - 1 and k - first >= long_s}
-                stuck = np.array([j for j, v in enumerate(vids) if v in long_held and keep[j]], np.int64) \
-                    if long_held else ()  # fmt: skip
-                if len(stuck):
-                    to_sumo(stuck, "held_on_junction")
+                if long_held:
+                    stuck = np.array([j for j, v in enumerate(vids) if v in long_held and keep[j]], np.int64)
+                    if len(stuck):
+                        to_sumo(stuck, "held_on_junction")
         sel = np.flatnonzero(keep)
         if not len(sel):
             return nothing
