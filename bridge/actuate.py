@@ -155,6 +155,35 @@ class LanePlan:
         return self.lanes[j].edge if self.normal[j] else ""
 
 
+class LinkTable:
+    """An integer kept per (lane row, edge id) pair (`Actuator.lane_columns()` rows, `Actuator.edge_id`): what lies
+    at a lane's end towards a route's next edge. Looked up for many pairs at once, with no Python call per pair
+    (sorted keys and `np.searchsorted`)."""
+
+    def __init__(self) -> None:
+        self._keys = np.zeros(0, dtype=np.int64)  # [k] lane row << 32 | edge id, sorted
+        self._values = np.zeros(0, dtype=np.int64)  # [k]
+
+    @staticmethod
+    def keys(lane_rows: np.ndarray, edge_ids: np.ndarray) -> np.ndarray:
+        """The table's key [n] of each pair."""
+        return (np.asarray(lane_rows, dtype=np.int64) << 32) | np.asarray(edge_ids, dtype=np.int64)
+
+    def get(self, lane_rows: np.ndarray, edge_ids: np.ndarray, default: int) -> np.ndarray:
+        """The value [n] of each pair (`default` where it has none)."""
+        key = self.keys(lane_rows, edge_ids)
+        if not len(self._keys):
+            return np.full(len(key), default, dtype=np.int64)
+        at = np.minimum(np.searchsorted(self._keys, key), len(self._keys) - 1)
+        return np.where(self._keys[at] == key, self._values[at], default)
+
+    def add(self, lane_rows: np.ndarray, edge_ids: np.ndarray, values: np.ndarray) -> None:
+        """Keep the values [n] of pairs the table has none for (each pair once)."""
+        keys = np.concatenate([self._keys, self.keys(lane_rows, edge_ids)])
+        order = np.argsort(keys, kind="stable")
+        self._keys, self._values = keys[order], np.concatenate([self._values, np.asarray(values, np.int64)])[order]
+
+
 class Actuator:
     """Takes, moves and releases vehicles; caches the lane topology it needs as it goes."""
 
@@ -175,6 +204,8 @@ class Actuator:
         self._edge_length: dict[str, float] = {}
         self._edge_from: dict[str, str] = {}  # edge -> the junction it leaves
         self._edge_ids: dict[str, int] = {}  # edge -> id (1, 2, ...)
+        self._edge_names: list[str] = [""]  # edge id -> edge ("": 0, none)
+        self._edge_len = np.full(1, np.nan)  # [edge ids] `edge_length` of each (NaN: not read yet)
         self._row_edge = np.zeros(0, dtype=np.int64)  # [rows] each lane row's edge id (0: not on a lane)
         self._row_lane: list[str] = [""]  # row of lane_columns() -> lane id
         # Per vehicle taken or located, one row of the arrays below (row 0: no vehicle, holding the defaults
@@ -193,13 +224,14 @@ class Actuator:
         self._index = np.full(1, -1, dtype=np.int64)  # [R] that route index
         self._next_lanes = np.zeros(1, dtype=np.int64)  # [R] `Located.next_lanes` at that index
         self._next_edge: list[str] = [""]  # [R] the route's edge after that index ("": none)
+        self._next_edge_id = np.zeros(1, dtype=np.int64)  # [R] its edge id (0: none)
         self._next_limit = np.full(1, math.inf)  # [R] that edge's speed limit (m/s; inf: none)
         # the lane row each was on when last located, and the junction lane it drove off last (`Located.left_row`)
         self._lane_at = np.zeros(1, dtype=np.int64)  # [R]
         self._left = np.zeros(1, dtype=np.int64)  # [R]
 
-    _ROW_ARRAYS = ("_commanded", "_route_len", "_index_edge", "_index", "_next_lanes", "_next_limit", "_lane_at",
-                   "_left")  # fmt: skip
+    _ROW_ARRAYS = ("_commanded", "_route_len", "_index_edge", "_index", "_next_lanes", "_next_edge_id", "_next_limit",
+                   "_lane_at", "_left")  # fmt: skip
 
     def _new_row(self) -> int:
         if not self._spare:  # full: double (row 0 stays the defaults)
@@ -394,6 +426,7 @@ class Actuator:
             self._index_edge[r], self._index[r] = e, i
             self._next_lanes[r] = sum(1 << lane for lane in ok)
             self._next_edge[r] = nxt = route[i + 1] if 0 <= i < len(route) - 1 else ""
+            self._next_edge_id[r] = self.edge_id(nxt) if nxt else 0
             self._next_limit[r] = self.lane_info(f"{nxt}_0").speed if nxt else math.inf  # (its first lane's)
 
     def lane_ids(self, rows: np.ndarray) -> list[str]:
@@ -408,6 +441,34 @@ class Actuator:
         """The edge after the route index of each located vehicle at rows `vr` [n] (`Located.row`; "": its
         route ends there, or not known)."""
         return list(map(self._next_edge.__getitem__, vr.tolist()))
+
+    def next_edge_ids_at(self, vr: np.ndarray) -> np.ndarray:
+        """`next_edges_at` as edge ids [n] (`edge_id`; 0: none)."""
+        return self._next_edge_id[vr]
+
+    def edge_id(self, edge: str) -> int:
+        """The id of an edge (1, 2, ...; given when first asked for; `LinkTable` keys and lane rows' edges use it)."""
+        got = self._edge_ids.get(edge)
+        if got is None:
+            got = self._edge_ids[edge] = len(self._edge_names)
+            self._edge_names.append(edge)
+        return got
+
+    def edge_name(self, edge_id: int) -> str:
+        """The edge of an id (`edge_id`; "": 0)."""
+        return self._edge_names[edge_id]
+
+    def edge_lengths(self, edge_ids: np.ndarray) -> np.ndarray:
+        """`edge_length` [n] (m) of the edges with these ids [n] (each > 0), read once per edge."""
+        if len(self._edge_len) < len(self._edge_names):
+            self._edge_len = np.concatenate([self._edge_len, np.full(len(self._edge_names) - len(self._edge_len), np.nan)])
+        got = self._edge_len[edge_ids]
+        new = np.isnan(got)
+        if new.any():  # (met for the first time)
+            for e in set(edge_ids[new].tolist()):
+                self._edge_len[e] = self.edge_length(self._edge_names[e])
+            got = self._edge_len[edge_ids]
+        return got
 
     def lane_rows(self, lane_ids: list[str]) -> np.ndarray:
         """Each lane's row [n] of lane_columns() (0: "", not on a lane); lanes met for the first time are read."""
@@ -439,8 +500,7 @@ class Actuator:
         host, on a third of the steps at 500 vehicles)."""
         new = self._row_info[len(self._row_edge) :]
         if new:
-            ids = self._edge_ids
-            edge = [0 if i is None else ids.setdefault(i.edge, len(ids) + 1) for i in new]
+            edge = [0 if i is None else self.edge_id(i.edge) for i in new]
             added = (
                 [i is not None for i in new],
                 [i is not None and i.internal for i in new],

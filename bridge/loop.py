@@ -20,7 +20,6 @@ import collections
 import contextlib
 import dataclasses
 import gc
-import itertools
 import json
 import logging
 import os
@@ -33,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from bridge import crossing, safety
-from bridge.actuate import AHEAD_S, ALONG_LAT_M, Actuator, Located
+from bridge.actuate import AHEAD_S, ALONG_LAT_M, Actuator, LinkTable, Located
 from bridge.config import RunConfig
 from bridge.convert import centre_to_front, to_net
 from bridge.crossing import Crossings, LaneEnds
@@ -276,12 +275,16 @@ class Loop:
         self.events: EventLog | None = None
         self.signals = None  # the SignalLayout, once SUMO runs
         self._minor_links: dict[tuple[str, str], bool] = {}  # (lane, next edge) -> minor link, unsignalised lanes
+        # the signal links at lane ends (`_signal_links`): SignalLayout.link_char by lane and edge id, and by lane row
+        self._links_by_lane: dict[str, list[tuple[int, int]]] | None = None
+        self._signal_link_table = LinkTable()
+        self._signalled_row = np.zeros(0, dtype=bool)  # [rows]
         self._crossings: Crossings | None = None  # the junction topology of the crossing rule (`_drive`)
         self._lane_ends: LaneEnds | None = None  # what lies past each lane's end (`_free_ahead`; None: unread)
         # the crossing rule's crossings: each one's foe lanes as rows of the actuator's lane columns and its junction
         # (whose lanes in are read once, `_junction_of`); and, over all crossings, their foe lanes one after the
         # other, where each crossing's begin, how many it has, and its `_link_states` code (its vehicle gives way)
-        self._crossing_of: dict[tuple[int, str], int] = {}
+        self._crossing_of = LinkTable()  # (lane row, next edge id) -> crossing (-1: none)
         self._crossing_foes: list[np.ndarray] = []
         self._crossing_junction: list[int] = []  # (an index into `_junction_feeders`)
         self._junction_index: dict[str, int] = {}
@@ -290,7 +293,7 @@ class Loop:
         self._crossing_top = 0  # the highest lane row in `_crossing_index`'s foe lanes
         # the arrivals the crossing rule yields to, per (lane row, next edge) of a located vehicle: its way's
         # junction lanes as lane rows, the foes of the first, and its link's `_link_states` code for a major link
-        self._approach_of: dict[tuple[int, str], int] = {}
+        self._approach_of = LinkTable()  # (lane row, next edge id) -> approach
         self._approach_path: list[np.ndarray] = []
         self._approach_foes: list[frozenset[int]] = []  # the foe lanes (rows) of the junction lane it enters
         self._approach_major: list[int] = []
@@ -538,10 +541,13 @@ class Loop:
         act.lane_columns()
         if not self.cfg.safety:
             return
-        keys = []  # (lane row, next edge) of a vehicle on each lane towards each edge its links lead to
+        # (lane row, next edge id) of a vehicle on each lane towards each edge its links lead to
+        at, towards = [], []
         for lane, row in zip(lanes, rows):
-            keys += [(row, edge) for edge in self._crossings.read_lane(lane)]
-        self._add_crossings(act, api, keys)
+            for edge in self._crossings.read_lane(lane):
+                at.append(row)
+                towards.append(act.edge_id(edge))
+        self._add_crossings(act, api, np.array(at, dtype=np.int64), np.array(towards, dtype=np.int64))
         self._lane_ends = act.lane_ends()
 
     def _survey(self, act: Actuator, api, frame, rows: np.ndarray, taken: set) -> _Survey:
@@ -936,20 +942,36 @@ class Loop:
         `within` [k] m (measured on the 500-vehicle bench grid: 94 % of SUMO's `getNextTLS` calls were
         for vehicles on a junction, their next light 179 m or more ahead). "" where none of this is
         known: SUMO is asked."""
-        link_char, signalled, chars = self.signals.link_char, self.signals.signalled_lanes, frame.signal_chars
-        # ("": off lane, or the route's end)
-        lanes, next_edges = act.lane_ids(loc.lane_row[sel]), act.next_edges_at(loc.row[sel])
-        out = []
-        for lane, nxt, end, reach in zip(lanes, next_edges, loc.to_end[sel].tolist(), within.tolist()):
-            state = ""
-            if lane and nxt:
-                if lane in signalled:  # (a junction's internal lane never is)
-                    c = link_char.get((lane, nxt), -1)
-                    state = chars[c] if c >= 0 else ""  # (a lane with no link to the route's next edge)
-                elif end + act.edge_length(nxt) > reach:
-                    state = safety.NO_SIGNAL_WITHIN
-            out.append(state)
-        return out
+        links, signalled = self._signal_links(act)
+        lane, nxt = loc.lane_row[sel], act.next_edge_ids_at(loc.row[sel])  # [k] (0: off lane, or the route's end)
+        out = np.full(len(sel), "", dtype="U1")
+        here = (lane > 0) & (nxt > 0)
+        lit = np.flatnonzero(here & signalled[lane])  # (a junction's internal lane never is)
+        c = links.get(lane[lit], nxt[lit], -1)  # (-1: a lane with no link to the route's next edge)
+        out[lit[c >= 0]] = [frame.signal_chars[i] for i in c[c >= 0].tolist()]
+        dark = np.flatnonzero(here & ~signalled[lane])
+        far = loc.to_end[sel[dark]] + act.edge_lengths(nxt[dark]) > within[dark]
+        out[dark[far]] = safety.NO_SIGNAL_WITHIN
+        return out.tolist()
+
+    def _signal_links(self, act: Actuator) -> tuple[LinkTable, np.ndarray]:
+        """The signal links by lane row (`SignalLayout.link_char`: each one's character in the frame's signal
+        states, by lane row and the edge it leads to) and whether each lane row has one [rows] bool; extended
+        by the lanes met since the last call."""
+        rows = len(act.lane_columns()[0])
+        start = len(self._signalled_row)
+        if rows > start:
+            if self._links_by_lane is None:
+                self._links_by_lane = {}
+                for (lane, edge), c in self.signals.link_char.items():
+                    self._links_by_lane.setdefault(lane, []).append((act.edge_id(edge), c))
+            lanes = act.lane_ids(np.arange(start, rows))
+            got = [(row, e, c) for row, lane in zip(range(start, rows), lanes) for e, c in self._links_by_lane.get(lane, ())]
+            if got:
+                self._signal_link_table.add(*(np.array(col, dtype=np.int64) for col in zip(*got)))
+            signalled = self.signals.signalled_lanes
+            self._signalled_row = np.concatenate([self._signalled_row, [lane in signalled for lane in lanes]])
+        return self._signal_link_table, self._signalled_row
 
     def _minor_at_end(self, act: Actuator, api, loc, sel: np.ndarray) -> np.ndarray:
         """Whether the link at the end of each vehicle's lane towards its route's next edge is a minor one
@@ -996,12 +1018,11 @@ class Loop:
         counts no vehicle whose back only is on the lane: measured on the arterial, none of 1,396 backs
         still on the junction lane their vehicle drove off), and those a located vehicle's back is still on.
         Where `lanes` is None, SUMO is asked how many vehicles are on each foe lane, once a step."""
-        known = self._crossing_of  # (lane row, next edge) -> crossing (-1: none)
-        keys = list(zip(loc.lane_row[sel].tolist(), act.next_edges_at(loc.row[sel])))
-        ids = np.fromiter(map(known.get, keys, itertools.repeat(-2)), np.int64, len(keys))  # [k]
+        lane_row, next_edge = loc.lane_row[sel], act.next_edge_ids_at(loc.row[sel])  # [k]
+        ids = self._crossing_of.get(lane_row, next_edge, -2)  # [k]
         miss = np.flatnonzero(ids == -2)  # (met for the first time: not read before the first step)
         if len(miss):
-            ids[miss] = self._add_crossings(act, api, [keys[j] for j in miss.tolist()])
+            ids[miss] = self._add_crossings(act, api, lane_row[miss], next_edge[miss])
         out = np.full(len(sel), np.inf)
         at = np.flatnonzero(ids >= 0)
         if not len(at):
@@ -1042,30 +1063,34 @@ class Loop:
             out[hit] = dist - safety.STOP_MARGIN_M
         return out
 
-    def _add_crossings(self, act: Actuator, api, keys: list[tuple[int, str]]) -> list[int]:
-        """The crossings (`_crossing_of`) of the keys (lane row, next edge) not known yet [k], read and kept:
-        the junction lane a vehicle on that lane enters towards that edge or, on a junction lane, the one
-        after its inner waiting point (-1: none), with its foe lanes, its `_link_states` code and its junction."""
-        cx, known, got = self._crossings, self._crossing_of, []
+    def _add_crossings(self, act: Actuator, api, lane_rows: np.ndarray, edge_ids: np.ndarray) -> list[int]:
+        """The crossings (`_crossing_of`) of the pairs (lane row, next edge id) [k] not known yet, read and kept
+        (each pair once): the junction lane a vehicle on that lane enters towards that edge or, on a junction
+        lane, the one after its inner waiting point (-1: none), with its foe lanes, its `_link_states` code and
+        its junction."""
+        cx, got = self._crossings, {}
         new, gives_new = [], []  # the foe rows and `_link_states` codes of the crossings read now
-        lanes = act.lane_ids(np.fromiter((key[0] for key in keys), np.int64, len(keys)))
-        for key, lane in zip(keys, lanes):
-            nxt = key[1]
+        keys = LinkTable.keys(lane_rows, edge_ids)
+        once = np.sort(np.unique(keys, return_index=True)[1])  # each pair's first place, in order
+        keys = keys.tolist()
+        lanes = act.lane_ids(lane_rows[once])
+        for j, lane in zip(once.tolist(), lanes):
+            key, nxt = keys[j], act.edge_name(int(edge_ids[j]))
             ahead = (cx.after_wait(lane) if lane.startswith(":") else cx.entered(lane, nxt) if nxt else "") if lane else ""
             if ahead:  # (its own lane is never its foe: a car queued at an inner waiting point waits for others)
                 new.append(act.lane_rows([f for f in cx.foes(ahead) if f != lane]))
                 gives_new.append(self._gives_way(lane, nxt, ahead))
                 self._crossing_foes.append(new[-1])
                 self._crossing_junction.append(self._junction_of(act, api, ahead))
-            known[key] = len(self._crossing_foes) - 1 if ahead else -1
-            got.append(known[key])
+            got[key] = len(self._crossing_foes) - 1 if ahead else -1
+        self._crossing_of.add(lane_rows[once], edge_ids[once], np.array(list(got.values()), dtype=np.int64))
         if new:  # (appended: the crossings read before stay where they are)
             flat, first, sizes, gives = self._crossing_index
             added = np.fromiter(map(len, new), np.int64, len(new))
             self._crossing_index = (np.concatenate([flat, *new]), np.concatenate([first, len(flat) + np.cumsum(added) - added]),
                                     np.concatenate([sizes, added]), np.concatenate([gives, gives_new]))  # fmt: skip
             self._crossing_top = int(self._crossing_index[0].max(initial=0))
-        return got
+        return [got[key] for key in keys]
 
     def _gives_way(self, lane: str, next_edge: str, ahead: str) -> int:
         """Whether a vehicle at the end of `lane` (towards `next_edge`), about to enter junction lane `ahead`,
@@ -1114,17 +1139,22 @@ class Loop:
                               & (loc.to_end < speed * safety.YIELD_HORIZON_S))  # fmt: skip
         if not len(cand):
             return []
-        known, cx = self._approach_of, self._crossings
-        keys = list(zip(loc.lane_row[cand].tolist(), act.next_edges_at(loc.row[cand])))
-        ids = np.fromiter(map(known.get, keys, itertools.repeat(-1)), np.int64, len(keys))  # [c]
-        for j in np.flatnonzero(ids < 0).tolist():  # met for the first time
-            lane, nxt = act.lane_ids(np.array([keys[j][0]]))[0], keys[j][1]
-            path = cx.path(lane, nxt) if nxt else ()
-            self._approach_path.append(act.lane_rows(list(path)))
-            self._approach_foes.append(frozenset(act.lane_rows(list(cx.foes(path[0]))).tolist()) if path else frozenset())
-            self._approach_major.append(self._link_code(lane, nxt, cx.entry_state(lane, nxt), crossing.MAJOR) if path
-                                        else _STATE_NEVER)  # fmt: skip
-            ids[j] = known[keys[j]] = len(self._approach_path) - 1
+        cx = self._crossings
+        lane_row, next_edge = loc.lane_row[cand], act.next_edge_ids_at(loc.row[cand])  # [c]
+        ids = self._approach_of.get(lane_row, next_edge, -1)  # [c]
+        miss = np.flatnonzero(ids < 0)
+        if len(miss):  # met for the first time (each pair once)
+            keys = LinkTable.keys(lane_row[miss], next_edge[miss])
+            once = miss[np.sort(np.unique(keys, return_index=True)[1])]
+            for j, lane in zip(once.tolist(), act.lane_ids(lane_row[once])):
+                nxt = act.edge_name(int(next_edge[j]))
+                path = cx.path(lane, nxt) if nxt else ()
+                self._approach_path.append(act.lane_rows(list(path)))
+                self._approach_foes.append(frozenset(act.lane_rows(list(cx.foes(path[0]))).tolist()) if path else frozenset())
+                self._approach_major.append(self._link_code(lane, nxt, cx.entry_state(lane, nxt), crossing.MAJOR) if path
+                                            else _STATE_NEVER)  # fmt: skip
+            self._approach_of.add(lane_row[once], next_edge[once], len(self._approach_path) - len(once) + np.arange(len(once)))
+            ids[miss] = self._approach_of.get(lane_row[miss], next_edge[miss], -1)
         codes = np.fromiter(map(self._approach_major.__getitem__, ids.tolist()), np.int64, len(ids))  # (not the whole list)
         major = _link_states(codes, frame.signal_chars, crossing.MAJOR)
         cand, ids = cand[major], ids[major]

@@ -2,7 +2,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bridge.actuate import Actuator
+from bridge.actuate import Actuator, LinkTable
 from bridge.loop import Loop
 from bridge.scenario import load_scenario
 from bridge.session import SessionOptions, SumoSession
@@ -86,12 +86,25 @@ def test_route_indices_are_asked_of_sumo_only_when_a_vehicles_edge_changes_and_a
         assert len(asked.sent) < 0.1 * located
 
 
+def test_a_link_table_gives_each_pairs_value_and_the_default_for_pairs_it_has_none_for():
+    """`LinkTable` keeps one value per (lane row, edge id) pair: pairs added in any order, in several
+    calls, are found among others of the same lane row or edge id; pairs never added get the default."""
+    t = LinkTable()
+    assert t.get(np.array([1, 2]), np.array([3, 4]), -2).tolist() == [-2, -2]  # (empty)
+    t.add(np.array([5, 1, 5]), np.array([7, 9, 2]), np.array([10, 11, 12]))
+    t.add(np.array([2**20]), np.array([1]), np.array([13]))
+    got = t.get(np.array([1, 5, 5, 5, 2**20, 1, 0]), np.array([9, 2, 7, 9, 1, 7, 0]), -1)
+    assert got.tolist() == [11, 12, 10, -1, 13, -1, -1]
+    assert t.get(np.zeros(0, np.int64), np.zeros(0, np.int64), -1).tolist() == []
+
+
 def test_the_per_vehicle_rows_follow_the_vehicles_taken_and_a_reused_row_starts_clean():
     """Over 900 steps of the roundabout, each new vehicle taken and commanded, the longest-held handed back
     every 10 steps (it drives on as SUMO's and leaves) and each one gone forgotten: the actuator's
     per-vehicle rows never outnumber twice the most vehicles taken at once (they are reused, not grown
     with the run), and a vehicle that gets the row of one handed back keeps none of its state (no
-    command, its own route, its own route index)."""
+    command, its own route, its own route index). Every located vehicle's next route edge is SUMO's, also as
+    an edge id."""
     scenario = load_scenario(NETWORKS / "roundabout" / "roundabout.sumocfg")
     with SumoSession(SessionOptions(config=scenario.config, out_dir=None)) as sim:
         api = sim.api
@@ -120,6 +133,9 @@ def test_the_per_vehicle_rows_follow_the_vehicles_taken_and_a_reused_row_starts_
             most = max(most, len(taken))
             loc = act.locate(taken, errors)
             assert loc.route_index.tolist() == [api.vehicle.getRouteIndex(v) for v in taken]
+            nxt = [r[i + 1] if i + 1 < len(r) else "" for r, i in zip(map(api.vehicle.getRoute, taken), loc.route_index)]
+            assert act.next_edges_at(loc.row) == nxt  # (and as edge ids)
+            assert [act.edge_name(e) for e in act.next_edge_ids_at(loc.row).tolist()] == nxt
             assert act.advance_all(taken, np.full(len(taken), 5.0), errors) == []
         assert reused >= 10 and len(act._route_len) <= 2 * most + 1, (reused, len(act._route_len), most)
 
