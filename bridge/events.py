@@ -40,6 +40,13 @@ class EventLog:
         self.counts[kind][cause] += n
         self._write(kind, time_s, vids, itertools.repeat(cause), np.asarray(xy, dtype=np.float64).reshape(n, 2))
 
+    def add_where(self, kind: str, cause: str, time_s: float, vids, mask: np.ndarray, xy: np.ndarray) -> None:
+        """`add` for the vehicles of `vids` [n] where `mask` [n] is set, each at its row of `xy` [n, 2] (nothing
+        is selected where none is set: the common case)."""
+        if mask.any():
+            at = np.flatnonzero(mask)
+            self.add(kind, cause, time_s, [vids[j] for j in at.tolist()], xy[at])
+
     def add_coded(self, kind: str, codes: np.ndarray, names: dict[int, str], time_s: float, vids,
                   xy: np.ndarray) -> None:  # fmt: skip
         """`add` for each cause of `names` (code -> cause) in `codes` [n] (a code not in `names`: no event), in

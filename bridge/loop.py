@@ -98,15 +98,24 @@ def _plan_rows(table: VehicleTable, frame_slot: np.ndarray, slots: np.ndarray,
 _STATE_NEVER, _STATE_ALWAYS = -2, -1  # `_link_states` codes of a link whose state is never / always one asked for
 
 
-def _link_states(code: np.ndarray, chars: str, states: frozenset[str]) -> np.ndarray:
-    """[n] bool: whether each link's state is one of `states`, from its code [n]: _STATE_NEVER, _STATE_ALWAYS
-    (a link without a signal, whose state stays), or the index of its signal's character in `chars`
-    (the frame's signal states)."""
+def _state_table(states: frozenset[str]) -> np.ndarray:
+    """[256] bool: which (ASCII) signal state characters are among `states` (`_link_states`' table)."""
+    table = np.zeros(256, dtype=bool)
+    table[[ord(c) for c in states]] = True
+    table.flags.writeable = False
+    return table
+
+
+_GIVES_WAY, _HAS_WAY = _state_table(crossing.MINOR), _state_table(crossing.MAJOR)
+
+
+def _link_states(code: np.ndarray, chars: str, table: np.ndarray) -> np.ndarray:
+    """[n] bool: whether each link's state is one of those of `table` (`_state_table`), from its code [n]:
+    _STATE_NEVER, _STATE_ALWAYS (a link without a signal, whose state stays), or the index of its signal's
+    character in `chars` (the frame's signal states)."""
     out = code == _STATE_ALWAYS
     lit = np.flatnonzero(code >= 0)
     if len(lit):
-        table = np.zeros(256, dtype=bool)  # state character -> one of `states`
-        table[[ord(c) for c in states]] = True
         out[lit] = table[np.frombuffer(chars.encode("ascii"), np.uint8)[code[lit]]]
     return out
 
@@ -710,7 +719,8 @@ class Loop:
             # end for the check to pass instead locked a learned car beside a SUMO car that stood for it
             merge = np.array([j for j in refused if lanes.required[j]], dtype=np.int64)
             blocked = [j for j in refused if not lanes.required[j]]
-            ev.add("intervention", "lane_change_blocked", t_s, [vids[j] for j in blocked], frame.xy[fr[blocked]])
+            if blocked:
+                ev.add("intervention", "lane_change_blocked", t_s, [vids[j] for j in blocked], frame.xy[fr[blocked]])
             for j in blocked:
                 hint_lane[j] = cur_lane[j]
                 along[j] = abs(loc.lat[j] + lateral[j]) < ALONG_LAT_M and act.euler
@@ -776,7 +786,7 @@ class Loop:
                           loc.internal[sel])  # fmt: skip
             speed, cause = self._guard(speed_now, speed, env, slot, max_speed)
             target, backwards = safety.clamp_advance(xy, target, speed, self.dt, yaw, heading)
-            ev.add("intervention", "reverse", t_s, _where(ids, backwards), frame.xy[fr[backwards]])
+            ev.add_where("intervention", "reverse", t_s, ids, backwards, xy)
             rest = np.ones(frame.num_vehicles, dtype=bool)
             rest[fr] = False
             others = np.flatnonzero(rest)
@@ -808,14 +818,14 @@ class Loop:
                     speed[kick], cause[kick], target[kick] = start[kick], safety.OK, started[kick]
                     if blocked.any():  # (those keep their plan: the targets changed, checked again below)
                         checked = None
-                ev.add("intervention", "move_off", t_s, _where(ids, kick), frame.xy[fr[kick]])
-            ev.add_coded("intervention", cause, safety.CAUSES, t_s, ids, frame.xy[fr])
+                ev.add_where("intervention", "move_off", t_s, ids, kick, xy)
+            ev.add_coded("intervention", cause, safety.CAUSES, t_s, ids, xy)
             wanted = target  # [n, 2] (before the box check)
             target, held_now, off = boxes(target) if checked is None else checked
             hint_lane[sel[off]] = cur_lane[sel[off]]
-            ev.add("intervention", "lane_change_blocked", t_s, _where(ids, off), frame.xy[fr[off]])
+            ev.add_where("intervention", "lane_change_blocked", t_s, ids, off, xy)
             speed = np.where(held_now, np.minimum(speed, safety.row_norms(target - xy) / self.dt), speed)
-            ev.add("intervention", "box_overlap", t_s, _where(ids, held_now), frame.xy[fr[held_now]])
+            ev.add_where("intervention", "box_overlap", t_s, ids, held_now, xy)
             # (the held ones whose front is on the lane after a junction, their back still on the junction's
             # lane; the others leave `held`. One whose front is on the junction too stays the layer's where
             # another learned vehicle is near: given SUMO's driver, two learned cars the check held apart on a
@@ -1042,7 +1052,7 @@ class Loop:
 
         asked = ids[at]  # [k'] the crossings of the vehicles at `at`
         busy = crossing.any_taken(taken, flat, first, sizes, asked)  # [k']
-        minor = _link_states(gives[asked], frame.signal_chars, crossing.MINOR) & ~busy  # [k'] their link gives way
+        minor = _link_states(gives[asked], frame.signal_chars, _GIVES_WAY) & ~busy  # [k'] their link gives way
         if minor.any():  # the arrivals on the lanes into their junctions
             junctions = set(map(self._crossing_junction.__getitem__, ids[at[minor]].tolist()))
             arriving = self._arriving(act, loc, frame, rows, [self._junction_feeders[j] for j in junctions])
@@ -1156,7 +1166,7 @@ class Loop:
             self._approach_of.add(lane_row[once], next_edge[once], len(self._approach_path) - len(once) + np.arange(len(once)))
             ids[miss] = self._approach_of.get(lane_row[miss], next_edge[miss], -1)
         codes = np.fromiter(map(self._approach_major.__getitem__, ids.tolist()), np.int64, len(ids))  # (not the whole list)
-        major = _link_states(codes, frame.signal_chars, crossing.MAJOR)
+        major = _link_states(codes, frame.signal_chars, _HAS_WAY)
         cand, ids = cand[major], ids[major]
         s, d = slot[cand], t.decel[slot[cand]]
         calm = safety.safe_speed(loc.to_end[cand] - safety.STOP_MARGIN_M, np.zeros(len(cand)), d, t.tau[s]) \

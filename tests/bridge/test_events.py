@@ -23,3 +23,20 @@ def test_coded_events_are_logged_and_counted_as_one_add_per_cause_in_the_codes_o
     assert text == each.path.read_text()
     assert text.splitlines()[1:3] == ["12.30,v2,intervention,leader_gap,4.50,5.50",
                                       "12.30,v5,intervention,leader_gap,10.50,11.50"]  # fmt: skip
+
+
+def test_an_event_where_a_mask_is_set_is_logged_as_an_add_of_those_vehicles_and_none_for_an_empty_mask(tmp_path):
+    vids = ["a", "b", "c", "d"]
+    xy = np.arange(8, dtype=np.float64).reshape(-1, 2) + 0.25
+    mask = np.array([False, True, False, True])
+    (tmp_path / "where").mkdir()
+    (tmp_path / "add").mkdir()
+    where, add = EventLog(tmp_path / "where"), EventLog(tmp_path / "add")
+    where.add_where("intervention", "box_overlap", 1.0, vids, mask, xy)
+    where.add_where("intervention", "reverse", 1.0, vids, np.zeros(4, dtype=bool), xy)
+    add.add("intervention", "box_overlap", 1.0, ["b", "d"], xy[[1, 3]])
+    where.close()
+    add.close()
+    assert where.counts == add.counts and where.counts["intervention"] == {"box_overlap": 2}
+    assert where.path.read_text() == add.path.read_text()
+    assert where.path.read_text().splitlines()[1] == "1.00,b,intervention,box_overlap,2.25,3.25"
