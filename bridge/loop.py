@@ -43,7 +43,7 @@ from bridge.network import load_map
 from bridge.observe import Observer, VehicleTable
 from bridge.policies import Plan, Policy, Samples, make_policy
 from bridge.route import RouteAhead
-from bridge.safety import pick
+from bridge.safety import every_row, pick
 from bridge.scenario import load_scenario
 from bridge.select import LearnedSelector
 from bridge.session import SessionOptions, SumoSession
@@ -594,9 +594,12 @@ class Loop:
                     minor_at_end=lambda r: self._minor_at_end(act, api, loc, on[r]),
                     crossing_wait=lambda r: self._crossing_wait(act, api, loc, on[r], frame, rows, lanes), dt=self.dt,
                 )  # fmt: skip
-                env.leader_gap[on], env.leader_speed[on] = got.leader_gap, got.leader_speed
-                env.stop_dist[on], env.sumo_speed[on], env.held[on] = got.stop_dist, got.sumo_speed, got.held
-                env.yield_dist[on] = got.yield_dist
+                if every_row(on, len(rows)):  # (most steps: every one surveyed is on a lane)
+                    env = got
+                else:
+                    env.leader_gap[on], env.leader_speed[on] = got.leader_gap, got.leader_speed
+                    env.stop_dist[on], env.sumo_speed[on], env.held[on] = got.stop_dist, got.sumo_speed, got.held
+                    env.yield_dist[on] = got.yield_dist
         return _Survey(vids, pos_of, loc, env, longest)
 
     def _lanes_of_all(self, act: Actuator, frame, rows: np.ndarray, loc, errors) -> tuple[np.ndarray, np.ndarray] | None:
