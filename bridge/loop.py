@@ -798,13 +798,17 @@ class Loop:
             placed, shift = safety.sumo_lane_shift(along[sel], hint_lane[sel], cur_lane[sel], loc.width[sel],
                                                    loc.lat[sel])  # fmt: skip
 
+            changing, rest = hint_lane[sel] != cur_lane[sel], (frame.xy[others], frame.yaw[others], size[frame.slot[others]])
+
             def boxes(to: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # `keep_clear_placed` of the moves to `to`
-                return safety.keep_clear_placed(
-                    xy, to, yaw, size[slot], frame.xy[others], frame.yaw[others], size[frame.slot[others]],
-                    placed, shift, -loc.lat[sel], hint_lane[sel] != cur_lane[sel], heading=heading,
-                )  # fmt: skip
+                return safety.keep_clear_placed(xy, to, yaw, size[slot], *rest, placed, shift, -loc.lat[sel], changing,
+                                                heading=heading, pairs=pairs)  # fmt: skip
+
+            def reach(to: np.ndarray) -> np.ndarray:  # [n] m
+                return safety.placed_reach(xy, to, heading, placed, shift, -loc.lat[sel], changing)
 
             checked = None  # `boxes` of the final targets, where the start's check already is that
+            pairs = None  # the boxes' pairs: found in `boxes`, or once for both checks where a start is checked
             if kickable:
                 kick = np.zeros(len(ids), dtype=bool)  # [n]
                 c = np.flatnonzero(speed_now < below)  # (a few: `move_off` starts no faster one)
@@ -815,6 +819,8 @@ class Loop:
                 if kick.any():  # started only where the box check lets the start through
                     started = target.copy()
                     started[kick] = xy[kick] + heading[kick] * (start[kick] * self.dt)[:, None]
+                    # (each final target is the start's or the plan's: one search serves both checks)
+                    pairs = safety.BoxPairs.find(xy, np.maximum(reach(started), reach(target)), yaw, size[slot], *rest)
                     checked = boxes(started)
                     blocked = kick & checked[1]
                     kick &= ~blocked

@@ -750,7 +750,8 @@ def _landed(xy_now: np.ndarray, target: np.ndarray, heading: np.ndarray, placed:
 def keep_clear_placed(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, size: np.ndarray,
                       xy_rest: np.ndarray, yaw_rest: np.ndarray, size_rest: np.ndarray, placed: np.ndarray,
                       lane_shift: np.ndarray, own_shift: np.ndarray, changing: np.ndarray,
-                      heading: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+                      heading: np.ndarray | None = None,
+                      pairs: BoxPairs | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """`keep_clear` for moves checked where SUMO will put them: the moves `placed` [n] (bool) land
     `lane_shift` [n] m left of where they are now (`placed_by_sumo`), the others at their target. SUMO
     makes a lane change (`changing` [n]) whole or not at all, so a shortened one would still jump the
@@ -761,7 +762,7 @@ def keep_clear_placed(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, s
 
     Both checks share one `BoxPairs`, found for the longer of each vehicle's two possible moves (measured
     at 500 vehicles replanning every 5 steps: the re-check ran on 65 % of the steps, and searched the
-    same boxes again)."""
+    same boxes again). `pairs`: found for moves at least as long (`placed_reach`; None: found here)."""
 
     heading = _f64(unit_heading(yaw) if heading is None else heading)
     xy_now, target, placed = _f64(xy_now), _f64(target), np.asarray(placed, dtype=bool)
@@ -770,17 +771,39 @@ def keep_clear_placed(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, s
         return _landed(xy_now, target, heading, placed, _f64(shift))
 
     first = at(lane_shift)
-    move = row_norms(first - xy_now)  # [n] m
     may_change = placed & changing
-    if may_change.any():  # a change called off lands on the own lane instead: that move may be longer
-        move = np.maximum(move, row_norms(at(np.where(may_change, own_shift, lane_shift)) - xy_now))
-    pairs = BoxPairs.find(xy_now, move, yaw, size, xy_rest, yaw_rest, size_rest)
+    if pairs is None:
+        move = _reach_placed(xy_now, first, at, may_change, lane_shift, own_shift)
+        pairs = BoxPairs.find(xy_now, move, yaw, size, xy_rest, yaw_rest, size_rest)
     cleared, held = keep_clear(xy_now, first, yaw, size, xy_rest, yaw_rest, size_rest, pairs=pairs)
     off = may_change & held
     if off.any():
         cleared, held = keep_clear(xy_now, at(np.where(off, own_shift, lane_shift)), yaw, size, xy_rest, yaw_rest,
                                    size_rest, pairs=pairs)  # fmt: skip
     return cleared, held, off
+
+
+def placed_reach(xy_now: np.ndarray, target: np.ndarray, heading: np.ndarray, placed: np.ndarray,
+                 lane_shift: np.ndarray, own_shift: np.ndarray, changing: np.ndarray) -> np.ndarray:  # fmt: skip
+    """How far [n] (m) each box may move in `keep_clear_placed`'s checks of these moves (the same arguments):
+    `BoxPairs` found for these or longer moves give it the same answer, so one search can serve the checks of
+    several sets of targets."""
+    xy_now, target, placed = _f64(xy_now), _f64(target), np.asarray(placed, dtype=bool)
+    heading = _f64(heading)
+
+    def at(shift: np.ndarray) -> np.ndarray:
+        return _landed(xy_now, target, heading, placed, _f64(shift))
+
+    return _reach_placed(xy_now, at(lane_shift), at, placed & changing, lane_shift, own_shift)
+
+
+def _reach_placed(xy_now, first, at, may_change, lane_shift, own_shift) -> np.ndarray:
+    """[n] m: the longer of each box's two possible moves in `keep_clear_placed` (landing at `first` [n, 2], or
+    where `at(shift)` puts it with a lane change called off)."""
+    move = row_norms(first - xy_now)  # [n] m
+    if may_change.any():  # a change called off lands on the own lane instead: that move may be longer
+        move = np.maximum(move, row_norms(at(np.where(may_change, own_shift, lane_shift)) - xy_now))
+    return move
 
 
 # ---- the box check's compiled loops ----------------------------------------------------------

@@ -807,6 +807,36 @@ def test_box_pairs_found_for_longer_moves_give_every_move_the_same_answer():
     np.testing.assert_array_equal(shared_held, own_held)
 
 
+def test_one_pair_search_for_two_sets_of_targets_gives_each_placed_check_its_own_answer():
+    # the write checks a start of standing cars and then the plan's targets: one `BoxPairs` found for the
+    # longer of the two `placed_reach`es of each car gives both `keep_clear_placed` checks the targets, holds
+    # and called-off lane changes of their own searches (a dense random scene, some moves placed by SUMO
+    # with a lane change)
+    rng = np.random.default_rng(5)
+    n, m = 60, 40
+    xy = rng.uniform(0.0, 60.0, (n + m, 2))
+    yaw = rng.uniform(-np.pi, np.pi, n + m)
+    size = np.column_stack([rng.uniform(4.0, 12.0, n + m), rng.uniform(1.7, 2.6, n + m)])
+    heading = np.column_stack([np.cos(yaw[:n]), np.sin(yaw[:n])])
+    plan = xy[:n] + rng.normal(0.0, 1.5, (n, 2))
+    start = xy[:n] + heading * rng.uniform(0.0, 0.4, n)[:, None]
+    placed, changing = rng.random(n) < 0.5, rng.random(n) < 0.3
+    shift, own = np.where(changing, rng.choice([-3.2, 3.2], n), 0.0), rng.normal(0.0, 0.2, n)
+    args = (placed, shift, own, changing)
+    rest = (xy[n:], yaw[n:], size[n:])
+    reach = np.maximum(*(safety.placed_reach(xy[:n], t, heading, *args) for t in (plan, start)))
+    pairs = safety.BoxPairs.find(xy[:n], reach, yaw[:n], size[:n], *rest)
+    answers = []
+    for target in (plan, start):
+        alone = safety.keep_clear_placed(xy[:n], target, yaw[:n], size[:n], *rest, *args, heading=heading)
+        shared = safety.keep_clear_placed(xy[:n], target, yaw[:n], size[:n], *rest, *args, heading=heading,
+                                          pairs=pairs)  # fmt: skip
+        for a, b in zip(alone, shared):
+            np.testing.assert_array_equal(a, b)
+        answers.append(alone)
+    assert 0 < answers[0][1].sum() < n and answers[0][2].any()  # (conflicts to settle, and a change called off)
+
+
 @pytest.mark.parametrize("n, m, spread", [(60, 40, 60.0), (300, 0, 2000.0), (0, 5, 30.0), (7, 0, 0.0), (1, 1, 5.0)])
 def test_box_pairs_are_every_pair_whose_circles_can_meet_with_the_numpy_geometry(n, m, spread):
     # the compiled pair search against all pairs by brute force, and its axes and extents against
