@@ -54,10 +54,10 @@ class EventLog:
         a call of `add` per cause would give, in one write. Codes are never negative."""
         codes = np.asarray(codes, dtype=np.int64)
         # (a lookup table and bincount, not np.isin and np.unique: 104 -> 56 us a call with 500 codes, 20 named;
-        # a code out of the table's range names nothing)
+        # a code beyond the table's range names nothing)
         named = np.zeros(max(names, default=0) + 2, dtype=bool)  # [C + 2] (the last: every code out of range)
         named[list(names)] = True
-        at = np.flatnonzero(named[np.clip(codes, -1, len(named) - 1)])
+        at = np.flatnonzero(named[np.minimum(codes, len(named) - 1)])  # (np.minimum: np.clip's wrapper costs more)
         if not len(at):
             return
         at = at[np.argsort(codes[at], kind="stable")]

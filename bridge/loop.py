@@ -284,10 +284,13 @@ class Loop:
         self.events: EventLog | None = None
         self.signals = None  # the SignalLayout, once SUMO runs
         self._minor_links: dict[tuple[str, str], bool] = {}  # (lane, next edge) -> minor link, unsignalised lanes
-        # the signal links at lane ends (`_signal_links`): SignalLayout.link_char by lane and edge id, and by lane row
+        # what the survey looks up per lane row of the actuator's lane columns (`_lane_facts`): the signal links at
+        # lane ends (SignalLayout.link_char by lane row and edge id), whether each lane has one, and whether each
+        # ends at an inner waiting point of its junction
         self._links_by_lane: dict[str, list[tuple[int, int]]] | None = None
         self._signal_link_table = LinkTable()
         self._signalled_row = np.zeros(0, dtype=bool)  # [rows]
+        self._waits_row = np.zeros(0, dtype=bool)  # [rows]
         self._crossings: Crossings | None = None  # the junction topology of the crossing rule (`_drive`)
         self._lane_ends: LaneEnds | None = None  # what lies past each lane's end (`_free_ahead`; None: unread)
         # the crossing rule's crossings: each one's foe lanes as rows of the actuator's lane columns and its junction
@@ -961,7 +964,8 @@ class Loop:
         `within` [k] m (measured on the 500-vehicle bench grid: 94 % of SUMO's `getNextTLS` calls were
         for vehicles on a junction, their next light 179 m or more ahead). "" where none of this is
         known: SUMO is asked."""
-        links, signalled = self._signal_links(act)
+        self._lane_facts(act)
+        links, signalled = self._signal_link_table, self._signalled_row
         lane, nxt = loc.lane_row[sel], act.next_edge_ids_at(loc.row[sel])  # [k] (0: off lane, or the route's end)
         out = np.full(len(sel), "", dtype="U1")
         here = (lane > 0) & (nxt > 0)
@@ -973,24 +977,27 @@ class Loop:
         out[dark[far]] = safety.NO_SIGNAL_WITHIN
         return out.tolist()
 
-    def _signal_links(self, act: Actuator) -> tuple[LinkTable, np.ndarray]:
-        """The signal links by lane row (`SignalLayout.link_char`: each one's character in the frame's signal
-        states, by lane row and the edge it leads to) and whether each lane row has one [rows] bool; extended
-        by the lanes met since the last call."""
+    def _lane_facts(self, act: Actuator) -> None:
+        """Extend what the survey looks up per lane row by the lanes met since the last call: the signal links at
+        their ends (`_signal_link_table`: each one's character in the frame's signal states, by lane row and the
+        edge it leads to), whether each lane has one (`_signalled_row`), and whether each is a junction lane that
+        ends at an inner waiting point (`_waits_row`)."""
         rows = len(act.lane_columns()[0])
         start = len(self._signalled_row)
-        if rows > start:
-            if self._links_by_lane is None:
-                self._links_by_lane = {}
-                for (lane, edge), c in self.signals.link_char.items():
-                    self._links_by_lane.setdefault(lane, []).append((act.edge_id(edge), c))
-            lanes = act.lane_ids(np.arange(start, rows))
-            got = [(row, e, c) for row, lane in zip(range(start, rows), lanes) for e, c in self._links_by_lane.get(lane, ())]
-            if got:
-                self._signal_link_table.add(*(np.array(col, dtype=np.int64) for col in zip(*got)))
-            signalled = self.signals.signalled_lanes
-            self._signalled_row = np.concatenate([self._signalled_row, [lane in signalled for lane in lanes]])
-        return self._signal_link_table, self._signalled_row
+        if rows <= start:
+            return
+        if self._links_by_lane is None:
+            self._links_by_lane = {}
+            for (lane, edge), c in self.signals.link_char.items():
+                self._links_by_lane.setdefault(lane, []).append((act.edge_id(edge), c))
+        lanes = act.lane_ids(np.arange(start, rows))
+        got = [(row, e, c) for row, lane in zip(range(start, rows), lanes) for e, c in self._links_by_lane.get(lane, ())]
+        if got:
+            self._signal_link_table.add(*(np.array(col, dtype=np.int64) for col in zip(*got)))
+        signalled, cx = self.signals.signalled_lanes, self._crossings
+        self._signalled_row = np.concatenate([self._signalled_row, [lane in signalled for lane in lanes]])
+        self._waits_row = np.concatenate([self._waits_row, [lane.startswith(":") and bool(cx.after_wait(lane))
+                                                            for lane in lanes]])  # fmt: skip
 
     def _minor_at_end(self, act: Actuator, api, loc, sel: np.ndarray) -> np.ndarray:
         """Whether the link at the end of each vehicle's lane towards its route's next edge is a minor one
@@ -1016,11 +1023,8 @@ class Loop:
         crossing rule, so it is not started there (measured on the grid with `--move-off`, seed 1, 91 s: a
         left-turner started on that part reached its waiting point at 3.6 m/s, too fast to stop for an
         oncoming car, and the two locked the junction)."""
-        out = loc.internal[sel].copy()
-        at = np.flatnonzero(out)
-        if len(at):
-            out[at] = [not self._crossings.after_wait(lane) for lane in act.lane_ids(loc.lane_row[sel[at]])]
-        return out
+        self._lane_facts(act)
+        return loc.internal[sel] & ~self._waits_row[loc.lane_row[sel]]
 
     def _crossing_wait(self, act: Actuator, api, loc, sel: np.ndarray, frame, rows: np.ndarray,
                        lanes: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:  # fmt: skip
