@@ -69,7 +69,8 @@ class Located:
 
     Attributes:
         present: the vehicle is still in the simulation (False: removed since the read).
-        lanes: each vehicle's LaneInfo (None where absent or not on a lane).
+        infos: the actuator's LaneInfo of every lane row (shared, only ever appended to): `lane(j)` is vehicle
+            j's (None where absent or not on a lane).
         lane_row: i64, each vehicle's lane as its row of `Actuator.lane_columns()` (0: absent or off lane).
         pos: m, position on the lane (front bumper).
         lat: m, lateral offset from the lane's centre line, left positive.
@@ -94,7 +95,7 @@ class Located:
     """
 
     present: np.ndarray
-    lanes: list[LaneInfo | None]
+    infos: list[LaneInfo | None]
     lane_row: np.ndarray
     pos: np.ndarray
     lat: np.ndarray
@@ -113,21 +114,25 @@ class Located:
     left_row: np.ndarray
 
     @staticmethod
-    def of(present, lanes, rows, columns, pos, lat, route_index, route_len, next_lanes, next_speed_limit,
+    def of(present, infos, rows, columns, pos, lat, route_index, route_len, next_lanes, next_speed_limit,
            vehicle_row, left_row) -> Located:  # fmt: skip
         """Derive the per-lane arrays once (the write path reads them several times a step): `rows` [n]
         index `columns`, the per-lane arrays of `Actuator.lane_columns()`."""
         on_lane, internal, lane_index, length, width, count, limit = (c[rows] for c in columns)
         to_end = np.where(length > 0.0, length - pos, 0.0)
-        return Located(present, lanes, rows, pos, lat, route_index, route_len, lane_index, on_lane, internal,
+        return Located(present, infos, rows, pos, lat, route_index, route_len, lane_index, on_lane, internal,
                        to_end, width, count, next_lanes, limit, next_speed_limit, vehicle_row, left_row)  # fmt: skip
 
     def subset(self, idx: np.ndarray) -> Located:
         """The rows `idx` [m] (positions into these arrays; all of them in order: this one itself)."""
         if every_row(idx, len(self.present)):
             return self
-        arrays = {f.name: getattr(self, f.name)[idx] for f in dataclasses.fields(self) if f.name != "lanes"}
-        return Located(lanes=list(map(self.lanes.__getitem__, idx.tolist())), **arrays)
+        arrays = {f.name: getattr(self, f.name)[idx] for f in dataclasses.fields(self) if f.name != "infos"}
+        return Located(infos=self.infos, **arrays)
+
+    def lane(self, j: int) -> LaneInfo | None:
+        """Vehicle j's LaneInfo (None where absent or not on a lane)."""
+        return self.infos[self.lane_row[j]]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -137,7 +142,7 @@ class LanePlan:
     Attributes:
         hint_edge(j) / hint_lane: the lane hint for `moveToXY` ("" / -1 on a junction: the route decides).
         normal: on a normal lane (not a junction's internal lane, not off lane).
-        lanes: each vehicle's LaneInfo (as `Located.lanes`).
+        infos, lane_row: each vehicle's LaneInfo is `infos[lane_row[j]]` (as `Located.lane`).
         required: the current lane does not continue the route, so a change is needed.
         release: near the end of its route: hand it to SUMO for good, so it can arrive.
         along: the move can be written as a speed command (see the module docstring).
@@ -148,11 +153,12 @@ class LanePlan:
     release: np.ndarray
     along: np.ndarray
     normal: np.ndarray
-    lanes: list[LaneInfo | None]
+    infos: list[LaneInfo | None]
+    lane_row: np.ndarray
 
     def hint_edge(self, j: int) -> str:
         """The edge of vehicle j's lane hint ("" on a junction)."""
-        return self.lanes[j].edge if self.normal[j] else ""
+        return self.infos[self.lane_row[j]].edge if self.normal[j] else ""
 
 
 class LinkTable:
@@ -385,10 +391,9 @@ class Actuator:
         else:  # read one by one above: kept for the vehicles still there
             here = np.flatnonzero(present)
             self._keep_route_indices(vr[here], rows[here], edge[here], ri[here])
-        lanes = list(map(self._row_info.__getitem__, rows.tolist()))
         nl = self._next_lanes[vr]
         nl[~present] = 0
-        return Located.of(present, lanes, rows, columns, pos, lat, ri, self._route_len[vr], nl, self._next_limit[vr],
+        return Located.of(present, self._row_info, rows, columns, pos, lat, ri, self._route_len[vr], nl, self._next_limit[vr],
                           vr, self._left_lanes(vr, rows, present, columns[1]))  # fmt: skip
 
     def _left_lanes(self, vr: np.ndarray, rows: np.ndarray, present: np.ndarray, internal: np.ndarray) -> np.ndarray:
@@ -530,7 +535,7 @@ class Actuator:
             loc.internal, loc.on_lane, loc.to_end, loc.lane_index, loc.width, loc.lane_count, loc.lat, loc.pos,
             loc.route_index, loc.route_len, loc.next_lanes, lateral, lateral_ahead, speed, length, self.euler,
         )  # fmt: skip
-        return LanePlan(want, required, release, along, normal, loc.lanes)
+        return LanePlan(want, required, release, along, normal, loc.infos, loc.lane_row)
 
     def commanded(self, vids: list[str]) -> np.ndarray:
         """The last speed [n] (m/s) sent to each vehicle with `setSpeed` (NaN: none since it was taken)."""

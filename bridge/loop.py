@@ -1081,7 +1081,7 @@ class Loop:
         hit = at[busy]  # [h] positions in sel
         if len(hit):
             sel_hit = sel[hit]
-            length = np.array([loc.lanes[i].length if loc.internal[i] else 0.0 for i in sel_hit.tolist()])
+            length = np.array([loc.lane(i).length if loc.internal[i] else 0.0 for i in sel_hit.tolist()])
             dist = np.where(loc.internal[sel_hit], length - loc.pos[sel_hit], loc.to_end[sel_hit])
             out[hit] = dist - safety.STOP_MARGIN_M
         return out

@@ -287,7 +287,7 @@ def test_the_next_stop_line_past_an_unsignalled_lane_end_is_never_nearer_than_th
         ids = list(frame.ids)
         loc = act.locate(ids, Loop._traci_errors())
         for j, vid in enumerate(ids):
-            info, route, ri = loc.lanes[j], api.vehicle.getRoute(vid), int(loc.route_index[j])
+            info, route, ri = loc.lane(j), api.vehicle.getRoute(vid), int(loc.route_index[j])
             if info is None or ri + 1 >= len(route):
                 continue
             if not info.internal and f"{info.edge}_{info.index}" in obs.signals.signalled_lanes:
@@ -313,7 +313,7 @@ def test_every_junction_foe_of_a_vehicle_at_a_red_stop_line_lies_beyond_the_stop
         ids = list(frame.ids)
         loc = act.locate(ids, Loop._traci_errors())
         for j, vid in enumerate(ids):
-            info, route, ri = loc.lanes[j], api.vehicle.getRoute(vid), int(loc.route_index[j])
+            info, route, ri = loc.lane(j), api.vehicle.getRoute(vid), int(loc.route_index[j])
             if info is None or info.internal or ri + 1 >= len(route):
                 continue
             c = obs.signals.link_char.get((f"{info.edge}_{info.index}", route[ri + 1]))
@@ -700,7 +700,7 @@ def test_a_car_held_on_a_junction_lane_is_let_go_whatever_the_light_of_the_next_
             continue  # (SUMO's answer read at a step is its driver's of the step before)
         assert env.held[0] and env.sumo_speed[0] == 0.0
         # the first link SUMO lists lies past the next junction, not at the end of the car's junction lane
-        assert junction_of(links[0][4]) != junction_of(loc.lanes[0].edge + "_0"), links[0]
+        assert junction_of(links[0][4]) != junction_of(loc.lane(0).edge + "_0"), links[0]
         safety.let_go(api.vehicle, [vid], env, np.array([0.26]))  # asked: the next junction's red answers
         assert env.sumo_speed[0] < safety.MOVING_MPS
         safety.let_go(api.vehicle, [vid], env, np.array([0.26]), on_junction=np.array([True]))
