@@ -580,8 +580,8 @@ class Loop:
         longest = float(self.table.length[frame.slot].max(initial=0.0))  # m
         env = None
         if self.cfg.safety:
-            env = safety.Surroundings.nothing(len(rows))
             on = np.flatnonzero(loc.present & loc.on_lane)  # [m'] positions in rows
+            env = safety.Surroundings.nothing(len(rows)) if not every_row(on, len(rows)) or not len(on) else None
             if len(on):
                 table, fr = self.table, rows[on]
                 slot, ids, speed_now = frame.slot[fr], pick(vids, on), frame.speed[fr]
@@ -597,7 +597,7 @@ class Loop:
                     minor_at_end=lambda r: self._minor_at_end(act, api, loc, on[r]),
                     crossing_wait=lambda r: self._crossing_wait(act, api, loc, on[r], frame, rows, lanes), dt=self.dt,
                 )  # fmt: skip
-                if every_row(on, len(rows)):  # (most steps: every one surveyed is on a lane)
+                if env is None:  # (most steps: every one surveyed is on a lane)
                     env = got
                 else:
                     env.leader_gap[on], env.leader_speed[on] = got.leader_gap, got.leader_speed
