@@ -801,11 +801,12 @@ class Loop:
             placed, shift = safety.sumo_lane_shift(along[sel], hint_lane[sel], cur_lane[sel], loc.width[sel],
                                                    loc.lat[sel])  # fmt: skip
 
-            changing, rest = hint_lane[sel] != cur_lane[sel], (frame.xy[others], frame.yaw[others], size[frame.slot[others]])
+            changing = hint_lane[sel] != cur_lane[sel]
+            others_boxes = (frame.xy[others], frame.yaw[others], size[frame.slot[others]])  # where they stand
 
             def boxes(to: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # `keep_clear_placed` of the moves to `to`
-                return safety.keep_clear_placed(xy, to, yaw, size[slot], *rest, placed, shift, -loc.lat[sel], changing,
-                                                heading=heading, pairs=pairs)  # fmt: skip
+                return safety.keep_clear_placed(xy, to, yaw, size[slot], *others_boxes, placed, shift, -loc.lat[sel],
+                                                changing, heading=heading, pairs=pairs)  # fmt: skip
 
             def reach(to: np.ndarray) -> np.ndarray:  # [n] m
                 return safety.placed_reach(xy, to, heading, placed, shift, -loc.lat[sel], changing)
@@ -823,7 +824,8 @@ class Loop:
                     started = target.copy()
                     started[kick] = xy[kick] + heading[kick] * (start[kick] * self.dt)[:, None]
                     # (each final target is the start's or the plan's: one search serves both checks)
-                    pairs = safety.BoxPairs.find(xy, np.maximum(reach(started), reach(target)), yaw, size[slot], *rest)
+                    pairs = safety.BoxPairs.find(xy, np.maximum(reach(started), reach(target)), yaw, size[slot],
+                                                 *others_boxes)  # fmt: skip
                     checked = boxes(started)
                     blocked = kick & checked[1]
                     kick &= ~blocked
