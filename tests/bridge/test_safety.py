@@ -785,15 +785,22 @@ def test_a_learned_car_on_a_side_street_yields_to_the_main_road_where_its_minor_
     assert yielded >= 3
 
 
+def _dense_boxes(seed: int, count: int) -> tuple[np.random.Generator, np.ndarray, np.ndarray, np.ndarray]:
+    """A dense random scene of `count` cars and trucks on 60 x 60 m: the generator (to draw moves with), the box
+    centres [count, 2], headings [count] and sizes [count, 2] (length, width)."""
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(0.0, 60.0, (count, 2))
+    yaw = rng.uniform(-np.pi, np.pi, count)
+    size = np.column_stack([rng.uniform(4.0, 12.0, count), rng.uniform(1.7, 2.6, count)])
+    return rng, xy, yaw, size
+
+
 def test_box_pairs_found_for_longer_moves_give_every_move_the_same_answer():
     # a dense random scene (60 moved cars among 40 standing ones): the pairs found for moves up to three
     # times as long as the real ones (keep_clear_placed finds one set for both of its checks) hold
     # the same conflicts, so the check gives the same targets and holds as with its own pairs
-    rng = np.random.default_rng(3)
     n, m = 60, 40
-    xy = rng.uniform(0.0, 60.0, (n + m, 2))
-    yaw = rng.uniform(-np.pi, np.pi, n + m)
-    size = np.column_stack([rng.uniform(4.0, 12.0, n + m), rng.uniform(1.7, 2.6, n + m)])
+    rng, xy, yaw, size = _dense_boxes(3, n + m)
     target = xy[:n] + rng.normal(0.0, 1.5, (n, 2))
     kw = dict(yaw=yaw[:n], size=size[:n], xy_rest=xy[n:], yaw_rest=yaw[n:], size_rest=size[n:])
     own, own_held = safety.keep_clear(xy[:n], target, **kw)
@@ -812,11 +819,8 @@ def test_one_pair_search_for_two_sets_of_targets_gives_each_placed_check_its_own
     # longer of the two `placed_reach`es of each car gives both `keep_clear_placed` checks the targets, holds
     # and called-off lane changes of their own searches (a dense random scene, some moves placed by SUMO
     # with a lane change)
-    rng = np.random.default_rng(5)
     n, m = 60, 40
-    xy = rng.uniform(0.0, 60.0, (n + m, 2))
-    yaw = rng.uniform(-np.pi, np.pi, n + m)
-    size = np.column_stack([rng.uniform(4.0, 12.0, n + m), rng.uniform(1.7, 2.6, n + m)])
+    rng, xy, yaw, size = _dense_boxes(5, n + m)
     heading = np.column_stack([np.cos(yaw[:n]), np.sin(yaw[:n])])
     plan = xy[:n] + rng.normal(0.0, 1.5, (n, 2))
     start = xy[:n] + heading * rng.uniform(0.0, 0.4, n)[:, None]
