@@ -175,6 +175,11 @@ class LinkTable:
         """The table's key [n] of each pair."""
         return (np.asarray(lane_rows, dtype=np.int64) << 32) | np.asarray(edge_ids, dtype=np.int64)
 
+    @staticmethod
+    def once(lane_rows: np.ndarray, edge_ids: np.ndarray) -> np.ndarray:
+        """The positions [u] of each pair's first place among these [n], in order (to `add` each pair once)."""
+        return np.sort(np.unique(LinkTable.keys(lane_rows, edge_ids), return_index=True)[1])
+
     def get(self, lane_rows: np.ndarray, edge_ids: np.ndarray, default: int) -> np.ndarray:
         """The value [n] of each pair (`default` where it has none)."""
         key = self.keys(lane_rows, edge_ids)
@@ -229,8 +234,7 @@ class Actuator:
         self._index_edge = np.full(1, -1, dtype=np.int64)  # [R] edge id at its last route index read (-1: none)
         self._index = np.full(1, -1, dtype=np.int64)  # [R] that route index
         self._next_lanes = np.zeros(1, dtype=np.int64)  # [R] `Located.next_lanes` at that index
-        self._next_edge: list[str] = [""]  # [R] the route's edge after that index ("": none)
-        self._next_edge_id = np.zeros(1, dtype=np.int64)  # [R] its edge id (0: none)
+        self._next_edge_id = np.zeros(1, dtype=np.int64)  # [R] the route's edge after that index, as an id (0: none)
         self._next_limit = np.full(1, math.inf)  # [R] that edge's speed limit (m/s; inf: none)
         # the lane row each was on when last located, and the junction lane it drove off last (`Located.left_row`)
         self._lane_at = np.zeros(1, dtype=np.int64)  # [R]
@@ -246,7 +250,6 @@ class Actuator:
                 a = getattr(self, name)
                 setattr(self, name, np.concatenate([a, np.repeat(a[:1], n)]))
             self._routes += [()] * n
-            self._next_edge += [""] * n
             self._spare.extend(range(2 * n - 1, n - 1, -1))
         return self._spare.pop()
 
@@ -312,7 +315,7 @@ class Actuator:
         for name in self._ROW_ARRAYS:
             a = getattr(self, name)
             a[r] = a[0]
-        self._routes[r], self._next_edge[r] = (), ""
+        self._routes[r] = ()
         self._spare.append(r)
 
     # ---- topology caches ---------------------------------------------------------------------
@@ -430,7 +433,7 @@ class Actuator:
             ok = self.lanes_to(info.edge, route[i + 1]) if info and not info.internal and i + 1 < len(route) else ()
             self._index_edge[r], self._index[r] = e, i
             self._next_lanes[r] = sum(1 << lane for lane in ok)
-            self._next_edge[r] = nxt = route[i + 1] if 0 <= i < len(route) - 1 else ""
+            nxt = route[i + 1] if 0 <= i < len(route) - 1 else ""
             self._next_edge_id[r] = self.edge_id(nxt) if nxt else 0
             self._next_limit[r] = self.lane_info(f"{nxt}_0").speed if nxt else math.inf  # (its first lane's)
 
@@ -445,7 +448,7 @@ class Actuator:
     def next_edges_at(self, vr: np.ndarray) -> list[str]:
         """The edge after the route index of each located vehicle at rows `vr` [n] (`Located.row`; "": its
         route ends there, or not known)."""
-        return list(map(self._next_edge.__getitem__, vr.tolist()))
+        return list(map(self._edge_names.__getitem__, self._next_edge_id[vr].tolist()))
 
     def next_edge_ids_at(self, vr: np.ndarray) -> np.ndarray:
         """`next_edges_at` as edge ids [n] (`edge_id`; 0: none)."""

@@ -581,7 +581,8 @@ class Loop:
         env = None
         if self.cfg.safety:
             on = np.flatnonzero(loc.present & loc.on_lane)  # [m'] positions in rows
-            env = safety.Surroundings.nothing(len(rows)) if not every_row(on, len(rows)) or not len(on) else None
+            everyone = len(on) > 0 and every_row(on, len(rows))  # (most steps: every one surveyed is on a lane)
+            env = None if everyone else safety.Surroundings.nothing(len(rows))
             if len(on):
                 table, fr = self.table, rows[on]
                 slot, ids, speed_now = frame.slot[fr], pick(vids, on), frame.speed[fr]
@@ -597,7 +598,7 @@ class Loop:
                     minor_at_end=lambda r: self._minor_at_end(act, api, loc, on[r]),
                     crossing_wait=lambda r: self._crossing_wait(act, api, loc, on[r], frame, rows, lanes), dt=self.dt,
                 )  # fmt: skip
-                if env is None:  # (most steps: every one surveyed is on a lane)
+                if everyone:
                     env = got
                 else:
                     env.leader_gap[on], env.leader_speed[on] = got.leader_gap, got.leader_speed
@@ -1095,9 +1096,8 @@ class Loop:
         its junction."""
         cx, got = self._crossings, {}
         new, gives_new = [], []  # the foe rows and `_link_states` codes of the crossings read now
-        keys = LinkTable.keys(lane_rows, edge_ids)
-        once = np.sort(np.unique(keys, return_index=True)[1])  # each pair's first place, in order
-        keys = keys.tolist()
+        keys = LinkTable.keys(lane_rows, edge_ids).tolist()
+        once = LinkTable.once(lane_rows, edge_ids)
         lanes = act.lane_ids(lane_rows[once])
         for j, lane in zip(once.tolist(), lanes):
             key, nxt = keys[j], act.edge_name(int(edge_ids[j]))
@@ -1169,8 +1169,7 @@ class Loop:
         ids = self._approach_of.get(lane_row, next_edge, -1)  # [c]
         miss = np.flatnonzero(ids < 0)
         if len(miss):  # met for the first time (each pair once)
-            keys = LinkTable.keys(lane_row[miss], next_edge[miss])
-            once = miss[np.sort(np.unique(keys, return_index=True)[1])]
+            once = miss[LinkTable.once(lane_row[miss], next_edge[miss])]
             for j, lane in zip(once.tolist(), act.lane_ids(lane_row[once])):
                 nxt = act.edge_name(int(next_edge[j]))
                 path = cx.path(lane, nxt) if nxt else ()

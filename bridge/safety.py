@@ -765,13 +765,7 @@ def keep_clear_placed(xy_now: np.ndarray, target: np.ndarray, yaw: np.ndarray, s
     same boxes again). `pairs`: found for moves at least as long (`placed_reach`; None: found here)."""
 
     heading = _f64(unit_heading(yaw) if heading is None else heading)
-    xy_now, target, placed = _f64(xy_now), _f64(target), np.asarray(placed, dtype=bool)
-
-    def at(shift: np.ndarray) -> np.ndarray:  # [n, 2] where each box lands
-        return _landed(xy_now, target, heading, placed, _f64(shift))
-
-    first = at(lane_shift)
-    may_change = placed & changing
+    xy_now, first, at, may_change = _placements(xy_now, target, heading, placed, lane_shift, changing)
     if pairs is None:
         move = _reach_placed(xy_now, first, at, may_change, lane_shift, own_shift)
         pairs = BoxPairs.find(xy_now, move, yaw, size, xy_rest, yaw_rest, size_rest)
@@ -788,13 +782,20 @@ def placed_reach(xy_now: np.ndarray, target: np.ndarray, heading: np.ndarray, pl
     """How far [n] (m) each box may move in `keep_clear_placed`'s checks of these moves (the same arguments):
     `BoxPairs` found for these or longer moves give it the same answer, so one search can serve the checks of
     several sets of targets."""
-    xy_now, target, placed = _f64(xy_now), _f64(target), np.asarray(placed, dtype=bool)
-    heading = _f64(heading)
+    xy_now, first, at, may_change = _placements(xy_now, target, _f64(heading), placed, lane_shift, changing)
+    return _reach_placed(xy_now, first, at, may_change, lane_shift, own_shift)
 
-    def at(shift: np.ndarray) -> np.ndarray:
+
+def _placements(xy_now, target, heading, placed, lane_shift, changing) -> tuple:
+    """What `keep_clear_placed` and `placed_reach` check (their arguments): the boxes now [n, 2] (f64), where
+    each lands [n, 2], the function `at(shift)` [n, 2] that places them with other lane shifts, and which
+    moves may have their lane change called off [n]."""
+    xy_now, target, placed = _f64(xy_now), _f64(target), np.asarray(placed, dtype=bool)
+
+    def at(shift: np.ndarray) -> np.ndarray:  # [n, 2] where each box lands
         return _landed(xy_now, target, heading, placed, _f64(shift))
 
-    return _reach_placed(xy_now, at(lane_shift), at, placed & changing, lane_shift, own_shift)
+    return xy_now, at(lane_shift), at, placed & changing
 
 
 def _reach_placed(xy_now, first, at, may_change, lane_shift, own_shift) -> np.ndarray:
