@@ -239,9 +239,15 @@ class Actuator:
         # the lane row each was on when last located, and the junction lane it drove off last (`Located.left_row`)
         self._lane_at = np.zeros(1, dtype=np.int64)  # [R]
         self._left = np.zeros(1, dtype=np.int64)  # [R]
+        # the loop step at which each was last located, with its lane row and position on the lane then (-1, NaN:
+        # none since it was taken, or placed by `moveToXY` since): its lane is known without asking while it stays
+        self._step_at = np.full(1, -1, dtype=np.int64)  # [R]
+        self._row_at = np.zeros(1, dtype=np.int64)  # [R]
+        self._pos_at = np.full(1, np.nan)  # [R] m
+        self._row_length = np.zeros(0)  # [rows] each lane row's length (m; internal lanes too, 0: not on a lane)
 
     _ROW_ARRAYS = ("_commanded", "_route_len", "_index_edge", "_index", "_next_lanes", "_next_edge_id", "_next_limit",
-                   "_lane_at", "_left")  # fmt: skip
+                   "_lane_at", "_left", "_step_at", "_row_at", "_pos_at")  # fmt: skip
 
     def _new_row(self) -> int:
         if not self._spare:  # full: double (row 0 stays the defaults)
@@ -362,15 +368,33 @@ class Actuator:
         return length
 
     # ---- per step ----------------------------------------------------------------------------
-    def locate(self, vids: list[str], errors: tuple[type[BaseException], ...]) -> Located:
+    def locate(self, vids: list[str], errors: tuple[type[BaseException], ...], step: int | None = None,
+               reach: np.ndarray | None = None) -> Located:  # fmt: skip
         """Lane, position and route progress of each vehicle; a vehicle that raises one of `errors`
-        (removed since the read) is marked absent."""
+        (removed since the read) is marked absent.
+
+        `step` (the loop's step count) and `reach` [n] (m, at least how far each vehicle can have driven
+        in the last step): a vehicle located at the step before is still on the lane it was on then where
+        its position on it has not decreased and that lane is longer than its `reach`. Leaving a lane takes
+        it onto the next at its advance less the rest of the lane, which is less than where it was unless
+        the advance is longer than the lane. Only the others are asked for their lane (SUMO changes no
+        taken vehicle's lane: lane change mode 0; one placed by `moveToXY` is asked; not with `lateral`,
+        where a lane change is a lateral move). None: every vehicle is asked."""
         v = self.vehicle
         n = len(vids)
         ri = None  # the route indices: from the cache below, unless read here
+        vr = self.rows_of(vids)  # [n]
         try:  # the common case, no vehicle gone: one bound getter per column
-            lane_ids = list(map(v.getLaneID, vids))
             pos = np.fromiter(map(v.getLanePosition, vids), np.float64, n)
+            if step is None or reach is None or self.lateral:
+                rows = self.lane_rows(list(map(v.getLaneID, vids)))
+            else:
+                rows = self._row_at[vr]  # [n] where each was (row 0: nowhere known)
+                self.lane_columns()  # (every row known has its length)
+                kept = (self._step_at[vr] == step - 1) & (pos >= self._pos_at[vr]) & (self._row_length[rows] > reach)
+                ask = np.flatnonzero(~kept)
+                if len(ask):
+                    rows[ask] = self.lane_rows(list(map(v.getLaneID, pick(vids, ask))))
             lat = np.fromiter(map(v.getLateralLanePosition, vids), np.float64, n) if self.lateral else np.zeros(n)
             present = np.ones(n, dtype=bool)
         except errors:  # some vehicle left since the read: find which, one by one
@@ -382,11 +406,10 @@ class Actuator:
                     pos[j], lat[j], ri[j] = v.getLanePosition(vid), v.getLateralLanePosition(vid), v.getRouteIndex(vid)
                 except errors:
                     present[j] = False
-        rows = self.lane_rows(lane_ids)
+            rows = self.lane_rows(lane_ids)
         rows[~present] = 0
         columns = self.lane_columns()
         edge = self._row_edge[rows]  # [n] edge ids
-        vr = self.rows_of(vids)  # [n]
         for j in np.flatnonzero((vr == 0) & present).tolist():  # (located for the first time, not taken)
             vr[j] = self._row_of[vids[j]] = self._new_row()
         if ri is None:
@@ -396,6 +419,9 @@ class Actuator:
             self._keep_route_indices(vr[here], rows[here], edge[here], ri[here])
         nl = self._next_lanes[vr]
         nl[~present] = 0
+        if step is not None:  # (where each one is now: `reach`'s start at the next step)
+            here = vr[present]
+            self._step_at[here], self._row_at[here], self._pos_at[here] = step, rows[present], pos[present]
         return Located.of(present, self._row_info, rows, columns, pos, lat, ri, self._route_len[vr], nl, self._next_limit[vr],
                           vr, self._left_lanes(vr, rows, present, columns[1]))  # fmt: skip
 
@@ -519,6 +545,7 @@ class Actuator:
                 [math.inf if i is None or i.internal else i.speed for i in new],
             )
             self._row_edge = np.concatenate([self._row_edge, np.array(edge, dtype=np.int64)])
+            self._row_length = np.concatenate([self._row_length, [0.0 if i is None else i.length for i in new]])
             self._columns = tuple(np.concatenate([c, np.array(a, dtype=c.dtype)]) for c, a in zip(self._columns, added))
         return self._columns
 
@@ -558,6 +585,7 @@ class Actuator:
         speed = speed if speed > 0.0 else 0.0
         r = self._row_of.get(vid, 0)
         self._commanded[r] = np.nan  # (kept only once both calls went through)
+        self._step_at[r], self._pos_at[r] = -1, np.nan  # (it may land on another lane: asked at the next locate)
         v.setSpeed(vid, speed)
         v.moveToXY(vid, edge, lane, front_xy[0], front_xy[1], self.invalid_angle, 1)
         if r:

@@ -86,6 +86,70 @@ def test_route_indices_are_asked_of_sumo_only_when_a_vehicles_edge_changes_and_a
         assert len(asked.sent) < 0.1 * located
 
 
+def test_a_vehicle_located_at_each_step_is_asked_for_its_lane_only_where_it_may_have_left_it(tmp_path, monkeypatch):
+    """With every vehicle learned (the loop's own moves: speed commands and `moveToXY` placements), each
+    located lane is SUMO's at every step, on the grid and the roundabout, while SUMO is asked for the
+    lanes of a small part of the vehicles located: the others stayed on the lane they were on at the
+    step before (their position on it did not fall, and it is longer than a step's drive)."""
+    import libsumo
+
+    from bridge.config import RunConfig
+
+    seen = {"located": 0, "wrong": 0}
+    asked: list[_Counting] = []
+    locate = Actuator.locate
+
+    def checked(self, vids, errors, step=None, reach=None):
+        if not asked:
+            asked.append(_Counting(self.vehicle.getLaneID))
+            self.vehicle.getLaneID = asked[0]
+        loc = locate(self, vids, errors, step, reach)
+        here = np.flatnonzero(loc.present).tolist()
+        lanes = self.lane_ids(loc.lane_row[here])
+        seen["located"] += len(here)
+        seen["wrong"] += sum(lane != libsumo.vehicle.getLaneID(vids[j]) for j, lane in zip(here, lanes))
+        return loc
+
+    monkeypatch.setattr(Actuator, "locate", checked)
+    placed = 0
+    for net, steps in (("grid", 400), ("roundabout", 400)):
+        asked.clear()
+        seen.update(located=0, wrong=0)
+        cfg = RunConfig(scenario=str(NETWORKS / net / f"{net}.sumocfg"), policy="cv", steps=steps, fcd=False,
+                        out=str(tmp_path / net), progress=False).validate()  # fmt: skip
+        summary = Loop(cfg).run()
+        placed += summary["events"]["moves"]["xy"]
+        assert seen["located"] > 3000 and seen["wrong"] == 0, (net, seen)
+        assert len(asked[0].sent) < 0.2 * seen["located"], (net, len(asked[0].sent), seen)
+    assert placed > 0  # (some vehicles were placed by `moveToXY`, and located on their new lanes)
+
+
+def test_a_vehicle_that_may_have_driven_past_its_lanes_end_or_was_not_located_at_the_step_before_is_asked(grid_cfg):
+    """`locate` keeps a lane only for a vehicle located at the step before whose lane is longer than its
+    `reach`: with a reach longer than any lane every vehicle is asked, as after a step without a locate."""
+    scenario = load_scenario(grid_cfg)
+    with SumoSession(SessionOptions(config=scenario.config, out_dir=None)) as sim:
+        for _ in range(150):
+            sim.step()
+        api = sim.api
+        ids = list(api.vehicle.getIDList())[:10]
+        act, errors = Actuator(api, lateral=False), Loop._traci_errors()  # (no sublanes: lanes are kept)
+        for vid in ids:
+            act.take(vid)
+        asked = act.vehicle.getLaneID = _Counting(act.vehicle.getLaneID)
+        near, far = np.full(len(ids), 0.1), np.full(len(ids), 1e4)
+        calls = []
+        for step, reach in ((0, near), (1, near), (2, far), (4, near), (5, near)):  # (no locate at step 3)
+            act.advance_all(ids, np.full(len(ids), 1.0), errors)
+            sim.step()
+            before = len(asked.sent)
+            loc = act.locate(ids, errors, step, reach)
+            calls.append(len(asked.sent) - before)
+            assert act.lane_ids(loc.lane_row) == [api.vehicle.getLaneID(v) for v in ids]
+        assert calls[0] == calls[2] == calls[3] == len(ids)
+        assert calls[1] < len(ids) and calls[4] < len(ids)
+
+
 def test_a_link_table_gives_each_pairs_value_and_the_default_for_pairs_it_has_none_for():
     """`LinkTable` keeps one value per (lane row, edge id) pair: pairs added in any order, in several
     calls, are found among others of the same lane row or edge id; pairs never added get the default."""
