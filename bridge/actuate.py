@@ -182,11 +182,12 @@ class LinkTable:
 
     def get(self, lane_rows: np.ndarray, edge_ids: np.ndarray, default: int) -> np.ndarray:
         """The value [n] of each pair (`default` where it has none)."""
-        key = self.keys(lane_rows, edge_ids)
-        if not len(self._keys):
-            return np.full(len(key), default, dtype=np.int64)
-        at = np.minimum(np.searchsorted(self._keys, key), len(self._keys) - 1)
-        return np.where(self._keys[at] == key, self._values[at], default)
+        return _table_get(self._keys, self._values, _i64(lane_rows), _i64(edge_ids), default)
+
+    @property
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """The sorted keys [k] and their values [k] (for compiled loops that look pairs up: `table_get`)."""
+        return self._keys, self._values
 
     def add(self, lane_rows: np.ndarray, edge_ids: np.ndarray, values: np.ndarray) -> None:
         """Keep the values [n] of pairs the table has none for (each pair once)."""
@@ -494,15 +495,18 @@ class Actuator:
 
     def edge_lengths(self, edge_ids: np.ndarray) -> np.ndarray:
         """`edge_length` [n] (m) of the edges with these ids [n] (each > 0), read once per edge."""
+        return self.edge_length_table(edge_ids)[edge_ids]
+
+    def edge_length_table(self, edge_ids: np.ndarray) -> np.ndarray:
+        """`edge_length` of every edge id [E] (NaN: not read yet; 0, no edge: NaN), with those of `edge_ids` [n]
+        (ids > 0; 0: skipped) read where they were not yet (once per edge)."""
         if len(self._edge_len) < len(self._edge_names):
             self._edge_len = np.concatenate([self._edge_len, np.full(len(self._edge_names) - len(self._edge_len), np.nan)])
-        got = self._edge_len[edge_ids]
-        new = np.isnan(got)
+        new = np.isnan(self._edge_len[edge_ids]) & (edge_ids > 0)
         if new.any():  # (met for the first time)
             for e in set(edge_ids[new].tolist()):
                 self._edge_len[e] = self.edge_length(self._edge_names[e])
-            got = self._edge_len[edge_ids]
-        return got
+        return self._edge_len
 
     def lane_rows(self, lane_ids: list[str]) -> np.ndarray:
         """Each lane's row [n] of lane_columns() (0: "", not on a lane); lanes met for the first time are read."""
@@ -617,6 +621,32 @@ class Actuator:
                     commanded[r] = np.nan
                     failed.append(j)
             return failed
+
+
+def _i64(a) -> np.ndarray:
+    return a if isinstance(a, np.ndarray) and a.dtype == np.int64 else np.asarray(a, dtype=np.int64)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def table_get(keys: np.ndarray, values: np.ndarray, lane_row: int, edge_id: int, default: int) -> int:
+    """`LinkTable.get` of one pair, from its `arrays` (a binary search of the sorted keys)."""
+    key = (lane_row << 32) | edge_id
+    lo, hi = 0, len(keys)
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if keys[mid] < key:
+            lo = mid + 1
+        else:
+            hi = mid
+    return values[lo] if lo < len(keys) and keys[lo] == key else default
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _table_get(keys, values, lane_rows, edge_ids, default) -> np.ndarray:
+    out = np.empty(len(lane_rows), np.int64)
+    for i in range(len(lane_rows)):
+        out[i] = table_get(keys, values, lane_rows[i], edge_ids[i], default)
+    return out
 
 
 @numba.njit(cache=True, error_model="numpy")

@@ -29,10 +29,11 @@ import tempfile
 import time
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from bridge import crossing, safety
-from bridge.actuate import AHEAD_S, ALONG_LAT_M, Actuator, LinkTable, Located
+from bridge.actuate import AHEAD_S, ALONG_LAT_M, Actuator, LinkTable, Located, table_get
 from bridge.config import RunConfig
 from bridge.convert import centre_to_front, to_net
 from bridge.crossing import Crossings, LaneEnds
@@ -120,6 +121,27 @@ def _link_states(code: np.ndarray, chars: str, table: np.ndarray) -> np.ndarray:
     lit = np.flatnonzero(code >= 0)
     if len(lit):
         out[lit] = table[np.frombuffer(chars.encode("ascii"), np.uint8)[code[lit]]]
+    return out
+
+
+_SIGNAL_NONE, _SIGNAL_FAR = -1, -2  # `_signal_codes`: no signal known at the lane's end; none close enough to slow
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _signal_codes(lane, nxt, signalled, keys, values, to_end, edge_length, within) -> np.ndarray:
+    """`Loop._signals_at_end`' loop over the vehicles on lane rows `lane` [k] going on to edge ids `nxt` [k]: the
+    index of the state character of the signal link at each lane's end towards that edge (`signalled` [rows]
+    bool, the lane rows with one; the link table's sorted `keys` and `values`), _SIGNAL_FAR where the lane has
+    none and its rest `to_end` [k] m plus the next edge's length (`edge_length` [E] m, by edge id) is beyond
+    `within` [k] m, else _SIGNAL_NONE (off lane, on a junction, the route's end, no link towards that edge)."""
+    out = np.full(len(lane), _SIGNAL_NONE, np.int64)
+    for i in range(len(lane)):
+        if lane[i] <= 0 or nxt[i] <= 0:
+            continue
+        if signalled[lane[i]]:  # (a junction's internal lane never is)
+            out[i] = table_get(keys, values, lane[i], nxt[i], _SIGNAL_NONE)
+        elif to_end[i] + edge_length[nxt[i]] > within[i]:
+            out[i] = _SIGNAL_FAR
     return out
 
 
@@ -975,17 +997,11 @@ class Loop:
         for vehicles on a junction, their next light 179 m or more ahead). "" where none of this is
         known: SUMO is asked."""
         self._lane_facts(act)
-        links, signalled = self._signal_link_table, self._signalled_row
         lane, nxt = loc.lane_row[sel], act.next_edge_ids_at(loc.row[sel])  # [k] (0: off lane, or the route's end)
-        out = np.full(len(sel), "", dtype="U1")
-        here = (lane > 0) & (nxt > 0)
-        lit = np.flatnonzero(here & signalled[lane])  # (a junction's internal lane never is)
-        c = links.get(lane[lit], nxt[lit], -1)  # (-1: a lane with no link to the route's next edge)
-        out[lit[c >= 0]] = [frame.signal_chars[i] for i in c[c >= 0].tolist()]
-        dark = np.flatnonzero(here & ~signalled[lane])
-        far = loc.to_end[sel[dark]] + act.edge_lengths(nxt[dark]) > within[dark]
-        out[dark[far]] = safety.NO_SIGNAL_WITHIN
-        return out.tolist()
+        codes = _signal_codes(lane, nxt, self._signalled_row, *self._signal_link_table.arrays, loc.to_end[sel],
+                              act.edge_length_table(nxt), np.asarray(within, dtype=np.float64))  # fmt: skip
+        chars = frame.signal_chars
+        return [chars[c] if c >= 0 else "" if c == _SIGNAL_NONE else safety.NO_SIGNAL_WITHIN for c in codes.tolist()]
 
     def _lane_facts(self, act: Actuator) -> None:
         """Extend what the survey looks up per lane row by the lanes met since the last call: the signal links at
