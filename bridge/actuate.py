@@ -5,11 +5,13 @@
 - Each step, a planned move is written in one of two ways (both counted in `summary.json`,
   `events.moves`):
   - `along`: the target lies on the vehicle's current lane within `ALONG_LAT_M` of its centre line,
-    now and a second ahead (no lane change in progress), or on a junction's internal lane. The move is a speed command, `setSpeed(advance / dt)`:
+    now and a second ahead (no lane change in progress), or anywhere on it without SUMO's sublane model
+    (SUMO keeps the vehicle on the centre line either way), or on a junction's internal lane. The move
+    is a speed command, `setSpeed(advance / dt)`:
     SUMO advances the vehicle exactly that far along its lane and route. One call instead of a map
     matching (measured on the 500-vehicle bench scenario: `moveToXY` ~12 us a call, `setSpeed` ~1 us).
     Only with SUMO's default Euler update, where a step advances by the new speed times the step.
-  - `xy`: a lane change, a lateral offset, or a ballistic-update scenario. `setSpeed(v)` and
+  - `xy`: a lane change, a lateral offset (sublanes), or a ballistic-update scenario. `setSpeed(v)` and
     `moveToXY(..., keepRoute=1)` with a lane hint: the vehicle is placed at the target on its route.
 - The angle passed to `moveToXY` is SUMO's "invalid" value: with a real angle, SUMO's map matching
   refused to leave an internal junction lane for the next route edge (measured: the vehicle stopped
@@ -567,7 +569,7 @@ class Actuator:
         into a car crossing behind it."""
         want, required, release, along, normal = _plan_lanes(
             loc.internal, loc.on_lane, loc.to_end, loc.lane_index, loc.width, loc.lane_count, loc.lat, loc.pos,
-            loc.route_index, loc.route_len, loc.next_lanes, lateral, lateral_ahead, speed, length, self.euler,
+            loc.route_index, loc.route_len, loc.next_lanes, lateral, lateral_ahead, speed, length, self.euler, self.lateral,
         )  # fmt: skip
         return LanePlan(want, required, release, along, normal, loc.infos, loc.lane_row)
 
@@ -651,7 +653,7 @@ def _table_get(keys, values, lane_rows, edge_ids, default) -> np.ndarray:
 
 @numba.njit(cache=True, error_model="numpy")
 def _plan_lanes(internal, on_lane, to_end, lane, width, count, lat, pos, route_index, route_len, next_lanes,
-                lateral, lateral_ahead, speed, length, euler) -> tuple[np.ndarray, ...]:  # fmt: skip
+                lateral, lateral_ahead, speed, length, euler, sublanes) -> tuple[np.ndarray, ...]:  # fmt: skip
     """`Actuator.plan_lanes`' loop over the vehicles (the `Located` columns, then its arguments; see there):
     the hint lane, required, release, along and normal of each (`LanePlan`), with the same bits as the numpy
     calls it replaced: `plan_lanes` takes 25-28 us on 100 recorded steps of the bench's 500-vehicle grid,
@@ -685,5 +687,7 @@ def _plan_lanes(internal, on_lane, to_end, lane, width, count, lat, pos, route_i
         stays = to_end[i] > speed[i] * AHEAD_S + AHEAD_MARGIN_M
         own, ahead = abs(offset), abs(lat[i] + lateral_ahead[i]) if stays else 0.0
         drift = own if own >= ahead or own != own else ahead  # m (np.maximum's NaN)
-        along[i] = on_lane[i] and (internal[i] or (want[i] == lane[i] and (drift < ALONG_LAT_M or entering))) and euler
+        # (without sublanes SUMO keeps every vehicle on its lane's centre line: a target on the vehicle's own lane
+        # is a move along it, however far off the centre line the plan puts it)
+        along[i] = on_lane[i] and (internal[i] or (want[i] == lane[i] and (drift < ALONG_LAT_M or entering or not sublanes))) and euler
     return want, required, release, along, normal

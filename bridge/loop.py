@@ -759,7 +759,7 @@ class Loop:
                 ev.add("intervention", "lane_change_blocked", t_s, [vids[j] for j in blocked], frame.xy[fr[blocked]])
             for j in blocked:
                 hint_lane[j] = cur_lane[j]
-                along[j] = abs(loc.lat[j] + lateral[j]) < ALONG_LAT_M and act.euler
+                along[j] = (abs(loc.lat[j] + lateral[j]) < ALONG_LAT_M or not act.lateral) and act.euler
 
             def to_sumo(at: np.ndarray, cause: str) -> None:  # the vehicles at `at` (of `vids`): SUMO's for MERGE_S
                 self._hand_back_rows(act, taken, frame, fr[at], cause)

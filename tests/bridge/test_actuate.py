@@ -87,10 +87,10 @@ def test_route_indices_are_asked_of_sumo_only_when_a_vehicles_edge_changes_and_a
 
 
 def test_a_vehicle_located_at_each_step_is_asked_for_its_lane_only_where_it_may_have_left_it(tmp_path, monkeypatch):
-    """With every vehicle learned (the loop's own moves: speed commands and `moveToXY` placements), each
-    located lane is SUMO's at every step, on the grid and the roundabout, while SUMO is asked for the
-    lanes of a small part of the vehicles located: the others stayed on the lane they were on at the
-    step before (their position on it did not fall, and it is longer than a step's drive)."""
+    """With every vehicle learned (the loop's own moves), each located lane is SUMO's at every step, on the
+    grid and the roundabout, while SUMO is asked for the lanes of a small part of the vehicles located: the
+    others stayed on the lane they were on at the step before (their position on it did not fall, and it
+    is longer than a step's drive)."""
     import libsumo
 
     from bridge.config import RunConfig
@@ -111,22 +111,20 @@ def test_a_vehicle_located_at_each_step_is_asked_for_its_lane_only_where_it_may_
         return loc
 
     monkeypatch.setattr(Actuator, "locate", checked)
-    placed = 0
     for net, steps in (("grid", 400), ("roundabout", 400)):
         asked.clear()
         seen.update(located=0, wrong=0)
         cfg = RunConfig(scenario=str(NETWORKS / net / f"{net}.sumocfg"), policy="cv", steps=steps, fcd=False,
                         out=str(tmp_path / net), progress=False).validate()  # fmt: skip
         summary = Loop(cfg).run()
-        placed += summary["events"]["moves"]["xy"]
         assert seen["located"] > 3000 and seen["wrong"] == 0, (net, seen)
         assert len(asked[0].sent) < 0.2 * seen["located"], (net, len(asked[0].sent), seen)
-    assert placed > 0  # (some vehicles were placed by `moveToXY`, and located on their new lanes)
 
 
 def test_a_vehicle_that_may_have_driven_past_its_lanes_end_or_was_not_located_at_the_step_before_is_asked(grid_cfg):
     """`locate` keeps a lane only for a vehicle located at the step before whose lane is longer than its
-    `reach`: with a reach longer than any lane every vehicle is asked, as after a step without a locate."""
+    `reach`: with a reach longer than any lane every vehicle is asked, as after a step without a locate;
+    one placed by `moveToXY` is asked at the next (it may land on another lane)."""
     scenario = load_scenario(grid_cfg)
     with SumoSession(SessionOptions(config=scenario.config, out_dir=None)) as sim:
         for _ in range(150):
@@ -148,6 +146,14 @@ def test_a_vehicle_that_may_have_driven_past_its_lanes_end_or_was_not_located_at
             assert act.lane_ids(loc.lane_row) == [api.vehicle.getLaneID(v) for v in ids]
         assert calls[0] == calls[2] == calls[3] == len(ids)
         assert calls[1] < len(ids) and calls[4] < len(ids)
+        x, y = api.vehicle.getPosition(ids[0])  # (placed where it is: on the same lane, so asked, and again kept)
+        act.move(ids[0], api.vehicle.getRoadID(ids[0]), api.vehicle.getLaneIndex(ids[0]), [x, y], 1.0)
+        for step in (6, 7):
+            sim.step()
+            kept_before = len(asked.sent)
+            loc = act.locate(ids, errors, step, near)
+            assert act.lane_ids(loc.lane_row) == [api.vehicle.getLaneID(v) for v in ids]
+            assert (ids[0],) in asked.sent[kept_before:] if step == 6 else (ids[0],) not in asked.sent[kept_before:]
 
 
 def test_a_link_table_gives_each_pairs_value_and_the_default_for_pairs_it_has_none_for():
