@@ -9,7 +9,8 @@
     (SUMO keeps the vehicle on the centre line either way), or on a junction's internal lane. The move
     is a speed command, `setSpeed(advance / dt)`:
     SUMO advances the vehicle exactly that far along its lane and route. One call instead of a map
-    matching (measured on the 500-vehicle bench scenario: `moveToXY` ~12 us a call, `setSpeed` ~1 us).
+    matching (measured on the 500-vehicle bench scenario: `moveToXY` ~12 us a call alone and ~57 us in the
+    loop, where it searches the vehicle's whole route; `setSpeed` ~1 us).
     Only with SUMO's default Euler update, where a step advances by the new speed times the step.
   - `xy`: a lane change, a lateral offset (sublanes), or a ballistic-update scenario. `setSpeed(v)` and
     `moveToXY(..., keepRoute=1)` with a lane hint: the vehicle is placed at the target on its route.
@@ -500,8 +501,8 @@ class Actuator:
         return self.edge_length_table(edge_ids)[edge_ids]
 
     def edge_length_table(self, edge_ids: np.ndarray) -> np.ndarray:
-        """`edge_length` of every edge id [E] (NaN: not read yet; 0, no edge: NaN), with those of `edge_ids` [n]
-        (ids > 0; 0: skipped) read where they were not yet (once per edge)."""
+        """`edge_length` [E] (m) by edge id, with those of `edge_ids` [n] read where they were not yet (once per
+        edge; NaN: an edge not read yet, and id 0, no edge, which is skipped)."""
         if len(self._edge_len) < len(self._edge_names):
             self._edge_len = np.concatenate([self._edge_len, np.full(len(self._edge_names) - len(self._edge_len), np.nan)])
         new = np.isnan(self._edge_len[edge_ids]) & (edge_ids > 0)

@@ -116,7 +116,7 @@ def test_a_vehicle_located_at_each_step_is_asked_for_its_lane_only_where_it_may_
         seen.update(located=0, wrong=0)
         cfg = RunConfig(scenario=str(NETWORKS / net / f"{net}.sumocfg"), policy="cv", steps=steps, fcd=False,
                         out=str(tmp_path / net), progress=False).validate()  # fmt: skip
-        summary = Loop(cfg).run()
+        Loop(cfg).run()
         assert seen["located"] > 3000 and seen["wrong"] == 0, (net, seen)
         assert len(asked[0].sent) < 0.2 * seen["located"], (net, len(asked[0].sent), seen)
 
