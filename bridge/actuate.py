@@ -47,6 +47,7 @@ DECISION_MIN_M = 25.0  # ... and within at least this many metres
 ALONG_LAT_M = 0.3  # a target within this of the lane's centre line is written as a speed command (m)
 AHEAD_S = 1.0  # how far ahead (s) `lateral_ahead` looks (the loop's LOOKAHEAD_STEPS)
 AHEAD_MARGIN_M = 5.0  # ... and it counts only while that second ends this far before the lane's end
+KEEP_MARGIN_M = 0.01  # `locate` keeps a vehicle's lane where its advance ends this far short of the lane's end
 
 
 # dtypes of `Actuator.lane_columns()`: on a lane, internal, lane index, length, width, lane count, speed limit
@@ -373,32 +374,35 @@ class Actuator:
 
     # ---- per step ----------------------------------------------------------------------------
     def locate(self, vids: list[str], errors: tuple[type[BaseException], ...], step: int | None = None,
-               reach: np.ndarray | None = None) -> Located:  # fmt: skip
+               speed: np.ndarray | None = None, dt: float = 0.0) -> Located:  # fmt: skip
         """Lane, position and route progress of each vehicle; a vehicle that raises one of `errors`
         (removed since the read) is marked absent.
 
-        `step` (the loop's step count) and `reach` [n] (m, at least how far each vehicle can have driven
-        in the last step): a vehicle located at the step before is still on the lane it was on then where
-        its position on it has not decreased and that lane is longer than its `reach`. Leaving a lane takes
-        it onto the next at its advance less the rest of the lane, which is less than where it was unless
-        the advance is longer than the lane. Only the others are asked for their lane (SUMO changes no
-        taken vehicle's lane: lane change mode 0; one placed by `moveToXY` is asked; not with `lateral`,
-        where a lane change is a lateral move). None: every vehicle is asked."""
+        `step` (the loop's step count), `speed` [n] (m/s, each vehicle's speed now) and `dt` (s, the step):
+        with SUMO's Euler update a vehicle advances by its new speed times the step, so one located at the
+        step before is where it was plus that, to the bit, on the same lane, wherever that is short of the
+        lane's end (by `KEEP_MARGIN_M`). SUMO changes no taken vehicle's lane (lane change mode 0) and
+        moves it no other way. Only the others are asked for their lane and position: those not located at
+        the step before (taken anew, placed by `moveToXY` since), those that may have reached the next
+        lane, every one under the sublane model or the ballistic update. None: every vehicle is asked."""
         v = self.vehicle
         n = len(vids)
         ri = None  # the route indices: from the cache below, unless read here
         vr = self.rows_of(vids)  # [n]
         try:  # the common case, no vehicle gone: one bound getter per column
-            pos = np.fromiter(map(v.getLanePosition, vids), np.float64, n)
-            if step is None or reach is None or self.lateral:
+            if step is None or speed is None or self.lateral or not self.euler:
+                pos = np.fromiter(map(v.getLanePosition, vids), np.float64, n)
                 rows = self.lane_rows(list(map(v.getLaneID, vids)))
             else:
                 rows = self._row_at[vr]  # [n] where each was (row 0: nowhere known)
                 self.lane_columns()  # (every row known has its length)
-                kept = (self._step_at[vr] == step - 1) & (pos >= self._pos_at[vr]) & (self._row_length[rows] > reach)
+                pos = self._pos_at[vr] + speed * dt  # [n] m (SUMO's own operations; NaN: not located then)
+                kept = (self._step_at[vr] == step - 1) & (pos < self._row_length[rows] - KEEP_MARGIN_M)
                 ask = np.flatnonzero(~kept)
                 if len(ask):
-                    rows[ask] = self.lane_rows(list(map(v.getLaneID, pick(vids, ask))))
+                    asked = pick(vids, ask)
+                    pos[ask] = np.fromiter(map(v.getLanePosition, asked), np.float64, len(ask))
+                    rows[ask] = self.lane_rows(list(map(v.getLaneID, asked)))
             lat = np.fromiter(map(v.getLateralLanePosition, vids), np.float64, n) if self.lateral else np.zeros(n)
             present = np.ones(n, dtype=bool)
         except errors:  # some vehicle left since the read: find which, one by one

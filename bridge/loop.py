@@ -57,9 +57,6 @@ RING_STEPS = 4096
 LOOKAHEAD_STEPS = round(AHEAD_S / STEP_S)  # plan steps ahead that show a lane change in progress
 MERGE_S = 3.0  # a learned car whose route needs a lane change that SUMO's gap check refuses is SUMO's this long
 HELD_S = 1.0  # a learned vehicle the box check holds this long with its back on a junction is SUMO's for MERGE_S
-# added to how far a vehicle can have driven in a step (`Actuator.locate`'s reach): far above the rounding of
-# the speeds kept in f32
-REACH_MARGIN_M = 0.01
 
 
 def _grown(a: np.ndarray, n: int) -> np.ndarray:
@@ -468,8 +465,7 @@ class Loop:
             # emergency braking: deceleration at or beyond the vehicle type's emergency limit
             speeds = frame.speed
             # (the history keeps speeds in f32: hence the tolerance, far below any type's decel limits)
-            previous = table.previous_speed(frame.slot)  # [A] f32 m/s (NaN: not seen then)
-            decel = (previous - speeds.astype(np.float32)) / self.dt
+            decel = (table.previous_speed(frame.slot) - speeds.astype(np.float32)) / self.dt
             lim = table.emergency_decel[frame.slot]
             st.emergency_brakes += int(np.count_nonzero(decel >= lim - 1e-3))  # (NaN, not seen before: False)
             st.speed_sum += float(speeds.sum())
@@ -500,9 +496,7 @@ class Loop:
                     # [A] (the plan stays the same until a replan)
                     plan_row = _plan_rows(table, frame.slot, plan_slots, plan_admitted)
                     moving = learned_now & (plan_row >= 0)
-                # how far each can have driven in the last step (Euler or ballistic: at most the higher speed)
-                reach = self.dt * np.maximum(speeds, previous) + REACH_MARGIN_M  # [A] m (NaN: not known)
-                survey = self._survey(act, api, frame, np.flatnonzero(moving), taken, k, reach)
+                survey = self._survey(act, api, frame, np.flatnonzero(moving), taken, k)
             laps.lap("read")
             if replan:
                 own = self._own_signals(act, frame, survey) if self.policy.reads_own_signal else None
@@ -590,10 +584,9 @@ class Loop:
         self._add_crossings(act, api, np.array(at, dtype=np.int64), np.array(towards, dtype=np.int64))
         self._lane_ends = act.lane_ends()
 
-    def _survey(self, act: Actuator, api, frame, rows: np.ndarray, taken: set, k: int, reach: np.ndarray) -> _Survey:
-        """Take the vehicles at frame `rows` [m], locate them (at step `k`; `reach` [A] m: how far each vehicle
-        of the frame can have driven in the last step, `Actuator.locate`) and, with the safety layer, read what
-        lies ahead of them (see `_Survey`)."""
+    def _survey(self, act: Actuator, api, frame, rows: np.ndarray, taken: set, k: int) -> _Survey:
+        """Take the vehicles at frame `rows` [m], locate them (at step `k`, from where they were at the step before:
+        `Actuator.locate`) and, with the safety layer, read what lies ahead of them (see `_Survey`)."""
         vids = pick(frame.ids, rows)
         errors = self._traci_errors()
         if not taken.issuperset(vids):
@@ -603,7 +596,7 @@ class Loop:
                     taken.add(vid)
                 except errors:
                     pass  # removed since the read: located as absent below
-        loc = act.locate(vids, errors, k, reach[rows])
+        loc = act.locate(vids, errors, k, frame.speed[rows], self.dt)
         pos_of = np.full(frame.num_vehicles, -1, dtype=np.int64)
         pos_of[rows] = np.arange(len(rows))
         longest = float(self.table.length[frame.slot].max(initial=0.0))  # m

@@ -86,11 +86,10 @@ def test_route_indices_are_asked_of_sumo_only_when_a_vehicles_edge_changes_and_a
         assert len(asked.sent) < 0.1 * located
 
 
-def test_a_vehicle_located_at_each_step_is_asked_for_its_lane_only_where_it_may_have_left_it(tmp_path, monkeypatch):
-    """With every vehicle learned (the loop's own moves), each located lane is SUMO's at every step, on the
-    grid and the roundabout, while SUMO is asked for the lanes of a small part of the vehicles located: the
-    others stayed on the lane they were on at the step before (their position on it did not fall, and it
-    is longer than a step's drive)."""
+def test_a_vehicle_located_at_each_step_is_asked_where_it_is_only_where_it_may_have_left_its_lane(tmp_path, monkeypatch):
+    """With every vehicle learned (the loop's own moves), each located lane and position is SUMO's at every
+    step, to the bit, on the grid and the roundabout, while SUMO is asked for those of a small part of the
+    vehicles located: the others advanced by their speed times the step, short of their lane's end."""
     import libsumo
 
     from bridge.config import RunConfig
@@ -99,15 +98,16 @@ def test_a_vehicle_located_at_each_step_is_asked_for_its_lane_only_where_it_may_
     asked: list[_Counting] = []
     locate = Actuator.locate
 
-    def checked(self, vids, errors, step=None, reach=None):
+    def checked(self, vids, errors, step=None, speed=None, dt=0.0):
         if not asked:
-            asked.append(_Counting(self.vehicle.getLaneID))
-            self.vehicle.getLaneID = asked[0]
-        loc = locate(self, vids, errors, step, reach)
+            asked.append(_Counting(self.vehicle.getLanePosition))
+            self.vehicle.getLanePosition = asked[0]
+        loc = locate(self, vids, errors, step, speed, dt)
         here = np.flatnonzero(loc.present).tolist()
         lanes = self.lane_ids(loc.lane_row[here])
         seen["located"] += len(here)
-        seen["wrong"] += sum(lane != libsumo.vehicle.getLaneID(vids[j]) for j, lane in zip(here, lanes))
+        seen["wrong"] += sum(lane != libsumo.vehicle.getLaneID(vids[j]) or loc.pos[j] != libsumo.vehicle.getLanePosition(vids[j])
+                             for j, lane in zip(here, lanes))  # fmt: skip
         return loc
 
     monkeypatch.setattr(Actuator, "locate", checked)
@@ -121,10 +121,11 @@ def test_a_vehicle_located_at_each_step_is_asked_for_its_lane_only_where_it_may_
         assert len(asked[0].sent) < 0.2 * seen["located"], (net, len(asked[0].sent), seen)
 
 
-def test_a_vehicle_that_may_have_driven_past_its_lanes_end_or_was_not_located_at_the_step_before_is_asked(grid_cfg):
-    """`locate` keeps a lane only for a vehicle located at the step before whose lane is longer than its
-    `reach`: with a reach longer than any lane every vehicle is asked, as after a step without a locate;
-    one placed by `moveToXY` is asked at the next (it may land on another lane)."""
+def test_a_vehicle_that_may_have_reached_its_lanes_end_or_was_not_located_at_the_step_before_is_asked(grid_cfg):
+    """`locate` keeps a lane and advances the position only for a vehicle located at the step before whose
+    advance ends short of its lane's end: given a speed that would take it past the end every vehicle is
+    asked, as after a step without a locate; one placed by `moveToXY` is asked at the next (it may land on
+    another lane). Every answer is SUMO's."""
     scenario = load_scenario(grid_cfg)
     with SumoSession(SessionOptions(config=scenario.config, out_dir=None)) as sim:
         for _ in range(150):
@@ -134,26 +135,29 @@ def test_a_vehicle_that_may_have_driven_past_its_lanes_end_or_was_not_located_at
         act, errors = Actuator(api, lateral=False), Loop._traci_errors()  # (no sublanes: lanes are kept)
         for vid in ids:
             act.take(vid)
-        asked = act.vehicle.getLaneID = _Counting(act.vehicle.getLaneID)
-        near, far = np.full(len(ids), 0.1), np.full(len(ids), 1e4)
+        asked = act.vehicle.getLanePosition = _Counting(act.vehicle.getLanePosition)
+
+        def located(step, speed=None):
+            before = len(asked.sent)
+            now = np.array([api.vehicle.getSpeed(v) for v in ids])
+            loc = act.locate(ids, errors, step, now if speed is None else speed, 0.1)
+            assert act.lane_ids(loc.lane_row) == [api.vehicle.getLaneID(v) for v in ids]
+            assert loc.pos.tolist() == [api.vehicle.getLanePosition(v) for v in ids]
+            return [a[0] for a in asked.sent[before:]]
+
         calls = []
-        for step, reach in ((0, near), (1, near), (2, far), (4, near), (5, near)):  # (no locate at step 3)
+        for step, speed in ((0, None), (1, None), (2, np.full(len(ids), 1e4)), (4, None), (5, None)):  # (none at 3)
             act.advance_all(ids, np.full(len(ids), 1.0), errors)
             sim.step()
-            before = len(asked.sent)
-            loc = act.locate(ids, errors, step, reach)
-            calls.append(len(asked.sent) - before)
-            assert act.lane_ids(loc.lane_row) == [api.vehicle.getLaneID(v) for v in ids]
+            calls.append(len(located(step, speed)))
         assert calls[0] == calls[2] == calls[3] == len(ids)
         assert calls[1] < len(ids) and calls[4] < len(ids)
         x, y = api.vehicle.getPosition(ids[0])  # (placed where it is: on the same lane, so asked, and again kept)
         act.move(ids[0], api.vehicle.getRoadID(ids[0]), api.vehicle.getLaneIndex(ids[0]), [x, y], 1.0)
-        for step in (6, 7):
-            sim.step()
-            kept_before = len(asked.sent)
-            loc = act.locate(ids, errors, step, near)
-            assert act.lane_ids(loc.lane_row) == [api.vehicle.getLaneID(v) for v in ids]
-            assert (ids[0],) in asked.sent[kept_before:] if step == 6 else (ids[0],) not in asked.sent[kept_before:]
+        sim.step()
+        assert ids[0] in located(6)
+        sim.step()
+        assert ids[0] not in located(7)
 
 
 def test_a_link_table_gives_each_pairs_value_and_the_default_for_pairs_it_has_none_for():
