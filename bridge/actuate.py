@@ -427,7 +427,7 @@ class Actuator:
             self._keep_route_indices(vr[here], rows[here], edge[here], ri[here])
         nl = self._next_lanes[vr]
         nl[~present] = 0
-        if step is not None:  # (where each one is now: `reach`'s start at the next step)
+        if step is not None:  # (where each one is now: the start of its advance at the next step)
             here = vr[present]
             self._step_at[here], self._row_at[here], self._pos_at[here] = step, rows[present], pos[present]
         return Located.of(present, self._row_info, rows, columns, pos, lat, ri, self._route_len[vr], nl, self._next_limit[vr],
