@@ -168,7 +168,7 @@ class LanePlan:
 class LinkTable:
     """An integer kept per (lane row, edge id) pair (`Actuator.lane_columns()` rows, `Actuator.edge_id`): what lies
     at a lane's end towards a route's next edge. Looked up for many pairs at once, with no Python call per pair
-    (sorted keys and `np.searchsorted`)."""
+    (sorted keys and a compiled binary search, `table_get`)."""
 
     def __init__(self) -> None:
         self._keys = np.zeros(0, dtype=np.int64)  # [k] lane row << 32 | edge id, sorted
@@ -177,7 +177,7 @@ class LinkTable:
     @staticmethod
     def keys(lane_rows: np.ndarray, edge_ids: np.ndarray) -> np.ndarray:
         """The table's key [n] of each pair."""
-        return (np.asarray(lane_rows, dtype=np.int64) << 32) | np.asarray(edge_ids, dtype=np.int64)
+        return (_i64(lane_rows) << 32) | _i64(edge_ids)
 
     @staticmethod
     def once(lane_rows: np.ndarray, edge_ids: np.ndarray) -> np.ndarray:
@@ -217,7 +217,6 @@ class Actuator:
         self._row_info: list[LaneInfo | None] = [None]
         self._columns: tuple[np.ndarray, ...] = tuple(np.zeros(0, d) for d in _COLUMN_DTYPES)
         self._lanes_to: dict[tuple[str, str], tuple[int, ...]] = {}
-        self._edge_length: dict[str, float] = {}
         self._edge_from: dict[str, str] = {}  # edge -> the junction it leaves
         self._edge_ids: dict[str, int] = {}  # edge -> id (1, 2, ...)
         self._edge_names: list[str] = [""]  # edge id -> edge ("": 0, none)
@@ -244,15 +243,14 @@ class Actuator:
         # the lane row each was on when last located, and the junction lane it drove off last (`Located.left_row`)
         self._lane_at = np.zeros(1, dtype=np.int64)  # [R]
         self._left = np.zeros(1, dtype=np.int64)  # [R]
-        # the loop step at which each was last located, with its lane row and position on the lane then (-1, NaN:
-        # none since it was taken, or placed by `moveToXY` since): its lane is known without asking while it stays
+        # the loop step at which each was last located, and its position on that lane then (-1, NaN: none since it
+        # was taken, or placed by `moveToXY` since): where it is is known without asking while it stays on the lane
         self._step_at = np.full(1, -1, dtype=np.int64)  # [R]
-        self._row_at = np.zeros(1, dtype=np.int64)  # [R]
         self._pos_at = np.full(1, np.nan)  # [R] m
         self._row_length = np.zeros(0)  # [rows] each lane row's length (m; internal lanes too, 0: not on a lane)
 
     _ROW_ARRAYS = ("_commanded", "_route_len", "_index_edge", "_index", "_next_lanes", "_next_edge_id", "_next_limit",
-                   "_lane_at", "_left", "_step_at", "_row_at", "_pos_at")  # fmt: skip
+                   "_lane_at", "_left", "_step_at", "_pos_at")  # fmt: skip
 
     def _new_row(self) -> int:
         if not self._spare:  # full: double (row 0 stays the defaults)
@@ -365,12 +363,9 @@ class Actuator:
         return idx
 
     def edge_length(self, edge: str) -> float:
-        """Length (m) of the edge's shortest lane."""
-        length = self._edge_length.get(edge)
-        if length is None:
-            lanes = range(int(self.api.edge.getLaneNumber(edge)))
-            length = self._edge_length[edge] = min(self.api.lane.getLength(f"{edge}_{i}") for i in lanes)
-        return length
+        """Length (m) of the edge's shortest lane (`edge_length_table`'s)."""
+        e = self.edge_id(edge)
+        return float(self.edge_length_table(np.array([e]))[e])
 
     # ---- per step ----------------------------------------------------------------------------
     def locate(self, vids: list[str], errors: tuple[type[BaseException], ...], step: int | None = None,
@@ -394,7 +389,7 @@ class Actuator:
                 pos = np.fromiter(map(v.getLanePosition, vids), np.float64, n)
                 rows = self.lane_rows(list(map(v.getLaneID, vids)))
             else:
-                rows = self._row_at[vr]  # [n] where each was (row 0: nowhere known)
+                rows = self._lane_at[vr]  # [n] where each was (row 0: nowhere known)
                 self.lane_columns()  # (every row known has its length)
                 pos = self._pos_at[vr] + speed * dt  # [n] m (SUMO's own operations; NaN: not located then)
                 kept = (self._step_at[vr] == step - 1) & (pos < self._row_length[rows] - KEEP_MARGIN_M)
@@ -427,21 +422,23 @@ class Actuator:
             self._keep_route_indices(vr[here], rows[here], edge[here], ri[here])
         nl = self._next_lanes[vr]
         nl[~present] = 0
-        if step is not None:  # (where each one is now: the start of its advance at the next step)
-            here = vr[present]
-            self._step_at[here], self._row_at[here], self._pos_at[here] = step, rows[present], pos[present]
+        left = self._left_lanes(vr, rows, present, columns[1])
+        here = vr[present]
+        self._lane_at[here] = rows[present]  # (where each one is now: the start of the next step's `left_row` and advance)
+        if step is not None:
+            self._step_at[here], self._pos_at[here] = step, pos[present]
         return Located.of(present, self._row_info, rows, columns, pos, lat, ri, self._route_len[vr], nl, self._next_limit[vr],
-                          vr, self._left_lanes(vr, rows, present, columns[1]))  # fmt: skip
+                          vr, left)  # fmt: skip
 
     def _left_lanes(self, vr: np.ndarray, rows: np.ndarray, present: np.ndarray, internal: np.ndarray) -> np.ndarray:
         """`Located.left_row` [n] of the vehicles at rows `vr` [n] of the per-vehicle state, found on the lanes at
-        `rows` [n] (`internal`: the lane columns' internal flags), and remembered for the next call."""
+        `rows` [n] (`internal`: the lane columns' internal flags) after the lanes they were last located on
+        (`locate` then keeps these)."""
         here = np.flatnonzero(present & (vr > 0))
         r, now = vr[here], rows[here]
         was = self._lane_at[r]
         off = np.flatnonzero((now != was) & (was > 0))  # drove onto another lane since
         self._left[r[off]] = np.where(internal[was[off]], was[off], 0)
-        self._lane_at[r] = now
         return self._left[vr] * present
 
     def _route_indices(self, vids: list[str], vr: np.ndarray, rows: np.ndarray, edge: np.ndarray) -> np.ndarray:
@@ -500,19 +497,17 @@ class Actuator:
         """The edge of an id (`edge_id`; "": 0)."""
         return self._edge_names[edge_id]
 
-    def edge_lengths(self, edge_ids: np.ndarray) -> np.ndarray:
-        """`edge_length` [n] (m) of the edges with these ids [n] (each > 0), read once per edge."""
-        return self.edge_length_table(edge_ids)[edge_ids]
-
     def edge_length_table(self, edge_ids: np.ndarray) -> np.ndarray:
-        """`edge_length` [E] (m) by edge id, with those of `edge_ids` [n] read where they were not yet (once per
-        edge; NaN: an edge not read yet, and id 0, no edge, which is skipped)."""
+        """The length of each edge's shortest lane [E] (m) by edge id, with those of `edge_ids` [n] read where they
+        were not yet (once per edge; NaN: an edge not read yet, and id 0, no edge, which is skipped)."""
         if len(self._edge_len) < len(self._edge_names):
             self._edge_len = np.concatenate([self._edge_len, np.full(len(self._edge_names) - len(self._edge_len), np.nan)])
         new = np.isnan(self._edge_len[edge_ids]) & (edge_ids > 0)
         if new.any():  # (met for the first time)
             for e in set(edge_ids[new].tolist()):
-                self._edge_len[e] = self.edge_length(self._edge_names[e])
+                edge = self._edge_names[e]
+                lanes = range(int(self.api.edge.getLaneNumber(edge)))
+                self._edge_len[e] = min(self.api.lane.getLength(f"{edge}_{i}") for i in lanes)
         return self._edge_len
 
     def lane_rows(self, lane_ids: list[str]) -> np.ndarray:
