@@ -261,6 +261,26 @@ def test_a_truck_not_yet_wholly_on_its_lane_is_moved_along_it_since_a_move_to_xy
         assert _turn(turned, lane_dir) < 2.0 and _turn(turned, heading) > 18.0
 
 
+def test_a_plan_beside_the_centre_line_of_the_own_lane_is_a_move_along_it_without_sublanes(grid_cfg):
+    """Without SUMO's sublane model a vehicle stays on its lane's centre line whatever `moveToXY` is given, so a
+    plan 1 m beside it on its own lane is written as a speed command; with sublanes, as a `moveToXY`."""
+    scenario = load_scenario(grid_cfg)
+    errors = Loop._traci_errors()
+    with SumoSession(SessionOptions(config=scenario.config, out_dir=None)) as sim:
+        for _ in range(150):
+            sim.step()
+        v = sim.api.vehicle
+        vid = next(x for x in v.getIDList() if not v.getLaneID(x).startswith(":")
+                   and v.getLength(x) < v.getLanePosition(x) < 20.0)  # (wholly on a normal lane, far from its end)
+        beside, speed = np.array([1.0]), np.array([v.getSpeed(vid)])  # (1 m left: more than ALONG_LAT_M)
+        for sublanes, along in ((False, True), (True, False)):
+            act = Actuator(sim.api, lateral=sublanes)
+            act.take(vid)
+            loc = act.locate([vid], errors)
+            plan = act.plan_lanes(loc, beside, beside, speed, np.array([v.getLength(vid)]))
+            assert plan.along[0] == along and plan.hint_lane[0] == loc.lane_index[0], sublanes
+
+
 def test_a_located_vehicle_knows_the_junction_lane_it_drove_off_last(grid_cfg):
     """Over 600 steps of the grid (SUMO's drivers), each located vehicle's `left_row` is the junction lane it
     was on when last located on another lane, or none where it came from a normal lane or was first
