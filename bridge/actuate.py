@@ -390,7 +390,7 @@ class Actuator:
                 rows = self.lane_rows(list(map(v.getLaneID, vids)))
             else:
                 rows = self._lane_at[vr]  # [n] where each was (row 0: nowhere known)
-                self.lane_columns()  # (every row known has its length)
+                self.lane_columns()  # (`take` may have met a lane since: `_row_length` must have every row)
                 pos = self._pos_at[vr] + speed * dt  # [n] m (SUMO's own operations; NaN: not located then)
                 kept = (self._step_at[vr] == step - 1) & (pos < self._row_length[rows] - KEEP_MARGIN_M)
                 ask = np.flatnonzero(~kept)
@@ -652,6 +652,14 @@ def _table_get(keys, values, lane_rows, edge_ids, default) -> np.ndarray:
 
 
 @numba.njit(cache=True, error_model="numpy")
+def along_own_lane(drift: float, sublanes: bool, euler: bool) -> bool:
+    """Whether a target on the vehicle's own lane, `drift` m off its centre line (NaN: unknown), is written as a
+    speed command (`along`): within `ALONG_LAT_M`, or anywhere without sublanes, where SUMO keeps every vehicle on
+    its lane's centre line however far off it the plan puts it; only with the Euler update."""
+    return (drift < ALONG_LAT_M or not sublanes) and euler
+
+
+@numba.njit(cache=True, error_model="numpy")
 def _plan_lanes(internal, on_lane, to_end, lane, width, count, lat, pos, route_index, route_len, next_lanes,
                 lateral, lateral_ahead, speed, length, euler, sublanes) -> tuple[np.ndarray, ...]:  # fmt: skip
     """`Actuator.plan_lanes`' loop over the vehicles (the `Located` columns, then its arguments; see there):
@@ -687,7 +695,5 @@ def _plan_lanes(internal, on_lane, to_end, lane, width, count, lat, pos, route_i
         stays = to_end[i] > speed[i] * AHEAD_S + AHEAD_MARGIN_M
         own, ahead = abs(offset), abs(lat[i] + lateral_ahead[i]) if stays else 0.0
         drift = own if own >= ahead or own != own else ahead  # m (np.maximum's NaN)
-        # (without sublanes SUMO keeps every vehicle on its lane's centre line: a target on the vehicle's own lane
-        # is a move along it, however far off the centre line the plan puts it)
-        along[i] = on_lane[i] and (internal[i] or (want[i] == lane[i] and (drift < ALONG_LAT_M or entering or not sublanes))) and euler
+        along[i] = on_lane[i] and (internal[i] or (want[i] == lane[i] and (entering or along_own_lane(drift, sublanes, euler)))) and euler
     return want, required, release, along, normal

@@ -33,7 +33,7 @@ import numba
 import numpy as np
 
 from bridge import crossing, safety
-from bridge.actuate import AHEAD_S, ALONG_LAT_M, Actuator, LinkTable, Located, table_get
+from bridge.actuate import AHEAD_S, Actuator, LinkTable, Located, along_own_lane, table_get
 from bridge.config import RunConfig
 from bridge.convert import centre_to_front, to_net
 from bridge.crossing import Crossings, LaneEnds
@@ -752,7 +752,7 @@ class Loop:
                 ev.add("intervention", "lane_change_blocked", t_s, [vids[j] for j in blocked], frame.xy[fr[blocked]])
             for j in blocked:
                 hint_lane[j] = cur_lane[j]
-                along[j] = (abs(loc.lat[j] + lateral[j]) < ALONG_LAT_M or not act.lateral) and act.euler
+                along[j] = along_own_lane(abs(loc.lat[j] + lateral[j]), act.lateral, act.euler)
 
             def to_sumo(at: np.ndarray, cause: str) -> None:  # the vehicles at `at` (of `vids`): SUMO's for MERGE_S
                 self._hand_back_rows(act, taken, frame, fr[at], cause)
